@@ -1,0 +1,89 @@
+"""A conformance checker that any engine's result (batch or processes) can be run through.
+
+It judges a summary (the ``summary.json`` dict): everyone agreed; the agreed direction is
+that of the highest-confidence non-outlier module (rule 1 of §IV-B applied to the sensed
+readings); and the phase offsets are satisfied (ε(final)/ε(initial) < 5 %, §V-E).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from module_node.core import desired_offsets, own_outlier, phase_error
+from module_node.core.direction import DEFAULT_OUTLIER_MARGIN
+from module_node.core.phase import TARGET_RATIO
+
+
+def expected_directions(direction, confidence, neighbours, margin: float) -> set[int]:
+    """Directions of the highest non-outlier readings (several only on an exact tie).
+
+    ``confidence`` holds NaN for a module with no valid reading; ``neighbours`` (N, 4).
+    """
+    conf = np.asarray(confidence, float)
+    nb = np.asarray(neighbours)
+    nb_sensed = np.where(nb >= 0, conf[np.where(nb >= 0, nb, 0)], np.nan)
+    ok = np.isfinite(conf) & ~own_outlier(conf, nb_sensed, margin)
+    if not ok.any():
+        return set()
+    best = conf[ok].max()
+    return {int(d) for d, c, k in zip(direction, conf, ok) if k and c == best}
+
+
+@dataclass
+class Conformance:
+    agreed: bool
+    expected: set[int]
+    direction_ok: bool
+    phase_error_ratio: float | None
+    phase_ok: bool
+    problems: list[str] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return not self.problems
+
+
+def _neighbours(modules) -> np.ndarray:
+    nb = np.full((len(modules), 4), -1, dtype=np.int64)
+    for i, m in enumerate(modules):
+        for face, j in m["faces"].items():
+            if j is not None:
+                nb[i, int(face) - 1] = j
+    return nb
+
+
+def check_summary(summary: dict, margin: float | None = None) -> Conformance:
+    """Check a consensus summary. ``margin`` defaults to the one the run recorded."""
+    margin = summary.get("outlier_margin", DEFAULT_OUTLIER_MARGIN) if margin is None else margin
+    mods = sorted(summary["modules"], key=lambda m: m["id"])
+    nb = _neighbours(mods)
+    init_dir = [m["initial"]["direction"] or 0 for m in mods]
+    init_conf = [math.nan if m["initial"]["confidence"] is None else m["initial"]["confidence"]
+                 for m in mods]
+    expected = expected_directions(init_dir, init_conf, nb, margin)
+    final_dirs = {m["final"]["direction"] for m in mods}
+    problems = []
+    agreed = len(final_dirs) == 1 and None not in final_dirs
+    if not agreed:
+        problems.append(f"no agreement: final directions {sorted(final_dirs, key=str)}")
+    if bool(summary.get("agreed")) != agreed:
+        problems.append(f"summary says agreed={summary.get('agreed')} but modules hold {sorted(final_dirs, key=str)}")
+    direction_ok = agreed and final_dirs <= expected
+    if agreed and not direction_ok:
+        problems.append(f"agreed on {final_dirs.pop()} but the highest non-outlier reading "
+                        f"points {sorted(expected)}")
+    ratio, phase_ok = None, False
+    if agreed and all("phase" in m["initial"] for m in mods):
+        d = mods[0]["final"]["direction"]
+        offsets = np.repeat(desired_offsets(d), len(mods), axis=0)
+        e0 = float(phase_error([m["initial"]["phase"] for m in mods], nb, offsets))
+        e1 = float(phase_error([m["final"]["phase"] for m in mods], nb, offsets))
+        ratio = e1 / e0 if e0 > 0 else 0.0
+        phase_ok = ratio < TARGET_RATIO
+        if not phase_ok:
+            problems.append(f"phase offsets not satisfied: ε/ε(0) = {ratio:.3f} ≥ {TARGET_RATIO}")
+    elif agreed:
+        problems.append("summary lacks initial phases: cannot judge phase offsets")
+    return Conformance(agreed, expected, direction_ok, ratio, phase_ok, problems)

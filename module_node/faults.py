@@ -1,0 +1,99 @@
+"""Fault specifications (``--fault``, ``amorph inject``) and what a faulty sensor reports.
+
+Sensor faults act on the module's own reading (direction, confidence):
+
+* ``sensor:ID:stuck:VALUE[:DIR]`` reads VALUE toward DIR (1-4 or a compass name; by
+  default the module's real brightest face);
+* ``sensor:ID:nan`` reads NaN; ``sensor:ID:noise:SIGMA`` adds N(0, SIGMA²), clipped to
+  [0, 1]; ``sensor:ID:clear`` removes the fault.
+
+A reading outside [0, 1] or not finite is no reading at all (see
+:meth:`module_node.core.direction.Reading.valid`); a stuck VALUE may be anything, so that
+such a sensor can be tested.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from module_node.core.compass import parse_direction
+
+
+class FaultSpecError(ValueError):
+    """A fault spec that cannot be parsed; the message says which part and why."""
+
+
+@dataclass(frozen=True)
+class SensorFault:
+    module: int
+    kind: str  # "stuck" | "nan" | "noise" | "clear"
+    value: float | None = None  # stuck: the reading; noise: sigma
+    direction: int | None = None  # stuck: toward this face, None = the real brightest
+
+    def spec(self) -> str:
+        tail = {"stuck": f":{self.value:g}" + (f":{self.direction}" if self.direction else ""),
+                "noise": f":{self.value:g}"}.get(self.kind, "")
+        return f"sensor:{self.module}:{self.kind}{tail}"
+
+
+def parse_fault(text: str, n_modules: int | None = None) -> SensorFault:
+    """Parse a fault spec; ``n_modules`` bounds the module id when given."""
+    parts = text.strip().split(":")
+    if len(parts) < 3 or parts[0] != "sensor":
+        raise FaultSpecError(f"fault {text!r}: expected sensor:ID:stuck:VALUE[:DIR], "
+                             "sensor:ID:nan, sensor:ID:noise:SIGMA or sensor:ID:clear")
+    try:
+        module = int(parts[1])
+    except ValueError:
+        raise FaultSpecError(f"fault {text!r}: module id {parts[1]!r} is not a whole number") from None
+    if module < 0 or (n_modules is not None and module >= n_modules):
+        bound = f"0..{n_modules - 1}" if n_modules else "≥ 0"
+        raise FaultSpecError(f"fault {text!r}: module id {module} is not in {bound}")
+    kind, args = parts[2], parts[3:]
+    if kind in ("nan", "clear"):
+        if args:
+            raise FaultSpecError(f"fault {text!r}: sensor:ID:{kind} takes no arguments")
+        return SensorFault(module, kind)
+    if kind == "stuck":
+        if len(args) not in (1, 2):
+            raise FaultSpecError(f"fault {text!r}: expected sensor:ID:stuck:VALUE[:DIR]")
+        value = _number(text, args[0], "VALUE")
+        direction = None
+        if len(args) == 2:
+            try:
+                direction = parse_direction(args[1])
+            except ValueError as exc:
+                raise FaultSpecError(f"fault {text!r}: {exc}") from None
+        return SensorFault(module, "stuck", value, direction)
+    if kind == "noise":
+        if len(args) != 1:
+            raise FaultSpecError(f"fault {text!r}: expected sensor:ID:noise:SIGMA")
+        sigma = _number(text, args[0], "SIGMA")
+        if not (math.isfinite(sigma) and sigma >= 0):
+            raise FaultSpecError(f"fault {text!r}: SIGMA must be a finite number ≥ 0")
+        return SensorFault(module, "noise", sigma)
+    raise FaultSpecError(f"fault {text!r}: unknown sensor fault {kind!r} "
+                         "(stuck, nan, noise or clear)")
+
+
+def _number(text: str, token: str, what: str) -> float:
+    try:
+        return float(token)
+    except ValueError:
+        raise FaultSpecError(f"fault {text!r}: {what} {token!r} is not a number") from None
+
+
+def apply_sensor_fault(direction: int, confidence: float, fault: SensorFault | None,
+                       rng: np.random.Generator) -> tuple[int, float]:
+    """The reading a sensor with ``fault`` reports, given the true (direction, confidence)."""
+    if fault is None or fault.kind == "clear":
+        return direction, confidence
+    if fault.kind == "stuck":
+        return (fault.direction or direction), float(fault.value)
+    if fault.kind == "nan":
+        return direction, math.nan
+    if fault.kind == "noise":
+        return direction, float(np.clip(confidence + rng.normal(0.0, fault.value), 0.0, 1.0))
+    raise ValueError(f"unknown fault kind {fault.kind!r}")

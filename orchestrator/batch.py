@@ -1,0 +1,185 @@
+"""The in-process batch engine: many robots, every module through the same core functions.
+
+Robots are stacked into one disjoint graph (a :class:`Fleet`), so 5000 trials cost a few
+hundred vectorised calls of :func:`~module_node.core.direction.direction_update` and
+:func:`~module_node.core.phase.phase_update`. Modes follow DESIGN §3:
+
+* ``sync`` — every module updates from the previous iteration's values;
+* ``async`` — an iteration is one update of every module, in a fresh random order per
+  robot, each seeing the latest values. Modules of different robots are independent, so
+  the k-th module of every robot's order updates in one call.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Iterator, Sequence
+
+import numpy as np
+
+from module_node.core import (
+    DirectionParams, DirectionState, NeighbourOffers, Reading, desired_offsets,
+    direction_update, initial_direction_state, module_errors, phase_update,
+)
+from module_node.core.phase import TARGET_RATIO
+from module_node.shapes import Shape
+
+MODES = ("sync", "async")
+Progress = Callable[[int], None]
+
+
+@dataclass(frozen=True)
+class Fleet:
+    """Robots as one graph: module m of robot t is global index ``starts[t] + m``."""
+
+    neighbours: np.ndarray  # (M, 4) global ids, −1 for a free face
+    robot: np.ndarray  # (M,) robot index of each module
+    starts: np.ndarray  # (T,)
+    sizes: np.ndarray  # (T,)
+
+    @staticmethod
+    def of(shapes: Sequence[Shape]) -> "Fleet":
+        sizes = np.array([s.n for s in shapes], dtype=np.int64)
+        starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+        nb = np.concatenate([np.where(s.neighbours >= 0, s.neighbours + o, -1)
+                             for s, o in zip(shapes, starts)])
+        robot = np.repeat(np.arange(len(shapes)), sizes)
+        return Fleet(nb, robot, starts, sizes)
+
+    @property
+    def modules(self) -> int:
+        return len(self.robot)
+
+    @property
+    def robots(self) -> int:
+        return len(self.sizes)
+
+    def per_robot_sum(self, x: np.ndarray) -> np.ndarray:
+        return np.add.reduceat(x, self.starts, axis=-1)
+
+    def orders(self, rng: np.random.Generator) -> list[np.ndarray]:
+        """A fresh random update order per robot, as steps: step k holds the k-th module of
+        every robot that has more than k modules."""
+        keys = rng.random(self.modules)
+        order = np.lexsort((keys, self.robot))
+        pos = np.arange(self.modules) - self.starts[self.robot[order]]
+        by_pos = np.argsort(pos, kind="stable")
+        counts = np.bincount(pos, minlength=int(self.sizes.max(initial=0)))
+        return np.split(order[by_pos], np.cumsum(counts)[:-1])
+
+
+def _offers(fleet: Fleet, state: DirectionState, sensed: np.ndarray, idx: np.ndarray) -> NeighbourOffers:
+    """What modules ``idx`` hold of their neighbours: their current state (every message
+    arrives in the batch engine). ``sensed`` is every module's valid reading or NaN."""
+    nb = fleet.neighbours[idx]
+    present = nb >= 0
+    j = np.where(present, nb, 0)
+    return NeighbourOffers(present=present, id=np.where(present, nb, -1),
+                           direction=state.direction[j], confidence=state.confidence[j],
+                           tie=state.tie[j], sensed=sensed[j], seq=state.seq[j])
+
+
+def agreement(fleet: Fleet, direction: np.ndarray) -> np.ndarray:
+    """Per robot: every module holds the same direction (and not "none")."""
+    lo = np.minimum.reduceat(direction, fleet.starts)
+    hi = np.maximum.reduceat(direction, fleet.starts)
+    return (lo == hi) & (lo != 0)
+
+
+@dataclass(frozen=True)
+class DirectionResult:
+    state: DirectionState
+    iterations: np.ndarray  # (T,) first iteration with agreement, −1 if never
+    agreed: np.ndarray  # (T,) bool
+
+
+def direction_steps(fleet: Fleet, reading: Reading, mode: str, params: DirectionParams,
+                    rng: np.random.Generator) -> Iterator[DirectionState]:
+    """The state before any update, then after each iteration, forever (the caller stops)."""
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    state = initial_direction_state(reading)
+    sensed = np.where(reading.valid(), reading.confidence, np.nan)
+    every = np.arange(fleet.modules)
+    yield state
+    while True:
+        if mode == "sync":
+            state = direction_update(state, reading, _offers(fleet, state, sensed, every),
+                                     params, rng)
+        else:
+            for idx in fleet.orders(rng):
+                sub = direction_update(state.take(idx), Reading(reading.direction[idx],
+                                       reading.confidence[idx]),
+                                       _offers(fleet, state, sensed, idx), params, rng)
+                state.put(idx, sub)
+        yield state
+
+
+def run_direction(fleet: Fleet, reading: Reading, mode: str, params: DirectionParams,
+                  rng: np.random.Generator, max_iterations: int,
+                  progress: Progress | None = None) -> DirectionResult:
+    """Direction consensus until every robot agrees or ``max_iterations``.
+
+    Agreement is final: once every module of a robot holds one direction, no other
+    direction is left to offer (each module's reading entered at the start).
+    """
+    steps = direction_steps(fleet, reading, mode, params, rng)
+    state = next(steps)
+    agreed = agreement(fleet, state.direction)
+    first = np.where(agreed, 0, -1)
+    for it in range(1, max_iterations + 1):
+        if agreed.all():
+            break
+        state = next(steps)
+        agreed = agreement(fleet, state.direction)
+        first = np.where(agreed & (first < 0), it, first)
+        if progress:
+            progress(it)
+    return DirectionResult(state, first, agreed)
+
+
+@dataclass(frozen=True)
+class PhaseResult:
+    phase: np.ndarray  # (M,) unwrapped φ when the robot reached t_min (or at the end)
+    t_min: np.ndarray  # (T,) first t with ε(t)/ε(0) < 5 %, −1 if never
+    eps0: np.ndarray  # (T,)
+    eps: np.ndarray  # (T,) ε at the returned phases
+
+
+def run_phase(fleet: Fleet, phase0: np.ndarray, direction: np.ndarray, alpha: np.ndarray,
+              mode: str, rng: np.random.Generator, max_iterations: int,
+              progress: Progress | None = None) -> PhaseResult:
+    """Alg. 1 from ``phase0`` with each module's own travel direction, until every robot's
+    ε(t)/ε(0) < 5 % or ``max_iterations``. ``alpha`` is per module (M,).
+
+    A robot's phases are frozen once it reaches t_min, so each returns its state at t_min.
+    """
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    nb = fleet.neighbours
+    present = nb >= 0
+    j = np.where(present, nb, 0)
+    offsets = desired_offsets(direction)
+    phi = np.array(phase0, dtype=float)
+    eps0 = fleet.per_robot_sum(module_errors(phi, nb, offsets))
+    done = eps0 <= 0
+    tmin = np.where(done, 0, -1)
+    for it in range(1, max_iterations + 1):
+        if done.all():
+            break
+        live = ~done[fleet.robot]
+        if mode == "sync":
+            new = phase_update(phi, phi[j], offsets, present, alpha)
+            phi = np.where(live, new, phi)
+        else:
+            for idx in fleet.orders(rng):
+                idx = idx[live[idx]]
+                phi[idx] = phase_update(phi[idx], phi[j[idx]], offsets[idx], present[idx],
+                                        alpha[idx])
+        eps = fleet.per_robot_sum(module_errors(phi, nb, offsets))
+        hit = ~done & (eps < TARGET_RATIO * eps0)
+        tmin = np.where(hit, it, tmin)
+        done |= hit
+        if progress:
+            progress(it)
+    eps = fleet.per_robot_sum(module_errors(phi, nb, offsets))
+    return PhaseResult(phi, tmin, eps0, eps)

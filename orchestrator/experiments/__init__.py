@@ -1,0 +1,1 @@
+"""The paper's figures as seeded, reproducible experiments (results JSON + a plot)."""

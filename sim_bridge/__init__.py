@@ -1,0 +1,1 @@
+"""The physics process: the only importer of pybullet."""

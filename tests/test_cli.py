@@ -1,0 +1,96 @@
+"""The `amorph` CLI through its real entry point (typer's CliRunner)."""
+import json
+
+import pytest
+from typer.testing import CliRunner
+
+from module_node.conformance import check_summary
+from orchestrator.cli import app
+
+runner = CliRunner()
+
+
+def run(*args):
+    return runner.invoke(app, [str(a) for a in args])
+
+
+def test_help_lists_commands():
+    r = run("--help")
+    assert r.exit_code == 0
+    for cmd in ("consensus", "shapes", "experiment"):
+        assert cmd in r.output
+
+
+def test_shapes_lists_and_draws():
+    r = run("shapes")
+    assert r.exit_code == 0 and "fig4" in r.output and "random-N" in r.output
+    r = run("shapes", "L")
+    assert r.exit_code == 0 and "5 modules" in r.output
+    assert r.output.splitlines()[-1].split() == ["2", "3", "4"]
+
+
+SCHEMA_MODULE_KEYS = {"id", "row", "col", "faces", "faulty", "initial", "final"}
+
+
+@pytest.mark.parametrize("mode", ["sync", "async"])
+def test_consensus_batch_writes_summary(tmp_path, mode):
+    r = run("consensus", "--engine", "batch", "--shape", "fig4", "--mode", mode, "--light", "4,-1",
+            "--fault", "sensor:13:stuck:1.0:west", "--alpha", "0.2", "--seed", 3, "--out", tmp_path)
+    assert r.exit_code == 0, r.output
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert s["engine"] == "batch" and s["mode"] == mode and s["shape"] == "fig4"
+    assert s["seed"] == 3 and s["alpha"] == 0.2
+    assert isinstance(s["direction_iterations"], int) and isinstance(s["phase_t_min"], int)
+    assert len(s["modules"]) == 14
+    for m in s["modules"]:
+        assert SCHEMA_MODULE_KEYS <= set(m)
+        assert set(m["faces"]) == {"1", "2", "3", "4"}
+        assert {"direction", "confidence"} <= set(m["initial"])
+        assert {"direction", "confidence", "phase"} <= set(m["final"])
+    assert [m["faulty"] for m in s["modules"]].count(True) == 1
+    assert s["modules"][13]["initial"] == {**s["modules"][13]["initial"], "direction": 2, "confidence": 1.0}
+    # Module 13 is an outlier (its neighbours read far less): nobody follows it west.
+    assert s["agreed"] and s["agreed_direction"] != 2
+    report = check_summary(s)
+    assert report.ok, report.problems
+
+
+def test_consensus_is_reproducible(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    for d in (a, b):
+        assert run("consensus", "--shape", "random-30", "--mode", "async", "--light", "2,-3",
+                   "--seed", 5, "--out", d).exit_code == 0
+    assert (a / "summary.json").read_text() == (b / "summary.json").read_text()
+
+
+@pytest.mark.parametrize("args, what", [
+    (["--shape", "nosuch"], "--shape nosuch"),
+    (["--shape", "L", "--alpha", "0.6"], "--alpha"),
+    (["--shape", "L", "--alpha", "-1"], "--alpha"),
+    (["--shape", "L", "--light", "up"], "--light"),
+    (["--shape", "L", "--fault", "sensor:7:nan"], "--fault"),
+    (["--shape", "L", "--fault", "sensor:1:stuck:x"], "--fault"),
+    (["--shape", "L", "--mode", "sometimes"], "sometimes"),
+    (["--shape", "L", "--outlier-margin", "0"], "--outlier-margin"),
+])
+def test_bad_input_exits_2_and_writes_nothing(tmp_path, args, what):
+    out = tmp_path / "out"
+    r = run("consensus", *args, "--out", out)
+    assert r.exit_code == 2, r.output
+    assert what in r.output
+    assert not out.exists()
+
+
+def test_bad_shape_file_names_line_and_column(tmp_path):
+    f = tmp_path / "s.txt"
+    f.write_text("##\n#.#\n")
+    r = run("consensus", "--shape", f, "--out", tmp_path / "o")
+    assert r.exit_code == 2 and f"{f}:2:3" in r.output and "disconnected" in r.output
+
+
+def test_out_that_is_a_file_is_refused(tmp_path):
+    f = tmp_path / "file"
+    f.write_text("keep me")
+    r = run("consensus", "--shape", "L", "--out", f)
+    assert r.exit_code == 2 and "not a directory" in r.output
+    assert f.read_text() == "keep me"

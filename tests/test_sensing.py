@@ -1,0 +1,85 @@
+"""The light field and sensor faults."""
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from module_node.core import DirectionParams
+from module_node.faults import FaultSpecError, SensorFault, apply_sensor_fault, parse_fault
+from module_node.sensing import Light, STEP, parse_light, sense_grid
+from module_node.shapes import resolve_shape
+
+
+def test_parse_light():
+    assert parse_light("3,-2.5") == Light(3.0, -2.5)
+    assert parse_light("east") == Light(direction=1)
+    assert parse_light("S") == Light(direction=4)
+    for bad in ["1,2,3", "a,b", "up", "nan,1", ""]:
+        with pytest.raises(ValueError):
+            parse_light(bad)
+
+
+def test_brightest_face_points_at_the_light():
+    shape = resolve_shape("square-5")
+    centre = shape.positions[12]
+    for light, want in [((centre[0] + 10, centre[1]), 1), ((centre[0] - 10, centre[1]), 2),
+                        ((centre[0], centre[1] + 10), 3), ((centre[0], centre[1] - 10), 4)]:
+        d, _ = sense_grid(Light(*light), shape.positions)
+        assert d[12] == want
+
+
+def test_far_light_reads_one_toward_it():
+    d, c = sense_grid(Light(direction=3), resolve_shape("L").positions)
+    assert set(d) == {3} and set(c) == {1.0}
+
+
+def test_confidence_on_grid_and_falls_with_distance():
+    shape = resolve_shape("line-8")
+    _, c = sense_grid(Light(-0.5, 0.0), shape.positions)
+    assert np.all(np.diff(c) <= 0) and c[0] >= 0.95 and c[-1] < 0.2
+    np.testing.assert_allclose(c / STEP, np.round(c / STEP), atol=1e-9)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.floats(-5, 12), st.floats(-12, 5))
+def test_field_is_smooth_against_the_outlier_margin(x, y):
+    """Adjacent modules never differ by a "much higher" margin: only faults are outliers."""
+    shape = resolve_shape("square-8")
+    _, c = sense_grid(Light(x, y), shape.positions)
+    nb = shape.neighbours
+    diff = np.abs(c[:, None] - np.where(nb >= 0, c[np.where(nb >= 0, nb, 0)], c[:, None]))
+    assert diff.max() < DirectionParams().outlier_margin
+
+
+def test_parse_faults():
+    assert parse_fault("sensor:3:stuck:0.9") == SensorFault(3, "stuck", 0.9, None)
+    assert parse_fault("sensor:3:stuck:0.9:north") == SensorFault(3, "stuck", 0.9, 3)
+    assert parse_fault("sensor:0:stuck:1:2") == SensorFault(0, "stuck", 1.0, 2)
+    assert parse_fault("sensor:1:nan").kind == "nan"
+    assert parse_fault("sensor:1:noise:0.1").value == 0.1
+    assert parse_fault("sensor:1:clear").kind == "clear"
+    assert parse_fault("sensor:2:stuck:0.5:w").spec() == "sensor:2:stuck:0.5:2"
+
+
+@pytest.mark.parametrize("spec, what", [
+    ("sensor:x:nan", "not a whole number"), ("sensor:5:nan", "not in 0..4"),
+    ("sensor:1:stuck", "stuck:VALUE"), ("sensor:1:stuck:high", "not a number"),
+    ("sensor:1:stuck:1:up", "direction"), ("sensor:1:melt", "unknown sensor fault"),
+    ("sensor:1:noise:-1", "SIGMA"), ("motor:1:nan", "expected"), ("sensor:1:nan:3", "no arguments"),
+    ("sensor:-1:nan", "not in"),
+])
+def test_bad_fault_specs(spec, what):
+    with pytest.raises(FaultSpecError, match=what):
+        parse_fault(spec, 5)
+
+
+def test_apply_faults():
+    rng = np.random.default_rng(0)
+    assert apply_sensor_fault(2, 0.4, None, rng) == (2, 0.4)
+    assert apply_sensor_fault(2, 0.4, SensorFault(0, "stuck", 1.0), rng) == (2, 1.0)
+    assert apply_sensor_fault(2, 0.4, SensorFault(0, "stuck", 1.0, 4), rng) == (4, 1.0)
+    assert math.isnan(apply_sensor_fault(2, 0.4, SensorFault(0, "nan"), rng)[1])
+    assert apply_sensor_fault(2, 0.4, SensorFault(0, "clear"), rng) == (2, 0.4)
+    noisy = [apply_sensor_fault(1, 0.5, SensorFault(0, "noise", 0.1), rng)[1] for _ in range(500)]
+    assert 0.0 <= min(noisy) and max(noisy) <= 1.0 and abs(np.mean(noisy) - 0.5) < 0.02
