@@ -172,7 +172,7 @@ def direction_scaling(
 ):
     """Fig. 10: iterations to agree on a direction against graph diameter, sync and async."""
     from orchestrator.experiments import direction_scaling as ds
-    from orchestrator.experiments.common import write_json
+    from orchestrator.experiments.common import line_label, write_json
 
     try:
         params = DirectionParams(outlier_margin=outlier_margin)
@@ -186,9 +186,8 @@ def direction_scaling(
     for mode in results["modes"]:
         f = results["fits"][mode]
         p = results["paper_fits"][mode]
-        out_line = (f"{mode:>5}: n = {f['slope']:.2f}·d + {f['intercept']:.2f} "
-                    f"(paper {p['slope']:.2f}·d + {p['intercept']:.1f})")
-        say.print(out_line)
+        say.print(f"{mode:>5}: n = {line_label(f['slope'], f['intercept'], 'd')} "
+                  f"(paper {line_label(p['slope'], p['intercept'], 'd')})")
     say.print(f"correct: {results['correct_fraction']:.4f} of {trials} trials per mode; "
                            f"wrote {out / 'results.json'} and {out / 'direction_scaling.png'}")
 
@@ -203,7 +202,7 @@ def phase_scaling(
 ):
     """Fig. 11: phase-coordination iterations t_min against the number of modules."""
     from orchestrator.experiments import phase_scaling as ps
-    from orchestrator.experiments.common import write_json
+    from orchestrator.experiments.common import line_label, write_json
 
     _out_dir(out)
     with _progress() as progress:
@@ -213,8 +212,8 @@ def phase_scaling(
     ps.plot(results, out / "phase_scaling.png")
     for conn, c in results["connectivities"].items():
         f = c["fit_means"]
-        say.print(f"{conn:>7}: t_min = {f['slope']:.2f}·N + {f['intercept']:.1f}, "
-                               f"R² = {f['r2']:.3f}")
+        say.print(f"{conn:>7}: t_min = {line_label(f['slope'], f['intercept'], 'N')}, "
+                  f"R² = {f['r2']:.3f}")
     say.print(f"square below random at {results['square_below_random_fraction']:.0%} of sizes; "
                            f"wrote {out / 'results.json'} and {out / 'phase_scaling.png'}")
 

@@ -51,3 +51,9 @@ def save_figure(fig, path: Path) -> None:
     tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
     fig.savefig(tmp, dpi=120, bbox_inches="tight")
     os.replace(tmp, path)
+
+
+def line_label(slope: float, intercept: float, var: str) -> str:
+    """'0.78·d − 0.80' style text of a fitted line."""
+    sign = "−" if intercept < 0 else "+"
+    return f"{slope:.2f}·{var} {sign} {abs(intercept):.2f}"

@@ -105,7 +105,7 @@ def run(trials: int, seed: int, params: DirectionParams | None = None,
 
 
 def plot(results: dict, path) -> None:
-    from orchestrator.experiments.common import pyplot, save_figure
+    from orchestrator.experiments.common import line_label, pyplot, save_figure
 
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(7, 4.5))
@@ -119,10 +119,10 @@ def plot(results: dict, path) -> None:
         f = results["fits"][mode]
         xs = np.array([0, d.max() if len(d) else 1])
         ax.plot(xs, f["slope"] * xs + f["intercept"], color=colours[mode], lw=2,
-                label=f"{mode}: n = {f['slope']:.2f}·d + {f['intercept']:.2f}")
+                label=f"{mode}: n = {line_label(f['slope'], f['intercept'], 'd')}")
         p = results["paper_fits"][mode]
         ax.plot(xs, p["slope"] * xs + p["intercept"], color=colours[mode], lw=1, ls="--",
-                label=f"paper {mode}: n = {p['slope']:.2f}·d + {p['intercept']:.1f}")
+                label=f"paper {mode}: n = {line_label(p['slope'], p['intercept'], 'd')}")
     ax.set_xlabel("diameter d of the module graph")
     ax.set_ylabel("iterations n to agree")
     ax.set_title(f"Direction agreement, {results['trials']} random robots per mode "

@@ -69,7 +69,7 @@ def run(inits: int, seed: int, sizes=SIZES, mode: str = "sync",
 
 
 def plot(results: dict, path) -> None:
-    from orchestrator.experiments.common import pyplot, save_figure
+    from orchestrator.experiments.common import line_label, pyplot, save_figure
 
     plt = pyplot()
     fig, axes = plt.subplots(2, 1, figsize=(7, 7), sharex=True)
@@ -83,7 +83,7 @@ def plot(results: dict, path) -> None:
         ax.plot(n, t, "o", color=colour, label="mean t_min")
         f = c["fit_means"]
         ax.plot(n, f["slope"] * n + f["intercept"], "-", color="k", lw=1,
-                label=f"fit: {f['slope']:.2f}·N + {f['intercept']:.1f} (R² = {f['r2']:.3f})")
+                label=f"fit: {line_label(f['slope'], f['intercept'], 'N')} (R² = {f['r2']:.3f})")
         ax.set_title(f"{conn} connectivity ({results['inits']} initialisations per N, {results['mode']})")
         ax.set_ylabel("t_min (iterations to ε < 5 %)")
         ax.legend(fontsize=8)

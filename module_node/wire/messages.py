@@ -1,0 +1,195 @@
+"""Every message amorph sends: frozen dataclasses packed as msgpack maps with a schema
+version. :func:`decode` validates after unpacking (msgpack happily decodes a list where a
+map belongs, and NaN): anything malformed, oversized, of another schema or non-finite
+raises :class:`WireError`, which receivers count and drop — never a crash.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+from typing import ClassVar
+
+import msgpack
+
+SCHEMA = 1
+MAX_BYTES = 4096
+
+
+class WireError(ValueError):
+    """A payload that is not a valid message of the expected type."""
+
+
+def _num(v, name, *, lo=-math.inf, hi=math.inf, integer=False, optional=False):
+    if v is None and optional:
+        return None
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise WireError(f"{name}: expected a number, got {type(v).__name__}")
+    if integer:
+        if not isinstance(v, int):
+            raise WireError(f"{name}: expected a whole number, got {v!r}")
+    elif not math.isfinite(v):
+        raise WireError(f"{name}: not finite")
+    if not lo <= v <= hi:
+        raise WireError(f"{name}: {v!r} outside [{lo}, {hi}]")
+    return v if integer else float(v)
+
+
+def _vec(v, name, n, **kw):
+    if not isinstance(v, (list, tuple)) or len(v) != n:
+        raise WireError(f"{name}: expected a list of {n}")
+    return tuple(_num(x, f"{name}[{k}]", **kw) for k, x in enumerate(v))
+
+
+_ID = dict(lo=0, hi=1_000_000, integer=True)
+_SEQ = dict(lo=0, hi=2**62, integer=True)
+_PHASE = dict(lo=-1e9, hi=1e9)
+
+
+@dataclass(frozen=True)
+class Message:
+    TYPE: ClassVar[str] = ""
+
+    def to_wire(self) -> bytes:
+        body = {"v": SCHEMA, "t": self.TYPE}
+        for f in fields(self):
+            val = getattr(self, f.name)
+            body[f.name] = list(val) if isinstance(val, tuple) else val
+        return msgpack.packb(body, use_bin_type=True)
+
+    @classmethod
+    def _check(cls, d: dict) -> dict:  # pragma: no cover - every subclass overrides
+        raise NotImplementedError
+
+    @classmethod
+    def from_wire(cls, payload: bytes):
+        d = _unpack(payload)
+        if d.get("t") != cls.TYPE:
+            raise WireError(f"expected a {cls.TYPE!r} message, got {d.get('t')!r}")
+        names = {f.name for f in fields(cls)}
+        missing = names - d.keys()
+        if missing:
+            raise WireError(f"{cls.TYPE}: missing {sorted(missing)}")
+        return cls(**cls._check({k: d[k] for k in names}))
+
+
+def _unpack(payload) -> dict:
+    if not isinstance(payload, (bytes, bytearray, memoryview)):
+        raise WireError("payload is not bytes")
+    if len(payload) > MAX_BYTES:
+        raise WireError(f"payload of {len(payload)} bytes exceeds {MAX_BYTES}")
+    try:
+        d = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=True, max_str_len=512,
+                            max_bin_len=0, max_array_len=64, max_map_len=32, max_ext_len=0)
+    except Exception as exc:  # msgpack raises many types for bad bytes; all mean "drop it"
+        raise WireError(f"not msgpack: {type(exc).__name__}") from None
+    if not isinstance(d, dict):
+        raise WireError(f"expected a map, got {type(d).__name__}")
+    if d.get("v") != SCHEMA:
+        raise WireError(f"schema version {d.get('v')!r}, expected {SCHEMA}")
+    return d
+
+
+@dataclass(frozen=True)
+class StateMsg(Message):
+    """A module's consensus state after ``seq`` updates. ``sensed``: its own valid reading
+    (None if it has none), carried so neighbours can judge outliers (§IV-B)."""
+
+    TYPE: ClassVar[str] = "state"
+    module: int
+    seq: int
+    direction: int
+    confidence: float
+    tie: float
+    sensed: float | None
+    phase: float
+
+    @classmethod
+    def _check(cls, d):
+        return dict(module=_num(d["module"], "module", **_ID), seq=_num(d["seq"], "seq", **_SEQ),
+                    direction=_num(d["direction"], "direction", lo=0, hi=4, integer=True),
+                    confidence=_num(d["confidence"], "confidence", lo=0.0, hi=1.0),
+                    tie=_num(d["tie"], "tie", lo=-1.0, hi=1.0),
+                    sensed=_num(d["sensed"], "sensed", lo=0.0, hi=1.0, optional=True),
+                    phase=_num(d["phase"], "phase", **_PHASE))
+
+
+@dataclass(frozen=True)
+class SenseMsg(Message):
+    """Raw per-face sensor readings (faces in slot order east, west, north, south)."""
+
+    TYPE: ClassVar[str] = "sense"
+    module: int
+    readings: tuple[float, float, float, float]
+
+    @classmethod
+    def _check(cls, d):
+        return dict(module=_num(d["module"], "module", **_ID),
+                    readings=_vec(d["readings"], "readings", 4, lo=0.0, hi=1.0))
+
+
+@dataclass(frozen=True)
+class FacesMsg(Message):
+    """Neighbour id on each face (slot order), −1 where the face is free."""
+
+    TYPE: ClassVar[str] = "faces"
+    module: int
+    faces: tuple[int, int, int, int]
+
+    @classmethod
+    def _check(cls, d):
+        return dict(module=_num(d["module"], "module", **_ID),
+                    faces=_vec(d["faces"], "faces", 4, lo=-1, hi=1_000_000, integer=True))
+
+
+@dataclass(frozen=True)
+class ClockMsg(Message):
+    TYPE: ClassVar[str] = "clock"
+    tick: int
+    time: float
+
+    @classmethod
+    def _check(cls, d):
+        return dict(tick=_num(d["tick"], "tick", **_SEQ), time=_num(d["time"], "time", lo=0.0))
+
+
+@dataclass(frozen=True)
+class ActMsg(Message):
+    """A module's eight actuator setpoints (order ``core.gait.ACTUATORS``) for ``tick``."""
+
+    TYPE: ClassVar[str] = "act"
+    module: int
+    tick: int
+    setpoints: tuple[float, ...]
+    direction: int
+    phase: float
+
+    @classmethod
+    def _check(cls, d):
+        return dict(module=_num(d["module"], "module", **_ID), tick=_num(d["tick"], "tick", **_SEQ),
+                    setpoints=_vec(d["setpoints"], "setpoints", 8, lo=0.0, hi=1.0),
+                    direction=_num(d["direction"], "direction", lo=0, hi=4, integer=True),
+                    phase=_num(d["phase"], "phase", **_PHASE))
+
+
+@dataclass(frozen=True)
+class FaultMsg(Message):
+    """An injected sensor fault, as its spec string (parsed by ``module_node.faults``)."""
+
+    TYPE: ClassVar[str] = "fault"
+    module: int
+    spec: str
+
+    @classmethod
+    def _check(cls, d):
+        if not isinstance(d["spec"], str):
+            raise WireError("spec: expected a string")
+        return dict(module=_num(d["module"], "module", **_ID), spec=d["spec"])
+
+
+def decode(cls: type[Message], payload) -> Message:
+    """``cls.from_wire(payload)``; raises :class:`WireError` on anything invalid."""
+    return cls.from_wire(payload)
+
+
+__all__ = ["SCHEMA", "MAX_BYTES", "WireError", "Message", "StateMsg", "SenseMsg", "FacesMsg",
+           "ClockMsg", "ActMsg", "FaultMsg", "decode"]

@@ -1,0 +1,115 @@
+"""The key scheme and the message schemas; the decoder never crashes on bad bytes."""
+import math
+
+import msgpack
+import pytest
+import zenoh
+from hypothesis import given, settings, strategies as st
+
+from module_node.wire.keys import Keys, WireKeyError, check_robot, parse_key
+from module_node.wire.messages import (
+    MAX_BYTES, ActMsg, ClockMsg, FacesMsg, FaultMsg, SenseMsg, StateMsg, WireError,
+)
+
+K = Keys("run-1")
+
+
+def test_keys_build_and_parse_round_trip():
+    for key, topic in [(K.state(3), "state"), (K.act(3), "act"), (K.info(3), "info"),
+                       (K.sense(3), "sense"), (K.faces(3), "faces"), (K.fault(3), "fault")]:
+        p = parse_key(key)
+        assert (p.robot, p.module, p.topic) == ("run-1", 3, topic)
+    assert parse_key(K.clock()).topic == "clock"
+    assert parse_key(K.alive(4)).module == 4
+    assert parse_key(K.alive("bridge")).name == "bridge"
+
+
+def test_wildcards_match_only_their_own_robot():
+    assert zenoh.KeyExpr(K.all_states()).includes(zenoh.KeyExpr(K.state(12)))
+    assert not zenoh.KeyExpr(K.all_states()).intersects(zenoh.KeyExpr(Keys("run-2").state(12)))
+    assert not zenoh.KeyExpr(K.all_states()).intersects(zenoh.KeyExpr(K.act(12)))
+    # A module's own inputs never overlap another module's.
+    for a in K.module_inputs(1):
+        for b in K.module_inputs(2):
+            if a != K.clock() and b != K.clock():
+                assert not zenoh.KeyExpr(a).intersects(zenoh.KeyExpr(b))
+
+
+@pytest.mark.parametrize("robot", ["", "a/b", "*", "a b", "x" * 65, "-lead", "a$*"])
+def test_bad_robot_ids(robot):
+    with pytest.raises(WireKeyError):
+        check_robot(robot)
+
+
+@pytest.mark.parametrize("key", ["amorph/r/mod/x/state", "amorph/r/mod/1/other", "other/r/mod/1/state",
+                                 "amorph/r/sim/1/clock", "amorph/r/mod/1"])
+def test_foreign_keys_are_refused(key):
+    with pytest.raises(WireKeyError):
+        parse_key(key)
+
+
+MESSAGES = [
+    StateMsg(3, 7, 2, 0.55, -0.0004, 0.5, 12.25),
+    StateMsg(3, 0, 0, 0.0, 0.0, None, 0.0),
+    SenseMsg(1, (0.1, 0.2, 0.3, 0.4)),
+    FacesMsg(1, (2, -1, -1, 5)),
+    ClockMsg(100, 0.4166),
+    ActMsg(2, 9, (0.0, 0.01, 0.0, 0.0, 0.03, 0.0, 0.0, 0.0), 3, 1.5),
+    FaultMsg(2, "sensor:2:stuck:1.0"),
+]
+
+
+@pytest.mark.parametrize("msg", MESSAGES, ids=lambda m: m.TYPE)
+def test_round_trip(msg):
+    assert type(msg).from_wire(msg.to_wire()) == msg
+
+
+def pack(d):
+    return msgpack.packb(d, use_bin_type=True)
+
+
+GOOD = {"v": 1, "t": "state", "module": 1, "seq": 2, "direction": 1, "confidence": 0.5,
+        "tie": 0.0, "sensed": 0.5, "phase": 0.0}
+
+
+@pytest.mark.parametrize("payload, what", [
+    (b"", "not msgpack"), (b"\xc1", "not msgpack"), (pack([1, 2]), "expected a map"),
+    (pack({**GOOD, "v": 2}), "schema version"), (pack({**GOOD, "t": "act"}), "expected a 'state'"),
+    (pack({**GOOD, "confidence": math.nan}), "not finite"),
+    (pack({**GOOD, "phase": math.inf}), "not finite"),
+    (pack({**GOOD, "confidence": 1.5}), "outside"),
+    (pack({**GOOD, "direction": 7}), "outside"),
+    (pack({**GOOD, "seq": 1.5}), "whole number"),
+    (pack({**GOOD, "module": True}), "expected a number"),
+    (pack({k: v for k, v in GOOD.items() if k != "tie"}), "missing"),
+    (b"\x00" * (MAX_BYTES + 1), "exceeds"),
+])
+def test_bad_payloads_raise_wire_error(payload, what):
+    with pytest.raises(WireError, match=what):
+        StateMsg.from_wire(payload)
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.binary(max_size=600))
+def test_fuzz_random_bytes_only_raise_wire_error(data):
+    for cls in (StateMsg, SenseMsg, FacesMsg, ClockMsg, ActMsg, FaultMsg):
+        try:
+            cls.from_wire(data)
+        except WireError:
+            pass
+
+
+json_like = st.recursive(
+    st.none() | st.booleans() | st.integers(-2**63, 2**63 - 1) | st.floats() | st.text(max_size=20),
+    lambda children: st.lists(children, max_size=6) | st.dictionaries(st.text(max_size=8), children, max_size=6),
+    max_leaves=20)
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.dictionaries(st.sampled_from(list(GOOD) + ["x"]), json_like, max_size=10))
+def test_fuzz_structured_maps_only_raise_wire_error(d):
+    try:
+        m = StateMsg.from_wire(pack(d))
+    except WireError:
+        return
+    assert all(math.isfinite(x) for x in (m.confidence, m.tie, m.phase))
