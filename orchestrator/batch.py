@@ -92,26 +92,44 @@ class DirectionResult:
     agreed: np.ndarray  # (T,) bool
 
 
+def _direction_iteration(fleet: Fleet, state: DirectionState, reading: Reading,
+                         sensed: np.ndarray, mode: str, params: DirectionParams,
+                         rng: np.random.Generator, live: np.ndarray | None = None) -> None:
+    """One iteration, in place, of the modules where ``live`` (M,) is True (all if None).
+
+    sync: every live module from the previous iteration's values; async: a fresh random
+    order per robot, each module seeing the latest values.
+    """
+    if mode == "sync":
+        idx = np.arange(fleet.modules) if live is None else np.flatnonzero(live)
+        steps = [idx]
+    else:
+        steps = fleet.orders(rng)
+        if live is not None:
+            steps = [i[live[i]] for i in steps]
+    for idx in steps:
+        if idx.size == 0:
+            continue
+        # Offers are gathered before the write-back, so sync reads the previous iteration.
+        offers = _offers(fleet, state, sensed, idx)
+        sub = direction_update(state.take(idx), Reading(reading.direction[idx], reading.confidence[idx]),
+                               offers, params, rng)
+        state.put(idx, sub)
+
+
 def direction_steps(fleet: Fleet, reading: Reading, mode: str, params: DirectionParams,
                     rng: np.random.Generator) -> Iterator[DirectionState]:
-    """The state before any update, then after each iteration, forever (the caller stops)."""
+    """The state before any update, then after each iteration, forever (the caller stops).
+
+    Each yielded state is a snapshot: later iterations do not change it.
+    """
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
     state = initial_direction_state(reading)
     sensed = np.where(reading.valid(), reading.confidence, np.nan)
-    every = np.arange(fleet.modules)
-    yield state
     while True:
-        if mode == "sync":
-            state = direction_update(state, reading, _offers(fleet, state, sensed, every),
-                                     params, rng)
-        else:
-            for idx in fleet.orders(rng):
-                sub = direction_update(state.take(idx), Reading(reading.direction[idx],
-                                       reading.confidence[idx]),
-                                       _offers(fleet, state, sensed, idx), params, rng)
-                state.put(idx, sub)
-        yield state
+        yield state.take(slice(None))
+        _direction_iteration(fleet, state, reading, sensed, mode, params, rng)
 
 
 def run_direction(fleet: Fleet, reading: Reading, mode: str, params: DirectionParams,
@@ -119,18 +137,22 @@ def run_direction(fleet: Fleet, reading: Reading, mode: str, params: DirectionPa
                   progress: Progress | None = None) -> DirectionResult:
     """Direction consensus until every robot agrees or ``max_iterations``.
 
-    Agreement is final: once every module of a robot holds one direction, no other
+    A robot stops updating once it agrees, so its state is that of its agreement
+    iteration. Agreement is final anyway: once every module holds one direction, no other
     direction is left to offer (each module's reading entered at the start).
     """
-    steps = direction_steps(fleet, reading, mode, params, rng)
-    state = next(steps)
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    state = initial_direction_state(reading)
+    sensed = np.where(reading.valid(), reading.confidence, np.nan)
     agreed = agreement(fleet, state.direction)
     first = np.where(agreed, 0, -1)
     for it in range(1, max_iterations + 1):
         if agreed.all():
             break
-        state = next(steps)
-        agreed = agreement(fleet, state.direction)
+        _direction_iteration(fleet, state, reading, sensed, mode, params, rng,
+                             live=~agreed[fleet.robot])
+        agreed = agreed | agreement(fleet, state.direction)
         first = np.where(agreed & (first < 0), it, first)
         if progress:
             progress(it)
