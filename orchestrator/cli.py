@@ -35,6 +35,7 @@ class Mode(str, Enum):
 
 class Engine(str, Enum):
     batch = "batch"
+    processes = "processes"
 
 
 def bad_input(message: str) -> typer.Exit:
@@ -92,32 +93,237 @@ def build_consensus_config(shape: str, mode: Mode, light: str, faults: list[str]
         raise bad_input(f"--alpha: {exc}") from None
 
 
+EndpointsOpt = Annotated[Optional[list[str]], typer.Option("--listen", help="Endpoint the hosting zenoh session listens on, repeatable (default a free port on 127.0.0.1).")]
+ConnectOpt = Annotated[Optional[list[str]], typer.Option("--connect", help="zenoh endpoint to connect to, repeatable.")]
+ZConfOpt = Annotated[Optional[Path], typer.Option("--zenoh-config", help="A zenoh JSON5 config file as the base of the hosting session.")]
+
+
+def parse_ids(text: str | None, n: int) -> frozenset[int] | None:
+    """'0-7,9' -> {0..7, 9}; None stays None (all)."""
+    if text is None:
+        return None
+    ids: set[int] = set()
+    for part in text.split(","):
+        try:
+            lo, _, hi = part.partition("-")
+            a, b = int(lo), int(hi or lo)
+        except ValueError:
+            raise bad_input(f"--spawn {text!r}: expected ids like 0-7,9") from None
+        if not 0 <= a <= b < n:
+            raise bad_input(f"--spawn {text!r}: ids must lie in 0..{n - 1}")
+        ids.update(range(a, b + 1))
+    return frozenset(ids)
+
+
+def _endpoints(values, option: str) -> tuple[str, ...]:
+    from module_node.transport import EndpointError, check_endpoint
+
+    try:
+        return tuple(check_endpoint(v) for v in values or [])
+    except EndpointError as exc:
+        raise bad_input(f"{option}: {exc}") from None
+
+
+def _zenoh_config_file(path: Path | None) -> Path | None:
+    if path is None:
+        return None
+    from module_node.transport import ZenohOptions, zenoh_config
+
+    if not path.is_file():
+        raise bad_input(f"--zenoh-config {path}: no such file")
+    try:
+        zenoh_config(ZenohOptions(mode="router", config_file=path))
+    except ValueError as exc:
+        raise bad_input(f"--zenoh-config {path}: {exc}") from None
+    return path
+
+
 @app.command()
 def consensus(
     shape: ShapeOpt,
     out: OutOpt,
-    engine: Annotated[Engine, typer.Option(help="batch: all modules in this process, through the same core functions.")] = Engine.batch,
-    mode: Annotated[Mode, typer.Option(help="sync: local barrier per round; async: each module on its own schedule.")] = Mode.sync,
+    engine: Annotated[Engine, typer.Option(help="batch: all modules in this process, through the same core functions; processes: one OS process per module over zenoh.")] = Engine.batch,
+    mode: Annotated[Mode, typer.Option(help="sync: local barrier per round; async: each module on its own timer.")] = Mode.sync,
     light: LightOpt = "east",
     fault: FaultOpt = None,
     alpha: Annotated[Optional[float], typer.Option(help="Phase gain α, 0 < α < 1/max degree (default 1/(max degree + 1)).")] = None,
     seed: SeedOpt = 0,
     outlier_margin: MarginOpt = DEFAULT_OUTLIER_MARGIN,
+    timeout: Annotated[float, typer.Option(min=0.1, help="processes: give up after this many seconds (agreed: false).")] = 120.0,
+    hold: Annotated[float, typer.Option(min=0.0, help="processes: keep the robot running this long after convergence.")] = 0.0,
+    period: Annotated[float, typer.Option(min=0.001, max=10.0, help="processes: seconds between a module's updates (async: mean; sync: at least).")] = 0.05,
+    robot: Annotated[Optional[str], typer.Option(help="processes: run id (default a fresh random one).")] = None,
+    listen: EndpointsOpt = None,
+    connect: ConnectOpt = None,
+    zenoh_config: ZConfOpt = None,
+    spawn: Annotated[Optional[str], typer.Option(help="processes: module ids to start here, e.g. 0-7 (others are started by `amorph launch` elsewhere).")] = None,
+    live: Annotated[Optional[bool], typer.Option("--live/--no-live", help="processes: live terminal view (default when stderr is a terminal).")] = None,
 ):
     """Agree on a direction, then coordinate phases, without physics; writes OUT/summary.json."""
-    from orchestrator.consensus import run_batch
     from orchestrator.experiments.common import write_json
 
     config = build_consensus_config(shape, mode, light, fault, alpha, seed, outlier_margin, out)
-    _out_dir(out)
-    summary = run_batch(config)
-    write_json(out / "summary.json", summary)
+    if engine is Engine.batch:
+        from orchestrator.consensus import run_batch
+
+        _out_dir(out)
+        summary = run_batch(config)
+        write_json(out / "summary.json", summary)
+    else:
+        summary = _run_processes_cli(config, out, timeout, hold, period, robot, listen, connect,
+                                     zenoh_config, spawn, live)
     verdict = (f"agreed on {summary['agreed_direction']} after {summary['direction_iterations']} iterations"
                if summary["agreed"] else "no agreement")
-    out_t = summary["phase_t_min"]
-    say.print(
-        f"{config.shape.name}: {config.shape.n} modules, {verdict}; phase t_min = "
-        f"{out_t if out_t is not None else 'not reached'}; wrote {out / 'summary.json'}")
+    t = summary["phase_t_min"]
+    say.print(f"{config.shape.name}: {config.shape.n} modules, {verdict}; phase t_min = "
+              f"{t if t is not None else 'not reached'}; wrote {out / 'summary.json'}")
+
+
+def _run_processes_cli(config, out, timeout, hold, period, robot, listen, connect, zenoh_config,
+                       spawn, live) -> dict:
+    from module_node.wire.keys import WireKeyError, check_robot
+    from orchestrator.processes import ProcessOptions, RunFailed, run_processes
+
+    if robot is not None:
+        try:
+            check_robot(robot)
+        except WireKeyError as exc:
+            raise bad_input(f"--robot: {exc}") from None
+    opts = ProcessOptions(robot=robot, listen=_endpoints(listen, "--listen"),
+                          connect=_endpoints(connect, "--connect"),
+                          zenoh_config=_zenoh_config_file(zenoh_config), timeout=timeout, hold=hold,
+                          period=period, spawn=parse_ids(spawn, config.shape.n))
+    _out_dir(out)
+    show = err.is_terminal if live is None else live
+    try:
+        if show:
+            from rich.live import Live
+
+            from orchestrator.live import render
+
+            t0 = [None]
+            with Live(console=err, refresh_per_second=4, transient=False) as view:
+                def tick(obs, judge, status):
+                    import time as _t
+
+                    t0[0] = t0[0] or _t.monotonic()
+                    view.update(render(config.shape, obs.latest, status, _t.monotonic() - t0[0], judge.ratio))
+
+                return run_processes(config, opts, out, on_tick=tick)
+        return run_processes(config, opts, out)
+    except RunFailed as exc:
+        err.print(f"[bold red]run failed:[/] {exc}")
+        raise typer.Exit(1) from None
+    except ConnectionError as exc:
+        err.print(f"[bold red]error:[/] {exc}")
+        raise typer.Exit(2) from None
+    except KeyboardInterrupt:
+        err.print("interrupted: every module process was stopped")
+        raise typer.Exit(130) from None
+
+
+def _client_session(robot: str, connect: list[str] | None):
+    from module_node.transport import ZenohOptions, open_session
+    from module_node.wire.keys import WireKeyError, check_robot
+    from orchestrator.processes import find_endpoint
+
+    try:
+        check_robot(robot)
+    except WireKeyError as exc:
+        raise bad_input(f"--robot: {exc}") from None
+    endpoints = _endpoints(connect, "--connect")
+    if not endpoints:
+        found = find_endpoint(robot)
+        if found is None:
+            raise bad_input(f"--robot {robot}: no running robot of that id on this machine; "
+                            "give --connect ENDPOINT (see its DIR/run.json)")
+        endpoints = (found.replace("0.0.0.0", "127.0.0.1"),)
+    try:
+        return open_session(ZenohOptions(mode="client", connect=endpoints))
+    except ConnectionError as exc:
+        err.print(f"[bold red]error:[/] {exc}")
+        raise typer.Exit(2) from None
+
+
+@app.command()
+def status(
+    robot: Annotated[str, typer.Option(help="Run id of the robot (see DIR/run.json).")],
+    connect: ConnectOpt = None,
+    timeout: Annotated[float, typer.Option(min=0.1, help="Seconds to wait for answers.")] = 3.0,
+):
+    """Print every module's current state of a running robot (asks each module; no pause)."""
+    from module_node.core.compass import direction_name
+    from module_node.wire.keys import Keys
+    from orchestrator.processes import query_states
+
+    with _client_session(robot, connect) as session:
+        states = query_states(session, Keys(robot), timeout)
+    if not states:
+        err.print(f"no module of robot {robot} answered within {timeout:g} s")
+        raise typer.Exit(1)
+    say.print(f"{'id':>4} {'direction':>9} {'conf':>6} {'sensed':>6} {'phase':>9} {'updates':>8}")
+    for i in sorted(states):
+        s = states[i]
+        sensed = "—" if s.sensed is None else f"{s.sensed:.2f}"
+        say.print(f"{i:>4} {direction_name(s.direction):>9} {s.confidence:>6.2f} {sensed:>6} "
+                  f"{s.phase:>9.3f} {s.seq:>8}")
+
+
+@app.command()
+def inject(
+    faults: Annotated[list[str], typer.Argument(help="Fault specs: sensor:ID:stuck:VALUE[:DIR], sensor:ID:nan, sensor:ID:noise:SIGMA, sensor:ID:clear.")],
+    robot: Annotated[str, typer.Option(help="Run id of the robot (see DIR/run.json).")],
+    connect: ConnectOpt = None,
+):
+    """Inject sensor faults into a running robot."""
+    import zenoh
+
+    from module_node.wire.keys import Keys
+    from module_node.wire.messages import FaultMsg
+    from orchestrator.processes import query_states
+
+    try:
+        specs = [parse_fault(f) for f in faults]
+    except FaultSpecError as exc:
+        raise bad_input(str(exc)) from None
+    keys = Keys(robot)
+    with _client_session(robot, connect) as session:
+        present = query_states(session, keys)
+        missing = sorted({f.module for f in specs} - set(present))
+        if missing:
+            raise bad_input(f"robot {robot} has no running module {missing} "
+                            f"(answering: {len(present)} modules)")
+        for f in specs:
+            session.put(keys.fault(f.module), FaultMsg(f.module, f.spec()).to_wire(),
+                        congestion_control=zenoh.CongestionControl.BLOCK)
+        session.close()
+    for f in specs:
+        say.print(f"injected {f.spec()} into robot {robot}")
+
+
+@app.command()
+def launch(
+    robot: Annotated[str, typer.Option(help="Run id of the robot to join.")],
+    connect: Annotated[list[str], typer.Option("--connect", help="The orchestrator's zenoh endpoint (repeatable).")],
+    ids: Annotated[str, typer.Option(help="Module ids to start on this host, e.g. 8-15.")],
+    logs: Annotated[Path, typer.Option(help="Directory for the modules' logs.")] = Path("amorph-logs"),
+    wait: Annotated[float, typer.Option(min=0.1, help="Seconds to wait for the orchestrator.")] = 30.0,
+):
+    """Start some of a running robot's modules on this host (a robot across several hosts).
+
+    The run's parameters come from the orchestrator; the modules stop when it does.
+    """
+    from orchestrator.remote import LaunchFailed, launch_remote
+
+    endpoints = _endpoints(connect, "--connect")
+    if not endpoints:
+        raise bad_input("--connect: give the orchestrator's endpoint")
+    try:
+        n = launch_remote(robot, endpoints, ids, logs, wait, parse_ids=parse_ids, say=say.print)
+    except LaunchFailed as exc:
+        err.print(f"[bold red]error:[/] {exc}")
+        raise typer.Exit(2) from None
+    say.print(f"{n} modules of robot {robot} ran here and stopped")
 
 
 @app.command()

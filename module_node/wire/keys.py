@@ -14,6 +14,7 @@ key                                who puts                    what
 ``amorph/R/sim/clock``             bridge                      sim tick and time
 ``amorph/R/ctl/<id>/fault``        orchestrator / inject       an injected sensor fault
 ``amorph/R/alive/<who>``           every process               liveliness token
+``amorph/R/run``                   orchestrator (queryable)    the run's parameters
 =================================  ==========================  ============================
 """
 from __future__ import annotations
@@ -79,6 +80,10 @@ class Keys:
     def fault(self, module: int) -> str:
         return f"{self.prefix}/ctl/{_id(module)}/fault"
 
+    def run(self) -> str:
+        """The orchestrator's queryable describing the run (for launchers on other hosts)."""
+        return f"{self.prefix}/run"
+
     def alive(self, who: int | str) -> str:
         name = _id(who) if isinstance(who, int) else who
         if not re.match(r"^[A-Za-z0-9_-]+$", name):
@@ -103,13 +108,13 @@ class Keys:
         return (self.sense(module), self.faces(module), self.fault(module), self.clock())
 
 
-_PARSE = re.compile(r"^amorph/(?P<robot>[^/]+)/(?P<area>mod|sim|ctl|alive)(?:/(?P<id>[^/]+))?(?:/(?P<topic>[^/]+))?$")
+_PARSE = re.compile(r"^amorph/(?P<robot>[^/]+)/(?P<area>mod|sim|ctl|alive|run)(?:/(?P<id>[^/]+))?(?:/(?P<topic>[^/]+))?$")
 
 
 @dataclass(frozen=True)
 class ParsedKey:
     robot: str
-    area: str  # mod | sim | ctl | alive
+    area: str  # mod | sim | ctl | alive | run
     module: int | None  # None for the clock and for non-module liveliness names
     topic: str  # state, act, info, sense, faces, clock, fault, alive
     name: str | None = None  # liveliness name when not a module id
@@ -121,6 +126,8 @@ def parse_key(key: str) -> ParsedKey:
     if not m or not _ROBOT_RE.match(m["robot"]):
         raise WireKeyError(f"not an amorph key: {key!r}")
     area, ident, topic = m["area"], m["id"], m["topic"]
+    if area == "run" and ident is None:
+        return ParsedKey(m["robot"], area, None, "run")
     if area == "alive" and ident and not topic:
         return ParsedKey(m["robot"], area, int(ident) if ident.isdigit() else None, "alive",
                          None if ident.isdigit() else ident)

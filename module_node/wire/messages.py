@@ -78,7 +78,7 @@ def _unpack(payload) -> dict:
     if len(payload) > MAX_BYTES:
         raise WireError(f"payload of {len(payload)} bytes exceeds {MAX_BYTES}")
     try:
-        d = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=True, max_str_len=512,
+        d = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=True, max_str_len=2048,
                             max_bin_len=0, max_array_len=64, max_map_len=32, max_ext_len=0)
     except Exception as exc:  # msgpack raises many types for bad bytes; all mean "drop it"
         raise WireError(f"not msgpack: {type(exc).__name__}") from None
@@ -186,10 +186,76 @@ class FaultMsg(Message):
         return dict(module=_num(d["module"], "module", **_ID), spec=d["spec"])
 
 
+@dataclass(frozen=True)
+class InfoMsg(Message):
+    """A module's report of itself (its ``info`` queryable): what it subscribed to, what it
+    received from which key, and how many messages it dropped as invalid."""
+
+    TYPE: ClassVar[str] = "info"
+    module: int
+    seq: int
+    subscriptions: tuple[str, ...]
+    received: dict
+    dropped: int
+    pid: int
+
+    def to_wire(self) -> bytes:
+        return msgpack.packb({"v": SCHEMA, "t": self.TYPE, "module": self.module, "seq": self.seq,
+                              "subscriptions": list(self.subscriptions),
+                              "received": dict(self.received), "dropped": self.dropped,
+                              "pid": self.pid}, use_bin_type=True)
+
+    @classmethod
+    def _check(cls, d):
+        subs, rec = d["subscriptions"], d["received"]
+        if not isinstance(subs, list) or not all(isinstance(x, str) for x in subs):
+            raise WireError("subscriptions: expected a list of strings")
+        if not isinstance(rec, dict) or not all(isinstance(k, str) and isinstance(v, int)
+                                                and not isinstance(v, bool) for k, v in rec.items()):
+            raise WireError("received: expected a map of key to count")
+        return dict(module=_num(d["module"], "module", **_ID), seq=_num(d["seq"], "seq", **_SEQ),
+                    subscriptions=tuple(subs), received=rec,
+                    dropped=_num(d["dropped"], "dropped", **_SEQ),
+                    pid=_num(d["pid"], "pid", lo=0, hi=2**31, integer=True))
+
+
+@dataclass(frozen=True)
+class RunMsg(Message):
+    """The parameters of a run, as the orchestrator's ``run`` queryable gives them, so a
+    launcher on another host starts its modules exactly as the local ones were started."""
+
+    TYPE: ClassVar[str] = "run"
+    shape: str  # the shape as a text grid
+    shape_name: str
+    mode: str
+    period: float
+    seed: int
+    alpha: float
+    outlier_margin: float
+    phases: str
+    faults: tuple[str, ...]
+    lease_ms: int
+
+    @classmethod
+    def _check(cls, d):
+        for k in ("shape", "shape_name", "mode", "phases"):
+            if not isinstance(d[k], str):
+                raise WireError(f"{k}: expected a string")
+        if not isinstance(d["faults"], list) or not all(isinstance(f, str) for f in d["faults"]):
+            raise WireError("faults: expected a list of strings")
+        return dict(shape=d["shape"], shape_name=d["shape_name"], mode=d["mode"],
+                    period=_num(d["period"], "period", lo=1e-4, hi=60.0),
+                    seed=_num(d["seed"], "seed", lo=-2**63, hi=2**64, integer=True),
+                    alpha=_num(d["alpha"], "alpha", lo=0.0, hi=1.0),
+                    outlier_margin=_num(d["outlier_margin"], "outlier_margin", lo=0.0, hi=1.0),
+                    phases=d["phases"], faults=tuple(d["faults"]),
+                    lease_ms=_num(d["lease_ms"], "lease_ms", lo=1, hi=10**7, integer=True))
+
+
 def decode(cls: type[Message], payload) -> Message:
     """``cls.from_wire(payload)``; raises :class:`WireError` on anything invalid."""
     return cls.from_wire(payload)
 
 
 __all__ = ["SCHEMA", "MAX_BYTES", "WireError", "Message", "StateMsg", "SenseMsg", "FacesMsg",
-           "ClockMsg", "ActMsg", "FaultMsg", "decode"]
+           "ClockMsg", "ActMsg", "FaultMsg", "InfoMsg", "RunMsg", "decode"]

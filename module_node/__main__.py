@@ -1,0 +1,98 @@
+"""``python -m module_node --robot R --id I …``: one module as its own OS process.
+
+Everything the module may know comes in here: its id, its faces, zenoh endpoints, update
+mode and parameters. Exit codes: 0 on a clean stop (SIGTERM/SIGINT), 2 on bad arguments,
+3 when the zenoh session cannot be opened.
+"""
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+from pathlib import Path
+
+from module_node.core import DirectionParams
+from module_node.core.direction import DEFAULT_OUTLIER_MARGIN
+from module_node.faults import FaultSpecError, parse_fault
+from module_node.node import PHASE_SCHEMES, NodeConfig, run_node
+from module_node.transport import EndpointError, ZenohOptions
+from module_node.wire.keys import WireKeyError, check_robot
+
+
+def parse_faces(text: str) -> tuple[int, int, int, int]:
+    parts = text.split(",")
+    if len(parts) != 4:
+        raise ValueError(f"--faces {text!r}: expected four ids E,W,N,S (-1 for a free face)")
+    try:
+        faces = tuple(int(p) for p in parts)
+    except ValueError:
+        raise ValueError(f"--faces {text!r}: ids must be whole numbers") from None
+    if any(f < -1 for f in faces):
+        raise ValueError(f"--faces {text!r}: ids must be ≥ 0, or -1 for a free face")
+    return faces  # type: ignore[return-value]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="python -m module_node", description=__doc__.splitlines()[0])
+    ap.add_argument("--robot", required=True, help="run id: every key starts amorph/ROBOT/")
+    ap.add_argument("--id", type=int, required=True, help="this module's id")
+    ap.add_argument("--faces", help="neighbour ids on faces E,W,N,S (-1 free); else wait for them over zenoh")
+    ap.add_argument("--connect", action="append", default=[], help="zenoh endpoint to connect to (repeatable)")
+    ap.add_argument("--listen", action="append", default=[], help="zenoh endpoint to listen on (repeatable)")
+    ap.add_argument("--zenoh-mode", default="client", choices=["client", "peer"])
+    ap.add_argument("--zenoh-config", type=Path, help="a zenoh JSON5 config file as the base")
+    ap.add_argument("--lease-ms", type=int, default=1000, help="zenoh lease: how soon a hang is noticed")
+    ap.add_argument("--user", help="zenoh user name (secure runs)")
+    ap.add_argument("--password-file", type=Path, help="file holding the zenoh password")
+    ap.add_argument("--mode", default="sync", choices=["sync", "async"])
+    ap.add_argument("--period", type=float, default=0.05, help="seconds between updates (sync: at least)")
+    ap.add_argument("--jitter", type=float, default=0.2, help="async: relative jitter of the period")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--alpha", type=float, help="phase gain α (default 0.2)")
+    ap.add_argument("--outlier-margin", type=float, default=DEFAULT_OUTLIER_MARGIN)
+    ap.add_argument("--phases", default="coordinated", choices=PHASE_SCHEMES)
+    ap.add_argument("--initial-phase", type=float)
+    ap.add_argument("--fault", action="append", default=[], help="sensor fault spec at start (repeatable)")
+    return ap
+
+
+def config_from_args(args) -> NodeConfig:
+    check_robot(args.robot)
+    faces = parse_faces(args.faces) if args.faces else None
+    password = args.password_file.read_text().strip() if args.password_file else None
+    zopts = ZenohOptions(mode=args.zenoh_mode, connect=tuple(args.connect), listen=tuple(args.listen),
+                         config_file=args.zenoh_config, lease_ms=args.lease_ms, user=args.user,
+                         password=password)
+    extra = {} if args.alpha is None else {"alpha": args.alpha}
+    return NodeConfig(robot=args.robot, module=args.id, zenoh=zopts, faces=faces, mode=args.mode,
+                      period=args.period, jitter=args.jitter, seed=args.seed,
+                      params=DirectionParams(outlier_margin=args.outlier_margin), phases=args.phases,
+                      initial_phase=args.initial_phase,
+                      faults=tuple(parse_fault(f) for f in args.fault), **extra)
+
+
+def main(argv=None) -> int:
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    try:
+        config = config_from_args(args)
+    except (ValueError, WireKeyError, FaultSpecError, EndpointError, OSError) as exc:
+        ap.error(str(exc))  # exits 2
+    stop = threading.Event()
+
+    def on_signal(signum, frame):
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    try:
+        run_node(config, stop)
+    except ConnectionError as exc:
+        print(f"module {config.module}: {exc}", file=sys.stderr)
+        return 3
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

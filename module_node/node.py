@@ -1,0 +1,395 @@
+"""The module process: a thin adapter that feeds zenoh messages to the pure cores.
+
+A module knows only its id, which neighbour touches which of its faces, its own sensor,
+and its neighbours' messages. It subscribes to exactly those keys (never a wildcard over
+other modules), publishes its own state, and holds a liveliness token.
+
+Every round it runs one direction update (§IV-B) and then one phase update (Alg. 1) with
+the travel direction it now holds. No module can know when the robot as a whole has
+agreed, so both run all the time; once directions agree, the phases converge from
+wherever they are (Theorem 1 holds from any start).
+
+* sync — a local barrier: round r+1 is computed once every live neighbour's round-r
+  message is in (and no sooner than ``period`` after round r). No global clock.
+* async — an update every ``period``·(1 ± ``jitter``) seconds from the latest values held,
+  after a random start offset.
+
+Zenoh callbacks only hand raw payloads to a queue; all state lives in the control loop.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import zenoh
+
+from module_node.core import (
+    DirectionParams, NeighbourOffers, Reading, default_alpha, desired_offsets,
+    direction_update, initial_direction_state, phase_update,
+)
+from module_node.faults import FaultSpecError, SensorFault, apply_sensor_fault, parse_fault
+from module_node.sensing import STEP, perceive
+from module_node.transport import ZenohOptions, open_session
+from module_node.wire.keys import Keys
+from module_node.wire.messages import (
+    FacesMsg, FaultMsg, InfoMsg, SenseMsg, StateMsg, WireError,
+)
+
+PHASE_SCHEMES = ("coordinated", "synchronized", "random")
+
+
+@dataclass(frozen=True)
+class NodeConfig:
+    """Everything a module process may know. ``faces`` None: wait for them over zenoh.
+    ``alpha`` defaults to 1/(4+1), safe for any square grid (a module cannot know the
+    robot's largest degree; the orchestrator passes the shape's own default)."""
+
+    robot: str
+    module: int
+    zenoh: ZenohOptions
+    faces: tuple[int, int, int, int] | None = None
+    mode: str = "sync"
+    period: float = 0.05
+    jitter: float = 0.2
+    seed: int = 0
+    alpha: float = field(default_factory=lambda: default_alpha(4))
+    params: DirectionParams = field(default_factory=DirectionParams)
+    phases: str = "coordinated"
+    initial_phase: float | None = None
+    faults: tuple[SensorFault, ...] = ()
+    sensor_step: float = STEP
+    neighbour_grace: float = 10.0  # a face-neighbour never seen alive this long is absent
+    republish: float = 1.0  # a blocked sync module re-sends its state this often
+
+    def __post_init__(self):
+        if self.mode not in ("sync", "async"):
+            raise ValueError(f"mode must be sync or async, got {self.mode!r}")
+        if self.phases not in PHASE_SCHEMES:
+            raise ValueError(f"phases must be one of {PHASE_SCHEMES}, got {self.phases!r}")
+        if not (self.period > 0 and math.isfinite(self.period)):
+            raise ValueError(f"period must be > 0 seconds, got {self.period!r}")
+        if not 0 <= self.jitter < 1:
+            raise ValueError(f"jitter must be in [0, 1), got {self.jitter!r}")
+        if not 0 < self.alpha < 1:
+            raise ValueError(f"alpha must be in (0, 1), got {self.alpha!r}")
+
+
+class _Neighbour:
+    """What a module holds of one neighbour."""
+
+    __slots__ = ("id", "alive", "latest", "by_round")
+
+    def __init__(self, nid: int):
+        self.id = nid
+        self.alive: bool | None = None  # None: not seen yet
+        self.latest: StateMsg | None = None
+        self.by_round: dict[int, StateMsg] = {}
+
+
+class ModuleNode:
+    """One module. Construct with a config and an open session (the handle is given);
+    :meth:`run` until ``stop`` is set."""
+
+    def __init__(self, config: NodeConfig, session: zenoh.Session):
+        self.cfg = config
+        self.session = session
+        self.keys = Keys(config.robot)
+        self.me = config.module
+        self.rng = np.random.default_rng([config.seed, config.module])
+        self.inbox: queue.SimpleQueue = queue.SimpleQueue()
+        self.subscriptions: list[str] = []
+        self.received: dict[str, int] = {}
+        self.dropped = 0
+        self._subs: dict[str, object] = {}
+        self._nb_decls: dict[int, list] = {}
+        self.faces: tuple[int, int, int, int] | None = None
+        self.neighbours: dict[int, _Neighbour] = {}
+        self.fault: SensorFault | None = None
+        self.raw: tuple[float, ...] | None = None
+        self.reading: Reading | None = None
+        for f in config.faults:
+            self._set_fault(f)
+        self.state = None  # DirectionState, batch of one
+        self.phase = 0.0
+        self.seq = 0
+        self.started_at = time.monotonic()
+        self._last_step = -math.inf
+        self._last_publish = -math.inf
+        self._next_async = None
+        self._latest_wire: bytes | None = None
+        self._parent = os.getppid()
+
+    # ---- set-up -------------------------------------------------------------------------
+    def declare(self) -> None:
+        """Declare the publisher, the module's own input subscriptions, queryables and token."""
+        k = self.keys
+        self.pub_state = self.session.declare_publisher(
+            k.state(self.me), reliability=zenoh.Reliability.RELIABLE,
+            congestion_control=zenoh.CongestionControl.BLOCK)
+        for key, kind in ((k.sense(self.me), "sense"), (k.faces(self.me), "faces"),
+                          (k.fault(self.me), "fault")):
+            self._subscribe(key, kind)
+        self._subs["q:state"] = self.session.declare_queryable(k.state(self.me), self._on_state_query)
+        self._subs["q:info"] = self.session.declare_queryable(k.info(self.me), self._on_info_query)
+        if self.cfg.faces is not None:
+            self._set_faces(self.cfg.faces)
+        self.token = self.session.liveliness().declare_token(k.alive(self.me))
+
+    def _subscribe(self, key: str, kind: str, nid: int | None = None):
+        inbox = self.inbox
+
+        def on_sample(sample, kind=kind, key=key, nid=nid):
+            inbox.put((kind, key, nid, sample.payload.to_bytes()))
+
+        sub = self.session.declare_subscriber(key, on_sample)
+        self.subscriptions.append(key)
+        return sub
+
+    def _set_faces(self, faces) -> None:
+        faces = tuple(int(f) for f in faces)
+        if faces == self.faces:
+            return
+        old = set(self.neighbours)
+        new = {f for f in faces if f >= 0 and f != self.me}
+        for nid in old - new:  # no longer touching: forget it
+            for decl in self._nb_decls.pop(nid, []):
+                decl.undeclare()
+            self.subscriptions = [s for s in self.subscriptions
+                                  if s not in (self.keys.state(nid), self.keys.alive(nid))]
+            del self.neighbours[nid]
+        for nid in sorted(new - old):
+            self.neighbours[nid] = _Neighbour(nid)
+            inbox = self.inbox
+
+            def on_alive(sample, nid=nid):
+                inbox.put(("alive", None, nid, sample.kind == zenoh.SampleKind.PUT))
+
+            state_sub = self._subscribe(self.keys.state(nid), "state", nid)
+            alive_sub = self.session.liveliness().declare_subscriber(
+                self.keys.alive(nid), on_alive, history=True)
+            self.subscriptions.append(self.keys.alive(nid))
+            self._nb_decls[nid] = [state_sub, alive_sub]
+        self.faces = faces
+
+    def _set_fault(self, fault: SensorFault) -> None:
+        if fault.module != self.me:
+            raise FaultSpecError(f"fault {fault.spec()} is not for module {self.me}")
+        self.fault = None if fault.kind == "clear" else fault
+        if self.raw is not None:
+            self._perceive()
+
+    # ---- inputs -------------------------------------------------------------------------
+    def _handle(self, item) -> None:
+        kind, key, nid, payload = item
+        if kind == "alive":
+            nb = self.neighbours.get(nid)
+            if nb is not None:
+                nb.alive = payload
+                if not payload:  # gone: its values are stale from now on
+                    nb.latest, nb.by_round = None, {}
+            return
+        if kind == "stop":
+            return
+        self.received[key] = self.received.get(key, 0) + 1
+        try:
+            if kind == "state":
+                msg = StateMsg.from_wire(payload)
+                nb = self.neighbours.get(nid)
+                if msg.module != nid or nb is None:
+                    raise WireError(f"state from {msg.module} on {nid}'s key")
+                if nb.latest is None or msg.seq >= nb.latest.seq:
+                    nb.latest = msg
+                nb.by_round[msg.seq] = msg
+                if nb.alive is None:
+                    nb.alive = True  # it spoke, so it is alive
+            elif kind == "sense":
+                msg = SenseMsg.from_wire(payload)
+                if msg.module != self.me:
+                    raise WireError(f"sense for {msg.module} on my key")
+                self.raw = msg.readings
+                self._perceive()
+            elif kind == "faces":
+                msg = FacesMsg.from_wire(payload)
+                if msg.module != self.me:
+                    raise WireError(f"faces for {msg.module} on my key")
+                self._set_faces(msg.faces)
+            elif kind == "fault":
+                msg = FaultMsg.from_wire(payload)
+                try:
+                    self._set_fault(parse_fault(msg.spec))
+                except FaultSpecError as exc:
+                    raise WireError(str(exc)) from None
+        except WireError:
+            self.dropped += 1
+
+    def _perceive(self) -> None:
+        d, c = perceive(np.array(self.raw), self.cfg.sensor_step)
+        d, c = apply_sensor_fault(int(d), float(c), self.fault, self.rng)
+        self.reading = Reading.of(d, c)
+
+    # ---- the update ---------------------------------------------------------------------
+    def _present(self, now: float) -> list[_Neighbour]:
+        """Neighbours to wait for / use: alive, or not seen yet within the grace period."""
+        grace = now - self.started_at < self.cfg.neighbour_grace
+        return [nb for nb in self.neighbours.values()
+                if nb.alive or (nb.alive is None and grace)]
+
+    def _start(self) -> None:
+        self.state = initial_direction_state(self.reading)
+        if self.cfg.initial_phase is not None:
+            self.phase = float(self.cfg.initial_phase)
+        elif self.cfg.phases == "synchronized":
+            self.phase = 0.0
+        else:
+            self.phase = float(self.rng.uniform(0.0, 2.0 * math.pi))
+        heard = [nb.latest.seq for nb in self.neighbours.values() if nb.latest is not None]
+        self.seq = max(heard, default=0)  # a module joining a running robot takes its round
+        self.state = dataclasses.replace(self.state, seq=np.array([self.seq]))
+        self._publish()
+
+    def _offers(self, msgs: dict[int, StateMsg]):
+        """Core inputs from one message per neighbour slot (absent faces stay empty)."""
+        o = NeighbourOffers.empty(1)
+        nb_phi = np.zeros((1, 4))
+        for slot, nid in enumerate(self.faces):
+            m = msgs.get(nid)
+            if m is None:
+                continue
+            o.present[0, slot], o.id[0, slot], o.direction[0, slot] = True, nid, m.direction
+            o.confidence[0, slot], o.tie[0, slot], o.seq[0, slot] = m.confidence, m.tie, m.seq
+            o.sensed[0, slot] = np.nan if m.sensed is None else m.sensed
+            nb_phi[0, slot] = m.phase
+        return o, nb_phi
+
+    def _update(self, msgs: dict[int, StateMsg]) -> None:
+        offers, nb_phi = self._offers(msgs)
+        self.state = direction_update(self.state, self.reading, offers, self.cfg.params, self.rng)
+        if self.cfg.phases == "coordinated":
+            offsets = desired_offsets(self.state.direction)
+            self.phase = float(phase_update(np.array([self.phase]), nb_phi, offsets,
+                                            offers.present, self.cfg.alpha)[0])
+        self.seq += 1
+
+    def _try_sync_step(self, now: float) -> bool:
+        present = self._present(now)
+        r = self.seq
+        newest = max((nb.latest.seq for nb in present if nb.latest is not None), default=r)
+        if newest > r + 1:  # we fell behind (restarted, or were hung): take the round
+            self.seq = newest
+            self._publish()
+            return True
+        msgs = {}
+        for nb in present:
+            m = nb.by_round.get(r)
+            if m is None:
+                later = [s for s in nb.by_round if s > r]
+                if not later:
+                    return False  # barrier: still waiting for this neighbour's round r
+                m = nb.by_round[min(later)]
+            msgs[nb.id] = m
+        self._update(msgs)
+        for nb in self.neighbours.values():
+            nb.by_round = {s: m for s, m in nb.by_round.items() if s >= self.seq - 1}
+        self._publish()
+        return True
+
+    def _async_step(self, now: float) -> None:
+        msgs = {nb.id: nb.latest for nb in self._present(now) if nb.latest is not None}
+        self._update(msgs)
+        for nb in self.neighbours.values():
+            nb.by_round.clear()
+        self._publish()
+
+    def _publish(self) -> None:
+        ok = self.reading.valid()[0]
+        msg = StateMsg(self.me, int(self.seq), int(self.state.direction[0]),
+                       float(self.state.confidence[0]), float(self.state.tie[0]),
+                       float(self.reading.confidence[0]) if ok else None, float(self.phase))
+        self._latest_wire = msg.to_wire()
+        self.pub_state.put(self._latest_wire)
+        self._last_publish = time.monotonic()
+
+    # ---- queryables ---------------------------------------------------------------------
+    def _on_state_query(self, query) -> None:
+        wire = self._latest_wire
+        if wire is not None:
+            query.reply(self.keys.state(self.me), wire)
+
+    def _on_info_query(self, query) -> None:
+        info = InfoMsg(self.me, int(self.seq), tuple(self.subscriptions), dict(self.received),
+                       int(self.dropped), os.getpid())
+        query.reply(self.keys.info(self.me), info.to_wire())
+
+    # ---- the loop -----------------------------------------------------------------------
+    def run(self, stop: threading.Event) -> None:
+        cfg = self.cfg
+        blocked = False  # sync: waiting at the barrier; any message may release it
+        while not stop.is_set():
+            now = time.monotonic()
+            if self.state is None:
+                wait = 0.25
+            elif cfg.mode == "sync":
+                due = self._last_step + cfg.period
+                wait = min(0.25, self._last_publish + cfg.republish - now) if blocked and now >= due \
+                    else due - now
+            else:
+                wait = self._next_async - now
+            try:
+                item = self.inbox.get(timeout=min(wait, 0.25)) if wait > 0 else self.inbox.get_nowait()
+            except queue.Empty:
+                item = None
+            while item is not None:
+                self._handle(item)
+                try:
+                    item = self.inbox.get_nowait()
+                except queue.Empty:
+                    item = None
+            if os.getppid() != self._parent:
+                break  # whoever launched us is gone: nobody will stop us, so stop now
+            now = time.monotonic()
+            if self.state is None:
+                if self.reading is not None and self.faces is not None:
+                    self._start()
+                    self._last_step = now
+                    self._next_async = now + self.rng.uniform(0.0, cfg.period)
+            elif cfg.mode == "sync":
+                if now >= self._last_step + cfg.period:
+                    blocked = not self._try_sync_step(now)
+                    if not blocked:
+                        self._last_step = now
+                    elif now - self._last_publish >= cfg.republish:
+                        self._publish()  # a neighbour that restarted may have missed it
+            elif now >= self._next_async:
+                self._async_step(now)
+                self._next_async = now + cfg.period * (1.0 + cfg.jitter * self.rng.uniform(-1, 1))
+
+    def wake(self) -> None:
+        self.inbox.put(("stop", None, None, None))
+
+    def close(self) -> None:
+        for decl in list(self._subs.values()) + [d for ds in self._nb_decls.values() for d in ds]:
+            try:
+                decl.undeclare()
+            except Exception:  # already gone with the session; nothing to release
+                pass
+        try:
+            self.token.undeclare()
+        except Exception:
+            pass
+
+
+def run_node(config: NodeConfig, stop: threading.Event) -> None:
+    """Open the session, declare, run until ``stop``, and release everything."""
+    with open_session(config.zenoh) as session:
+        node = ModuleNode(config, session)
+        node.declare()
+        try:
+            node.run(stop)
+        finally:
+            node.close()

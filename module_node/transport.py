@@ -1,0 +1,118 @@
+"""One builder for every process's zenoh configuration, and endpoint checks.
+
+Topology (see docs/benchmarks.md for the measurement behind it): the orchestrator hosts a
+session in *router* mode listening on loopback; modules and the bridge are *clients* that
+connect to it. Multicast scouting and gossip are off, so the links are exactly those
+configured. Clients are required for access control to apply (``--secure``): peers that
+link to each other directly bypass a router's rules, and with gossip off peers attached
+to one router do not hear each other at all.
+"""
+from __future__ import annotations
+
+import json
+import re
+import socket
+from dataclasses import dataclass
+from pathlib import Path
+
+import zenoh
+
+MODES = ("client", "peer", "router")
+_ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream)/(?P<addr>.+)$")
+_HOSTPORT = re.compile(r"^(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.-]+):(?P<port>\d{1,5})$")
+
+
+class EndpointError(ValueError):
+    """An endpoint string that zenoh would not accept."""
+
+
+def check_endpoint(text: str) -> str:
+    """``tcp/HOST:PORT`` (or another zenoh transport); EndpointError saying what is wrong."""
+    m = _ENDPOINT.match(text.strip())
+    if not m:
+        raise EndpointError(f"endpoint {text!r}: expected PROTO/HOST:PORT, e.g. tcp/127.0.0.1:7447")
+    addr = m["addr"].split("#")[0]
+    if text.startswith("unixsock-stream/"):
+        return text.strip()
+    hp = _HOSTPORT.match(addr)
+    if not hp or not 0 <= int(hp["port"]) <= 65535:
+        raise EndpointError(f"endpoint {text!r}: expected HOST:PORT with a port 0-65535")
+    return text.strip()
+
+
+@dataclass(frozen=True)
+class ZenohOptions:
+    """How a process joins the robot's zenoh network.
+
+    ``config_file``: a standard zenoh JSON5 config used as the base; endpoints given here
+    are added on top. ``lease_ms``: how long a hung process stays "alive" to others.
+    ``user``/``password``: credentials for ``--secure`` runs.
+    """
+
+    mode: str = "client"
+    connect: tuple[str, ...] = ()
+    listen: tuple[str, ...] = ()
+    config_file: Path | None = None
+    lease_ms: int = 1000
+    user: str | None = None
+    password: str | None = None
+    extra: tuple[tuple[str, object], ...] = ()
+
+    def __post_init__(self):
+        if self.mode not in MODES:
+            raise ValueError(f"zenoh mode must be one of {MODES}, got {self.mode!r}")
+        for e in self.connect + self.listen:
+            check_endpoint(e)
+        if self.config_file is None and self.mode == "client" and not self.connect:
+            raise EndpointError("a client needs at least one --connect endpoint")
+
+
+def zenoh_config(opts: ZenohOptions) -> zenoh.Config:
+    """The zenoh.Config for ``opts``. Raises ValueError with the reason when zenoh refuses."""
+    try:
+        if opts.config_file is not None:
+            conf = zenoh.Config.from_file(str(opts.config_file))
+        else:
+            conf = zenoh.Config()
+            # zenoh's own defaults listen on every interface and scout by multicast.
+            _set(conf, "listen/endpoints", [])
+            _set(conf, "scouting/multicast/enabled", False)
+            _set(conf, "scouting/gossip/enabled", False)
+            _set(conf, "transport/link/tx/lease", int(opts.lease_ms))
+            _set(conf, "transport/link/tx/keep_alive", 4)
+            _set(conf, "connect/timeout_ms", 5000)
+            _set(conf, "connect/exit_on_failure", True)
+        _set(conf, "mode", opts.mode)
+        if opts.connect:
+            _set(conf, "connect/endpoints", list(opts.connect))
+        if opts.listen:
+            _set(conf, "listen/endpoints", list(opts.listen))
+        if opts.user is not None:
+            _set(conf, "transport/auth/usrpwd/user", opts.user)
+            _set(conf, "transport/auth/usrpwd/password", opts.password or "")
+        for key, value in opts.extra:
+            _set(conf, key, value)
+    except zenoh.ZError as exc:
+        raise ValueError(f"zenoh config: {exc}") from None
+    return conf
+
+
+def _set(conf: zenoh.Config, key: str, value) -> None:
+    conf.insert_json5(key, json.dumps(value))
+
+
+def open_session(opts: ZenohOptions) -> zenoh.Session:
+    """Open a session; ConnectionError with zenoh's reason if it cannot."""
+    conf = zenoh_config(opts)
+    try:
+        return zenoh.open(conf)
+    except zenoh.ZError as exc:
+        where = ", ".join(opts.connect or opts.listen) or "(from config file)"
+        raise ConnectionError(f"cannot open a zenoh session to {where}: {exc}") from None
+
+
+def free_tcp_port(host: str = "127.0.0.1") -> int:
+    """A port that was free a moment ago (the OS picks it)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]

@@ -1,0 +1,131 @@
+"""Starting and stopping module processes: each its own OS process, in its own session
+(process group), stopped by signal with a wait timeout, so nothing outlives the command."""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from module_node.faults import SensorFault
+from module_node.shapes import Shape
+
+
+@dataclass(frozen=True)
+class ModuleLaunch:
+    """How to start the module processes of one robot (what each module may know)."""
+
+    robot: str
+    connect: tuple[str, ...]
+    mode: str = "sync"
+    period: float = 0.05
+    seed: int = 0
+    alpha: float = 0.2
+    outlier_margin: float = 0.4
+    phases: str = "coordinated"
+    lease_ms: int = 1000
+    zenoh_config: Path | None = None
+    prefix: tuple[str, ...] = ()  # e.g. ("ip", "netns", "exec", "hostB")
+    extra: tuple[str, ...] = ()
+
+    def command(self, shape: Shape, module: int, faults: tuple[SensorFault, ...] = ()) -> list[str]:
+        faces = ",".join(str(f) for f in shape.neighbours[module])
+        cmd = [*self.prefix, sys.executable, "-m", "module_node", "--robot", self.robot,
+               "--id", str(module), f"--faces={faces}", "--mode", self.mode,
+               "--period", repr(self.period), "--seed", str(self.seed), "--alpha", repr(self.alpha),
+               "--outlier-margin", repr(self.outlier_margin), "--phases", self.phases,
+               "--lease-ms", str(self.lease_ms)]
+        for e in self.connect:
+            cmd += ["--connect", e]
+        if self.zenoh_config is not None:
+            cmd += ["--zenoh-config", str(self.zenoh_config)]
+        for f in faults:
+            if f.module == module:
+                cmd += ["--fault", f.spec()]
+        return cmd + list(self.extra)
+
+
+@dataclass
+class Child:
+    module: int
+    proc: subprocess.Popen
+    log: Path
+    stopping: bool = False
+
+
+@dataclass
+class ProcessGroup:
+    """The module processes this command started. Use as a context manager: leaving it
+    stops every child (SIGTERM, then SIGKILL after ``grace`` seconds)."""
+
+    log_dir: Path
+    grace: float = 3.0
+    children: dict[int, Child] = field(default_factory=dict)
+
+    def start(self, module: int, cmd: list[str], env: dict | None = None) -> Child:
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        log = self.log_dir / f"module-{module}.log"
+        with open(log, "wb") as fh:
+            proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=fh, stderr=subprocess.STDOUT,
+                                    start_new_session=True, env=env, close_fds=True)
+        child = Child(module, proc, log)
+        self.children[module] = child
+        return child
+
+    def pids(self) -> dict[int, int]:
+        return {m: c.proc.pid for m, c in self.children.items()}
+
+    def crashed(self) -> list[Child]:
+        """Children that exited although nobody asked them to."""
+        return [c for c in self.children.values() if not c.stopping and c.proc.poll() is not None]
+
+    def signal(self, module: int, sig: int) -> None:
+        c = self.children[module]
+        if c.proc.poll() is None:
+            os.killpg(c.proc.pid, sig)
+
+    def stop(self) -> None:
+        for c in self.children.values():
+            c.stopping = True
+            if c.proc.poll() is None:
+                try:
+                    os.killpg(c.proc.pid, signal.SIGCONT)  # a stopped child cannot handle SIGTERM
+                    os.killpg(c.proc.pid, signal.SIGTERM)
+                except ProcessLookupError:
+                    pass
+        deadline = time.monotonic() + self.grace
+        for c in self.children.values():
+            try:
+                c.proc.wait(timeout=max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                pass
+        for c in self.children.values():
+            if c.proc.poll() is None:
+                try:
+                    os.killpg(c.proc.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+                c.proc.wait()
+            # Also reap anything left in the child's session (a prefix like `ip netns exec`).
+            try:
+                os.killpg(c.proc.pid, signal.SIGKILL)
+            except (ProcessLookupError, PermissionError):
+                pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.stop()
+        return False
+
+
+def log_tail(path: Path, lines: int = 20) -> str:
+    try:
+        text = path.read_text(errors="replace")
+    except OSError:
+        return ""
+    return "\n".join(text.splitlines()[-lines:])

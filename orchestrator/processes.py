@@ -1,0 +1,380 @@
+"""`amorph consensus --engine processes`: N module processes over zenoh, observed.
+
+The orchestrator hosts the zenoh session (router mode, loopback, a free port) that every
+module connects to, starts the module processes, waits for every liveliness token, then
+publishes each module's faces and sensor readings and watches the states. It decides
+nothing for a module: it only stops the run once it sees everyone agree and the phase
+error ε below 5 % of its start (or at the timeout).
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import queue
+import threading
+import time
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from module_node.core import desired_offsets, phase_error
+from module_node.core.phase import TARGET_RATIO
+from module_node.sensing import face_readings, grid_faces
+from module_node.transport import ZenohOptions, free_tcp_port, open_session
+from module_node.wire.keys import Keys, parse_key
+from module_node.wire.messages import FacesMsg, InfoMsg, RunMsg, SenseMsg, StateMsg, WireError
+from orchestrator.config import ConsensusConfig
+from orchestrator.experiments.common import write_json
+from orchestrator.launch import ModuleLaunch, ProcessGroup, log_tail
+
+ORCHESTRATOR = "orchestrator"
+
+
+@dataclass(frozen=True)
+class ProcessOptions:
+    """How the processes engine runs (beyond what the consensus config says).
+
+    ``listen``: endpoints of the hosting session (default a free loopback port);
+    ``spawn``: which module ids to start here (None: all; others are started elsewhere,
+    e.g. by `amorph launch` on another host); ``prefix``: command prefix for spawned
+    modules.
+    """
+
+    robot: str | None = None
+    listen: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+    zenoh_config: Path | None = None
+    timeout: float = 120.0
+    hold: float = 0.0
+    period: float = 0.05
+    spawn: frozenset[int] | None = None
+    prefix: tuple[str, ...] = ()
+    ready_timeout: float | None = None
+    sense_interval: float = 0.5
+    live: bool = False
+
+
+def new_robot_id() -> str:
+    return "r" + uuid.uuid4().hex[:10]
+
+
+def registry_dir() -> Path:
+    """Where running robots announce their endpoint, so `amorph status --robot R` finds it."""
+    base = os.environ.get("XDG_RUNTIME_DIR") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "amorph" / "robots"
+
+
+@dataclass
+class Observation:
+    """What the orchestrator has seen of the modules' states."""
+
+    n: int
+    first: dict[int, StateMsg] = field(default_factory=dict)
+    latest: dict[int, StateMsg] = field(default_factory=dict)
+    rounds: dict[int, dict[int, StateMsg]] = field(default_factory=dict)  # sync: round → msgs
+    dropped: int = 0
+
+    def add(self, msg: StateMsg, sync: bool) -> None:
+        self.first.setdefault(msg.module, msg)
+        prev = self.latest.get(msg.module)
+        if prev is None or msg.seq >= prev.seq:
+            self.latest[msg.module] = msg
+        if sync:
+            self.rounds.setdefault(msg.seq, {})[msg.module] = msg
+
+
+class Judge:
+    """Decides, from observations only, when the run is done and what it measured."""
+
+    def __init__(self, config: ConsensusConfig):
+        self.cfg = config
+        self.sync = config.mode == "sync"
+        self.nb = config.shape.neighbours
+        self.agree_iter: float | None = None
+        self.phase_iter: float | None = None
+        self.ratio: float | None = None
+        self._next_round = 0
+
+    def _eps_ratio(self, obs: Observation, phases: np.ndarray, direction: int) -> float:
+        offsets = np.repeat(desired_offsets(direction), self.cfg.shape.n, axis=0)
+        phi0 = np.array([obs.first[i].phase for i in range(self.cfg.shape.n)])
+        e0 = float(phase_error(phi0, self.nb, offsets))
+        e = float(phase_error(phases, self.nb, offsets))
+        return e / e0 if e0 > 0 else 0.0
+
+    def update(self, obs: Observation) -> bool:
+        """Fold in what is new; True once agreed and ε/ε(0) < 5 %."""
+        n = self.cfg.shape.n
+        if len(obs.first) < n:
+            return False
+        if self.sync:
+            while len(obs.rounds.get(self._next_round, {})) == n:
+                msgs = obs.rounds.pop(self._next_round)
+                r = self._next_round
+                self._next_round += 1
+                dirs = {m.direction for m in msgs.values()}
+                if len(dirs) == 1 and 0 not in dirs:
+                    if self.agree_iter is None:
+                        self.agree_iter = r
+                    phases = np.array([msgs[i].phase for i in range(n)])
+                    self.ratio = self._eps_ratio(obs, phases, dirs.pop())
+                    if self.ratio < TARGET_RATIO and self.phase_iter is None:
+                        self.phase_iter = r
+                        return True
+                else:
+                    self.agree_iter = None  # agreement must hold to count
+            return self.phase_iter is not None
+        latest = [obs.latest[i] for i in range(n)]
+        dirs = {m.direction for m in latest}
+        mean_seq = float(np.mean([m.seq for m in latest]))
+        if len(dirs) == 1 and 0 not in dirs:
+            if self.agree_iter is None:
+                self.agree_iter = mean_seq
+            self.ratio = self._eps_ratio(obs, np.array([m.phase for m in latest]), dirs.pop())
+            if self.ratio < TARGET_RATIO and self.phase_iter is None:
+                self.phase_iter = mean_seq
+            return self.phase_iter is not None
+        self.agree_iter = None
+        return False
+
+
+class RunFailed(RuntimeError):
+    """The run could not go on (a module crashed, or modules never came up)."""
+
+
+def _finite(x):
+    return x if x is not None and math.isfinite(x) else None
+
+
+def _summary(config: ConsensusConfig, obs: Observation, judge: Judge, extra: dict) -> dict:
+    shape = config.shape
+    faulty = {f.module for f in config.faults if f.kind != "clear"}
+    modules = []
+    for i, (r, c) in enumerate(shape.cells):
+        first, last = obs.first.get(i), obs.latest.get(i)
+        modules.append({
+            "id": i, "row": r, "col": c,
+            "faces": {str(k): v for k, v in shape.faces(i).items()},
+            "faulty": i in faulty,
+            "initial": {"direction": (first.direction or None) if first and first.sensed is not None else None,
+                        "confidence": _finite(first.sensed) if first else None,
+                        "phase": first.phase if first else None},
+            "final": {"direction": (last.direction or None) if last else None,
+                      "confidence": last.confidence if last else None,
+                      "phase": last.phase if last else None,
+                      "updates": last.seq if last else 0},
+        })
+    dirs = {m["final"]["direction"] for m in modules}
+    agreed = len(dirs) == 1 and None not in dirs and judge.agree_iter is not None
+    done = judge.phase_iter is not None
+    return {
+        "engine": "processes", "mode": config.mode, "shape": shape.name, "seed": config.seed,
+        "alpha": config.effective_alpha, "light": config.light.describe(),
+        "outlier_margin": config.params.outlier_margin,
+        "faults": [f.spec() for f in config.faults],
+        "modules": modules,
+        "agreed": agreed,
+        "agreed_direction": next(iter(dirs)) if agreed else None,
+        "direction_iterations": (int(round(judge.agree_iter)) if agreed else None),
+        "phase_t_min": int(round(judge.phase_iter)) if done else None,
+        "phase_error_ratio": judge.ratio,
+        **extra,
+    }
+
+
+def run_processes(config: ConsensusConfig, opts: ProcessOptions, out: Path,
+                  on_tick=None) -> dict:
+    """Run the robot as processes; returns the summary (also written to out/summary.json).
+
+    ``on_tick(observation, judge, status)`` is called a few times a second (live view).
+    Raises :class:`RunFailed` when a module crashes or the modules never come up; every
+    child is stopped before this returns or raises.
+    """
+    shape = config.shape
+    robot = opts.robot or new_robot_id()
+    keys = Keys(robot)
+    listen = opts.listen or (f"tcp/127.0.0.1:{free_tcp_port()}",)
+    zopts = ZenohOptions(mode="router", listen=listen, connect=opts.connect,
+                         config_file=opts.zenoh_config)
+    started = time.monotonic()
+    inbox: queue.SimpleQueue = queue.SimpleQueue()
+    alive: set[int] = set()
+    alive_lock = threading.Lock()
+    obs = Observation(shape.n)
+    judge = Judge(config)
+    sync = config.mode == "sync"
+    registry = registry_dir() / f"{robot}.json"
+    extra: dict = {"robot": robot, "endpoint": listen[0]}
+    group = ProcessGroup(out / "logs")
+    try:
+        with open_session(zopts) as session, group:
+            token = session.liveliness().declare_token(keys.alive(ORCHESTRATOR))
+
+            def on_alive(sample):
+                try:
+                    p = parse_key(str(sample.key_expr))
+                except ValueError:
+                    return
+                if p.module is not None:
+                    with alive_lock:
+                        (alive.add if sample.kind == zenoh.SampleKind.PUT else alive.discard)(p.module)
+
+            def on_state(sample):
+                inbox.put(sample.payload.to_bytes())
+
+            run_wire = RunMsg(shape.to_text(), shape.name, config.mode, opts.period, config.seed,
+                              config.effective_alpha, config.params.outlier_margin, "coordinated",
+                              tuple(f.spec() for f in config.faults), 1000).to_wire()
+            run_q = session.declare_queryable(keys.run(), lambda q: q.reply(keys.run(), run_wire))
+            live_sub = session.liveliness().declare_subscriber(keys.all_alive(), on_alive, history=True)
+            state_sub = session.declare_subscriber(keys.all_states(), on_state)
+            run_info = {"robot": robot, "endpoint": listen[0], "endpoints": list(listen),
+                        "pid": os.getpid(), "shape": shape.name, "modules": shape.n,
+                        "mode": config.mode, "out": str(out.resolve())}
+            write_json(out / "run.json", run_info)
+            try:
+                write_json(registry, run_info)
+            except OSError:
+                registry = None
+            launch = ModuleLaunch(robot=robot, connect=tuple(e.replace("0.0.0.0", "127.0.0.1") for e in listen),
+                                  mode=config.mode, period=opts.period, seed=config.seed,
+                                  alpha=config.effective_alpha,
+                                  outlier_margin=config.params.outlier_margin, prefix=opts.prefix)
+            local = range(shape.n) if opts.spawn is None else sorted(opts.spawn)
+            for i in local:
+                group.start(i, launch.command(shape, i, config.faults))
+            extra["pids"] = [group.children[i].proc.pid if i in group.children else None
+                             for i in range(shape.n)]
+            # Ready = every module's liveliness token seen, within a deadline.
+            ready_by = time.monotonic() + (opts.ready_timeout or 20.0 + 0.5 * shape.n)
+            while True:
+                with alive_lock:
+                    if len(alive) == shape.n:
+                        break
+                _check_children(group)
+                if time.monotonic() > ready_by:
+                    with alive_lock:
+                        missing = sorted(set(range(shape.n)) - alive)
+                    raise RunFailed(f"modules {missing} did not come up within "
+                                    f"{ready_by - started:.0f} s")
+                time.sleep(0.02)
+            extra["ready_seconds"] = round(time.monotonic() - started, 3)
+            centres, normals = grid_faces(shape.positions)
+            readings = face_readings(config.light, centres, normals)
+            publish_inputs = _input_publisher(session, keys, shape, readings)
+            publish_inputs(True)
+            last_inputs = time.monotonic()
+            t0 = time.monotonic()
+            deadline = t0 + opts.timeout
+            done_at = None
+            status = "running"
+            while True:
+                now = time.monotonic()
+                if now - last_inputs >= opts.sense_interval:
+                    publish_inputs(len(obs.first) < shape.n)  # faces until all started
+                    last_inputs = now
+                try:
+                    payload = inbox.get(timeout=0.05)
+                except queue.Empty:
+                    payload = None
+                while payload is not None:
+                    try:
+                        obs.add(StateMsg.from_wire(payload), sync)
+                    except WireError:
+                        obs.dropped += 1
+                    try:
+                        payload = inbox.get_nowait()
+                    except queue.Empty:
+                        payload = None
+                if done_at is None and judge.update(obs):
+                    done_at = time.monotonic()
+                    status = "converged" + (f", holding {opts.hold:g} s" if opts.hold else "")
+                _check_children(group)
+                if on_tick:
+                    on_tick(obs, judge, status)
+                now = time.monotonic()
+                if done_at is not None and now - done_at >= opts.hold:
+                    break
+                if done_at is None and now > deadline:
+                    status = "timed out"
+                    break
+            extra["wall_seconds"] = round((done_at or time.monotonic()) - t0, 3)
+            extra["status"] = "converged" if done_at else "timeout"
+            extra["dropped_messages"] = obs.dropped + _module_drops(session, keys, shape.n)
+            for decl in (state_sub, live_sub, run_q, token):
+                decl.undeclare()
+    finally:
+        if registry is not None:
+            registry.unlink(missing_ok=True)
+    summary = _summary(config, obs, judge, extra)
+    write_json(out / "summary.json", summary)
+    return summary
+
+
+def _check_children(group: ProcessGroup) -> None:
+    crashed = group.crashed()
+    if crashed:
+        c = crashed[0]
+        raise RunFailed(f"module {c.module} (pid {c.proc.pid}) exited with code "
+                        f"{c.proc.returncode}; its log {c.log}:\n{log_tail(c.log)}")
+
+
+def _input_publisher(session, keys: Keys, shape, readings):
+    """Publishes every module's faces and sensor readings (what the world tells it)."""
+    rel = zenoh.Reliability.RELIABLE
+    sense = [(session.declare_publisher(keys.sense(i), reliability=rel),
+              SenseMsg(i, tuple(float(x) for x in readings[i])).to_wire()) for i in range(shape.n)]
+    faces = [(session.declare_publisher(keys.faces(i), reliability=rel),
+              FacesMsg(i, tuple(int(f) for f in shape.neighbours[i])).to_wire()) for i in range(shape.n)]
+
+    def publish(faces_too: bool) -> None:
+        for pub, wire in (sense + faces) if faces_too else sense:
+            pub.put(wire)
+
+    return publish
+
+
+def _module_drops(session, keys: Keys, n: int) -> int:
+    """Sum of the invalid messages every module reports having dropped."""
+    total = 0
+    for info in query_infos(session, keys).values():
+        total += info.dropped
+    return total
+
+
+def query_infos(session, keys: Keys, timeout: float = 3.0) -> dict[int, InfoMsg]:
+    out = {}
+    for reply in session.get(keys.all_infos(), timeout=timeout):
+        if reply.ok is None:
+            continue
+        try:
+            info = InfoMsg.from_wire(reply.ok.payload.to_bytes())
+        except WireError:
+            continue
+        out[info.module] = info
+    return out
+
+
+def query_states(session, keys: Keys, timeout: float = 3.0) -> dict[int, StateMsg]:
+    out = {}
+    for reply in session.get(keys.all_states(), timeout=timeout):
+        if reply.ok is None:
+            continue
+        try:
+            st = StateMsg.from_wire(reply.ok.payload.to_bytes())
+        except WireError:
+            continue
+        out[st.module] = st
+    return out
+
+
+def find_endpoint(robot: str) -> str | None:
+    """The endpoint a running robot announced in the registry, if any."""
+    try:
+        return json.loads((registry_dir() / f"{robot}.json").read_text())["endpoint"]
+    except (OSError, ValueError, KeyError):
+        return None

@@ -1,0 +1,87 @@
+"""`amorph launch`: start some of a running robot's modules on this host.
+
+The orchestrator (on another host, or another network namespace) answers its ``run``
+queryable with the run's parameters; this starts the asked-for modules with exactly those,
+connected to the given endpoints, and stops them when the orchestrator's liveliness token
+goes away (or on Ctrl-C / SIGTERM)."""
+from __future__ import annotations
+
+import signal
+import threading
+import time
+from pathlib import Path
+
+import zenoh
+
+from module_node.faults import parse_fault
+from module_node.shapes import ShapeError, parse_shape
+from module_node.transport import ZenohOptions, open_session
+from module_node.wire.keys import Keys, WireKeyError, check_robot
+from module_node.wire.messages import RunMsg, WireError
+from orchestrator.launch import ModuleLaunch, ProcessGroup
+from orchestrator.processes import ORCHESTRATOR
+
+
+class LaunchFailed(RuntimeError):
+    pass
+
+
+def fetch_run(session, keys: Keys, wait: float) -> RunMsg:
+    deadline = time.monotonic() + wait
+    while time.monotonic() < deadline:
+        for reply in session.get(keys.run(), timeout=1.0):
+            if reply.ok is not None:
+                try:
+                    return RunMsg.from_wire(reply.ok.payload.to_bytes())
+                except WireError as exc:
+                    raise LaunchFailed(f"the orchestrator's run description is invalid: {exc}") from None
+        time.sleep(0.2)
+    raise LaunchFailed(f"no orchestrator of robot {keys.robot} answered within {wait:g} s")
+
+
+def launch_remote(robot: str, endpoints: tuple[str, ...], ids: str, logs: Path, wait: float,
+                  parse_ids, say=print) -> int:
+    try:
+        check_robot(robot)
+    except WireKeyError as exc:
+        raise LaunchFailed(str(exc)) from None
+    keys = Keys(robot)
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        session = open_session(ZenohOptions(mode="client", connect=endpoints))
+    except ConnectionError as exc:
+        raise LaunchFailed(str(exc)) from None
+    with session:
+        run = fetch_run(session, keys, wait)
+        try:
+            shape = parse_shape(run.shape, run.shape_name)
+        except ShapeError as exc:
+            raise LaunchFailed(f"the orchestrator's shape is invalid: {exc}") from None
+        chosen = parse_ids(ids, shape.n)
+        faults = tuple(parse_fault(f) for f in run.faults)
+        gone = threading.Event()
+
+        def on_orchestrator(sample):
+            if sample.kind == zenoh.SampleKind.DELETE:
+                gone.set()
+
+        watch = session.liveliness().declare_subscriber(keys.alive(ORCHESTRATOR), on_orchestrator,
+                                                        history=True)
+        launch = ModuleLaunch(robot=robot, connect=endpoints, mode=run.mode, period=run.period,
+                              seed=run.seed, alpha=run.alpha, outlier_margin=run.outlier_margin,
+                              phases=run.phases, lease_ms=run.lease_ms)
+        with ProcessGroup(logs) as group:
+            for i in sorted(chosen):
+                group.start(i, launch.command(shape, i, faults))
+            say(f"started modules {sorted(chosen)} of robot {robot} ({shape.name}); "
+                "they stop when the orchestrator does")
+            while not (stop.is_set() or gone.is_set()):
+                if group.crashed():
+                    c = group.crashed()[0]
+                    say(f"module {c.module} exited with code {c.proc.returncode} (log {c.log})")
+                    break
+                stop.wait(0.1)
+        watch.undeclare()
+    return len(chosen)
