@@ -76,8 +76,8 @@ class NodeConfig:
             raise ValueError(f"period must be > 0 seconds, got {self.period!r}")
         if not 0 <= self.jitter < 1:
             raise ValueError(f"jitter must be in [0, 1), got {self.jitter!r}")
-        if not 0 < self.alpha < 1:
-            raise ValueError(f"alpha must be in (0, 1), got {self.alpha!r}")
+        if not 0 < self.alpha <= 1:  # 1 only for a lone module, where α multiplies nothing
+            raise ValueError(f"alpha must be in (0, 1], got {self.alpha!r}")
 
 
 class _Neighbour:

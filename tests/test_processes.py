@@ -1,0 +1,177 @@
+"""End-to-end: real module processes over real zenoh on loopback."""
+from __future__ import annotations
+
+import signal
+import uuid
+
+import pytest
+from typer.testing import CliRunner
+
+import zenoh
+
+from module_node.conformance import check_summary
+from module_node.transport import ZenohOptions, open_session
+from module_node.wire.keys import Keys
+from module_node.wire.messages import StateMsg
+from orchestrator.cli import app
+from orchestrator.processes import query_infos, query_states
+from tests.helpers import (
+    amorph, module_processes, pid_alive, read_json, start_amorph, unique_light, wait_for,
+)
+
+pytestmark = pytest.mark.e2e
+runner = CliRunner()
+
+
+def robot_id() -> str:
+    return "t" + uuid.uuid4().hex[:10]
+
+
+def consensus(out, *args):
+    r = runner.invoke(app, ["consensus", "--out", str(out), "--no-live", *map(str, args)])
+    assert r.exit_code == 0, r.output
+    return read_json(out / "summary.json")
+
+
+CASES = [(s, m) for s in ("single", "pair-along", "L", "fig4", "square-4", "random-30")
+         for m in ("sync", "async")]
+
+
+@pytest.mark.parametrize("shape, mode", CASES)
+def test_processes_agree_with_batch(tmp_path, shape, mode):
+    light = unique_light(shape)
+    fault = ["--fault", "sensor:3:stuck:1.0:north"] if shape in ("fig4", "random-30") else []
+    common = ["--shape", shape, "--mode", mode, "--light", light, "--seed", 4, *fault]
+    batch = consensus(tmp_path / "batch", "--engine", "batch", *common)
+    robot = robot_id()
+    proc = consensus(tmp_path / "proc", "--engine", "processes", "--robot", robot,
+                     "--period", 0.02, "--timeout", 120, *common)
+    assert proc["engine"] == "processes" and proc["status"] == "converged"
+    assert proc["agreed"] and proc["agreed_direction"] == batch["agreed_direction"]
+    assert proc["phase_error_ratio"] < 0.05
+    report = check_summary(proc)
+    assert report.ok, report.problems
+    assert len(proc["pids"]) == proc["modules"].__len__()
+    assert isinstance(proc["wall_seconds"], float) and proc["dropped_messages"] == 0
+    assert not any(pid_alive(p) for p in proc["pids"]), "a module outlived the command"
+    assert module_processes(robot) == []
+
+
+def _held_robot(tmp_path, *args):
+    """Start `amorph consensus --engine processes --hold` and wait for its run.json."""
+    out = tmp_path / "held"
+    robot = robot_id()
+    p = start_amorph("consensus", "--engine", "processes", "--robot", robot, "--out", out,
+                     "--hold", 120, "--timeout", 120, "--period", 0.02, "--no-live", *args)
+    run = wait_for(lambda: read_json(out / "run.json"), 60, "run.json")
+    return p, run, out
+
+
+def _stop(p):
+    if p.poll() is None:
+        p.send_signal(signal.SIGINT)
+        p.wait(timeout=30)
+
+
+def test_decentralization_each_module_hears_only_its_neighbours(tmp_path):
+    shape = "fig4"
+    p, run, out = _held_robot(tmp_path, "--shape", shape, "--light", unique_light(shape))
+    try:
+        keys = Keys(run["robot"])
+        with open_session(ZenohOptions(mode="client", connect=(run["endpoint"],))) as s:
+            wait_for(lambda: len(query_states(s, keys)) == 14 and
+                     min(st.seq for st in query_states(s, keys).values()) > 20, 60,
+                     "every module past 20 updates")
+            infos = query_infos(s, keys)
+        from module_node.shapes import resolve_shape
+
+        sh = resolve_shape(shape)
+        assert set(infos) == set(range(sh.n))
+        for i, info in infos.items():
+            nbs = [int(j) for j in sh.neighbours[i] if j >= 0]
+            allowed = {keys.state(j) for j in nbs} | {keys.alive(j) for j in nbs} | \
+                {keys.sense(i), keys.faces(i), keys.fault(i)}
+            assert set(info.subscriptions) == allowed, (i, info.subscriptions)
+            assert not any("*" in sub for sub in info.subscriptions)
+            heard_states = {k for k in info.received if k.endswith("/state")}
+            assert heard_states == {keys.state(j) for j in nbs}, (i, info.received)
+            assert info.dropped == 0
+    finally:
+        _stop(p)
+    assert module_processes(run["robot"]) == []
+
+
+def test_status_and_inject_change_a_held_robots_outcome(tmp_path):
+    # A line lit from the west: everyone agrees on west. Then module 4's sensor is made to
+    # read 0.98 toward north — not an outlier next to its 0.9-ish neighbours, and higher than
+    # every real reading — so the robot must swing to north.
+    p, run, out = _held_robot(tmp_path, "--shape", "line-5", "--light", "-1.5,0")
+    try:
+        robot = run["robot"]
+        keys = Keys(robot)
+        with open_session(ZenohOptions(mode="client", connect=(run["endpoint"],))) as s:
+            wait_for(lambda: {st.direction for st in query_states(s, keys).values()} == {2}
+                     and len(query_states(s, keys)) == 5, 60, "agreement on west")
+            r = amorph("status", "--robot", robot, "--connect", run["endpoint"])
+            assert r.stdout.count("west") == 5
+            assert amorph("status", "--robot", robot).returncode == 0  # found by robot id alone
+            r = amorph("inject", "--robot", robot, "sensor:1:stuck:0.98:north")
+            assert "injected sensor:1:stuck:0.98:3" in r.stdout
+            wait_for(lambda: {st.direction for st in query_states(s, keys).values()} == {3}, 60,
+                     "the robot to follow the injected reading north")
+            bad = amorph("inject", "--robot", robot, "sensor:9:nan", check=False)
+            assert bad.returncode == 2 and "no running module [9]" in bad.stderr
+    finally:
+        _stop(p)
+    assert p.returncode == 130 or p.returncode == 0
+    assert module_processes(run["robot"]) == []
+
+
+def test_ctrl_c_leaves_no_process(tmp_path):
+    p, run, out = _held_robot(tmp_path, "--shape", "square-3", "--light", "east")
+    wait_for(lambda: len(module_processes(run["robot"])) == 9, 60, "nine module processes")
+    p.send_signal(signal.SIGINT)
+    p.wait(timeout=30)
+    assert p.returncode == 130
+    assert "interrupted" in p.stderr.read()
+    wait_for(lambda: module_processes(run["robot"]) == [], 10, "no module process left")
+
+
+def test_crashed_module_is_reported_and_the_rest_stopped(tmp_path):
+    p, run, out = _held_robot(tmp_path, "--shape", "square-3", "--light", "east")
+    pids = wait_for(lambda: module_processes(run["robot"]) if len(module_processes(run["robot"])) == 9 else None,
+                    60, "nine module processes")
+    import os
+
+    victim = sorted(pids)[4]
+    os.kill(victim, signal.SIGKILL)
+    p.wait(timeout=60)
+    err = p.stderr.read()
+    assert p.returncode == 1, err
+    assert "exited with code -9" in err
+    wait_for(lambda: module_processes(run["robot"]) == [], 10, "no module process left")
+
+
+def test_timeout_reports_no_agreement(tmp_path):
+    out = tmp_path / "t"
+    r = runner.invoke(app, ["consensus", "--engine", "processes", "--shape", "line-6", "--light",
+                            unique_light("line-6"), "--period", 0.5, "--timeout", 0.3,
+                            "--no-live", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    s = read_json(out / "summary.json")
+    assert s["status"] == "timeout" and s["agreed"] is False and s["phase_t_min"] is None
+    assert not any(pid_alive(pid) for pid in s["pids"])
+
+
+def test_bad_endpoint_and_robot_id_exit_2(tmp_path):
+    for args, what in [(["--listen", "nonsense"], "--listen"), (["--robot", "a/b"], "--robot"),
+                       (["--spawn", "0-99"], "--spawn"),
+                       (["--zenoh-config", str(tmp_path / "none.json5")], "--zenoh-config")]:
+        r = runner.invoke(app, ["consensus", "--engine", "processes", "--shape", "L",
+                                "--out", str(tmp_path / "o"), *args])
+        assert r.exit_code == 2 and what in r.output, (args, r.output)
+    bad = tmp_path / "bad.json5"
+    bad.write_text("{ mode: 'router', nonsense_key: 1 }")
+    r = runner.invoke(app, ["consensus", "--engine", "processes", "--shape", "L", "--out",
+                            str(tmp_path / "o"), "--zenoh-config", str(bad)])
+    assert r.exit_code == 2 and "--zenoh-config" in r.output
