@@ -106,6 +106,7 @@ class ModuleNode:
         self.subscriptions: list[str] = []
         self.received: dict[str, int] = {}
         self.dropped = 0
+        self.missed = 0  # neighbours' state messages that never arrived (seq gaps)
         self._subs: dict[str, object] = {}
         self._nb_decls: dict[int, list] = {}
         self.faces: tuple[int, int, int, int] | None = None
@@ -204,6 +205,8 @@ class ModuleNode:
                 if msg.module != nid or nb is None:
                     raise WireError(f"state from {msg.module} on {nid}'s key")
                 if nb.latest is None or msg.seq >= nb.latest.seq:
+                    if nb.latest is not None and msg.seq > nb.latest.seq + 1:
+                        self.missed += msg.seq - nb.latest.seq - 1
                     nb.latest = msg
                 nb.by_round[msg.seq] = msg
                 if nb.alive is None:
@@ -323,7 +326,7 @@ class ModuleNode:
 
     def _on_info_query(self, query) -> None:
         info = InfoMsg(self.me, int(self.seq), tuple(self.subscriptions), dict(self.received),
-                       int(self.dropped), os.getpid())
+                       int(self.dropped), int(self.missed), os.getpid())
         query.reply(self.keys.info(self.me), info.to_wire())
 
     # ---- the loop -----------------------------------------------------------------------

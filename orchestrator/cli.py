@@ -375,8 +375,13 @@ def direction_scaling(
     trials: Annotated[int, typer.Option(min=1, max=1_000_000, help="Random robots per mode.")] = 5000,
     seed: SeedOpt = 0,
     outlier_margin: MarginOpt = DEFAULT_OUTLIER_MARGIN,
+    engine: Annotated[Engine, typer.Option(help="batch (both modes), or processes: every trial also as real module processes, asynchronous, beside the batch engine on the same trials.")] = Engine.batch,
+    max_modules: Annotated[Optional[int], typer.Option(min=2, max=2000, help="Largest random robot (default 150; 40 with --engine processes).")] = None,
+    period: Annotated[float, typer.Option(min=0.001, max=10.0, help="processes: seconds between a module's updates.")] = 0.05,
 ):
-    """Fig. 10: iterations to agree on a direction against graph diameter, sync and async."""
+    """Fig. 10: iterations to agree on a direction against graph diameter, sync and async.
+
+    With --engine processes, finished trials in OUT/trials are reused when repeated."""
     from orchestrator.experiments import direction_scaling as ds
     from orchestrator.experiments.common import line_label, write_json
 
@@ -385,10 +390,15 @@ def direction_scaling(
     except ValueError as exc:
         raise bad_input(f"--outlier-margin: {exc}") from None
     _out_dir(out)
+    top = max_modules or (40 if engine is Engine.processes else ds.SIZES[1])
     with _progress() as progress:
-        results = ds.run(trials, seed, params, progress=_tracked(progress))
+        results = ds.run(trials, seed, params, progress=_tracked(progress), engine=engine.value,
+                         sizes=(2, top), out=out, period=period)
     write_json(out / "results.json", results)
     ds.plot(results, out / "direction_scaling.png")
+    if engine is Engine.processes:
+        bf = results["batch_fits"]["async"]
+        say.print(f"batch async on the same trials: n = {line_label(bf['slope'], bf['intercept'], 'd')}")
     for mode in results["modes"]:
         f = results["fits"][mode]
         p = results["paper_fits"][mode]

@@ -56,6 +56,7 @@ class ProcessOptions:
     ready_timeout: float | None = None
     sense_interval: float = 0.5
     live: bool = False
+    until: str = "phase"  # "phase": agreed and ε < 5 %; "direction": agreed
 
 
 def new_robot_id() -> str:
@@ -90,8 +91,9 @@ class Observation:
 class Judge:
     """Decides, from observations only, when the run is done and what it measured."""
 
-    def __init__(self, config: ConsensusConfig):
+    def __init__(self, config: ConsensusConfig, until: str = "phase"):
         self.cfg = config
+        self.until = until
         self.sync = config.mode == "sync"
         self.nb = config.shape.neighbours
         self.agree_iter: float | None = None
@@ -120,6 +122,8 @@ class Judge:
                 if len(dirs) == 1 and 0 not in dirs:
                     if self.agree_iter is None:
                         self.agree_iter = r
+                    if self.until == "direction":
+                        return True
                     phases = np.array([msgs[i].phase for i in range(n)])
                     self.ratio = self._eps_ratio(obs, phases, dirs.pop())
                     if self.ratio < TARGET_RATIO and self.phase_iter is None:
@@ -134,6 +138,8 @@ class Judge:
         if len(dirs) == 1 and 0 not in dirs:
             if self.agree_iter is None:
                 self.agree_iter = mean_seq
+            if self.until == "direction":
+                return True
             self.ratio = self._eps_ratio(obs, np.array([m.phase for m in latest]), dirs.pop())
             if self.ratio < TARGET_RATIO and self.phase_iter is None:
                 self.phase_iter = mean_seq
@@ -205,7 +211,7 @@ def run_processes(config: ConsensusConfig, opts: ProcessOptions, out: Path,
     alive: set[int] = set()
     alive_lock = threading.Lock()
     obs = Observation(shape.n)
-    judge = Judge(config)
+    judge = Judge(config, opts.until)
     sync = config.mode == "sync"
     registry = registry_dir() / f"{robot}.json"
     extra: dict = {"robot": robot, "endpoint": listen[0]}

@@ -189,7 +189,8 @@ class FaultMsg(Message):
 @dataclass(frozen=True)
 class InfoMsg(Message):
     """A module's report of itself (its ``info`` queryable): what it subscribed to, what it
-    received from which key, and how many messages it dropped as invalid."""
+    received from which key, how many messages it dropped as invalid, and how many of its
+    neighbours' state messages never arrived (gaps in their ``seq``)."""
 
     TYPE: ClassVar[str] = "info"
     module: int
@@ -197,13 +198,14 @@ class InfoMsg(Message):
     subscriptions: tuple[str, ...]
     received: dict
     dropped: int
+    missed: int
     pid: int
 
     def to_wire(self) -> bytes:
         return msgpack.packb({"v": SCHEMA, "t": self.TYPE, "module": self.module, "seq": self.seq,
                               "subscriptions": list(self.subscriptions),
                               "received": dict(self.received), "dropped": self.dropped,
-                              "pid": self.pid}, use_bin_type=True)
+                              "missed": self.missed, "pid": self.pid}, use_bin_type=True)
 
     @classmethod
     def _check(cls, d):
@@ -216,6 +218,7 @@ class InfoMsg(Message):
         return dict(module=_num(d["module"], "module", **_ID), seq=_num(d["seq"], "seq", **_SEQ),
                     subscriptions=tuple(subs), received=rec,
                     dropped=_num(d["dropped"], "dropped", **_SEQ),
+                    missed=_num(d["missed"], "missed", **_SEQ),
                     pid=_num(d["pid"], "pid", lo=0, hi=2**31, integer=True))
 
 

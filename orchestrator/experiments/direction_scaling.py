@@ -56,52 +56,117 @@ def make_trial(rng: np.random.Generator, params: DirectionParams, sizes=SIZES,
     return Trial(shape, light, d, c, outlier)
 
 
-def run(trials: int, seed: int, params: DirectionParams | None = None,
-        modes=("sync", "async"), progress: Callable[[str, int, int], None] | None = None) -> dict:
-    """Run ``trials`` trials in each mode; returns the results dict written to results.json."""
-    params = params or DirectionParams()
-    seeds = np.random.SeedSequence(seed).spawn(trials + len(modes))
+def make_trials(trials: int, seed: int, params: DirectionParams, sizes=SIZES, progress=None) -> list[Trial]:
+    seeds = np.random.SeedSequence(seed).spawn(trials)
     made = []
     for t in range(trials):
-        made.append(make_trial(np.random.default_rng(seeds[t]), params))
+        made.append(make_trial(np.random.default_rng(seeds[t]), params, sizes))
         if progress and (t % 100 == 0 or t == trials - 1):
             progress("generate", t + 1, trials)
+    return made
+
+
+def _batch_rows(made: list[Trial], modes, params, seed: int, progress) -> list[dict]:
     fleet = Fleet.of([t.shape for t in made])
     reading = Reading.of(np.concatenate([t.direction for t in made]),
                          np.concatenate([t.confidence for t in made]))
-    expected = [expected_directions(t.direction, t.confidence, t.shape.neighbours,
-                                    params.outlier_margin) for t in made]
+    expected = [_expected(t, params) for t in made]
     max_iter = 4 * int(fleet.sizes.max()) + 20
-    rows, fits, correct = [], {}, {}
-    for k, mode in enumerate(modes):
+    rngs = np.random.SeedSequence([seed, 1]).spawn(len(modes))
+    rows = []
+    for mode, ss in zip(modes, rngs):
         cb = (lambda it, m=mode: progress(m, it, max_iter)) if progress else None
-        res = run_direction(fleet, reading, mode, params, np.random.default_rng(seeds[trials + k]),
-                            max_iter, cb)
+        res = run_direction(fleet, reading, mode, params, np.random.default_rng(ss), max_iter, cb)
         final = res.state.direction[fleet.starts]
-        ok = [bool(a) and int(f) in e for a, f, e in zip(res.agreed, final, expected)]
         for t, trial in enumerate(made):
-            rows.append({"trial": t, "mode": mode, "modules": trial.shape.n,
-                         "diameter": trial.shape.diameter,
-                         "iterations": int(res.iterations[t]) if res.agreed[t] else None,
-                         "correct": ok[t], "outlier": trial.outlier is not None,
-                         "light": [round(trial.light.x, 4), round(trial.light.y, 4)]})
-        agreed_rows = [r for r in rows if r["mode"] == mode and r["iterations"] is not None]
-        fits[mode] = linear_fit([r["diameter"] for r in agreed_rows],
-                                [r["iterations"] for r in agreed_rows])
-        correct[mode] = float(np.mean(ok)) if ok else math.nan
+            rows.append(_row(t, trial, "batch", mode, int(res.iterations[t]) if res.agreed[t] else None,
+                             bool(res.agreed[t]) and int(final[t]) in expected[t]))
         if progress:
             progress(mode, max_iter, max_iter)
-    return {
-        "experiment": "direction-scaling",
-        "seed": seed, "trials": trials, "modes": list(modes),
-        "outlier_margin": params.outlier_margin, "outlier_share": OUTLIER_SHARE,
-        "sizes": list(SIZES),
-        "trials_with_outlier": sum(t.outlier is not None for t in made),
-        "correct_fraction": float(np.mean([r["correct"] for r in rows])),
-        "correct_fraction_by_mode": correct,
-        "fits": fits, "paper_fits": PAPER_FITS,
-        "rows": rows,
-    }
+    return rows
+
+
+def _expected(trial: Trial, params) -> set[int]:
+    return expected_directions(trial.direction, trial.confidence, trial.shape.neighbours,
+                               params.outlier_margin)
+
+
+def _row(t, trial, engine, mode, iterations, correct) -> dict:
+    return {"trial": t, "engine": engine, "mode": mode, "modules": trial.shape.n,
+            "diameter": trial.shape.diameter, "iterations": iterations, "correct": correct,
+            "outlier": trial.outlier is not None,
+            "light": [round(trial.light.x, 4), round(trial.light.y, 4)]}
+
+
+def _process_rows(made: list[Trial], params, seed: int, out, period: float, progress) -> list[dict]:
+    """Each trial as real module processes (async), resumable: a trial whose summary is
+    already in ``out/trials`` is not run again."""
+    import json
+
+    from module_node.faults import SensorFault
+    from orchestrator.config import ConsensusConfig
+    from orchestrator.processes import ProcessOptions, run_processes
+
+    rows = []
+    for t, trial in enumerate(made):
+        tdir = out / "trials" / f"{t:05d}"
+        done = tdir / "summary.json"
+        if done.is_file():
+            summary = json.loads(done.read_text())
+        else:
+            faults = ()
+            if trial.outlier is not None:
+                faults = (SensorFault(trial.outlier, "stuck", 1.0, int(trial.direction[trial.outlier])),)
+            cfg = ConsensusConfig(shape=trial.shape, mode="async", light=trial.light, faults=faults,
+                                  seed=seed + t, params=params)
+            summary = run_processes(cfg, ProcessOptions(period=period, until="direction",
+                                                        timeout=60.0), tdir)
+        ok = bool(summary["agreed"]) and summary["agreed_direction"] in _expected(trial, params)
+        rows.append(_row(t, trial, "processes", "async", summary["direction_iterations"], ok))
+        if progress:
+            progress("processes", t + 1, len(made))
+    return rows
+
+
+def _fits(rows, engine, modes) -> dict:
+    fits = {}
+    for mode in modes:
+        ok = [r for r in rows if r["engine"] == engine and r["mode"] == mode and r["iterations"] is not None]
+        fits[mode] = linear_fit([r["diameter"] for r in ok], [r["iterations"] for r in ok])
+    return fits
+
+
+def run(trials: int, seed: int, params: DirectionParams | None = None,
+        modes=("sync", "async"), progress: Callable[[str, int, int], None] | None = None,
+        engine: str = "batch", sizes=SIZES, out=None, period: float = 0.05) -> dict:
+    """Run ``trials`` trials; returns the results dict written to results.json.
+
+    With ``engine="processes"`` every trial also runs as real module processes
+    (asynchronous) and ``fits`` are theirs; the batch engine's fits on the same trials
+    are in ``batch_fits``.
+    """
+    params = params or DirectionParams()
+    made = make_trials(trials, seed, params, sizes, progress)
+    rows = _batch_rows(made, modes, params, seed, progress)
+    result = {"experiment": "direction-scaling", "engine": engine, "seed": seed, "trials": trials,
+              "outlier_margin": params.outlier_margin, "outlier_share": OUTLIER_SHARE,
+              "sizes": list(sizes), "trials_with_outlier": sum(t.outlier is not None for t in made),
+              "paper_fits": PAPER_FITS}
+    if engine == "processes":
+        rows += _process_rows(made, params, seed, out, period, progress)
+        result["modes"] = ["async"]
+        result["fits"] = _fits(rows, "processes", ["async"])
+        result["batch_fits"] = _fits(rows, "batch", modes)
+        primary = [r for r in rows if r["engine"] == "processes"]
+    else:
+        result["modes"] = list(modes)
+        result["fits"] = _fits(rows, "batch", modes)
+        primary = rows
+    result["correct_fraction"] = float(np.mean([r["correct"] for r in primary]))
+    result["correct_fraction_by_mode"] = {
+        m: float(np.mean([r["correct"] for r in primary if r["mode"] == m])) for m in result["modes"]}
+    result["rows"] = rows
+    return result
 
 
 def plot(results: dict, path) -> None:
@@ -111,8 +176,14 @@ def plot(results: dict, path) -> None:
     fig, ax = plt.subplots(figsize=(7, 4.5))
     colours = {"sync": "tab:blue", "async": "tab:orange"}
     jitter = np.random.default_rng(0)
+    engine = results.get("engine", "batch")
+    if engine == "processes":
+        bf = results["batch_fits"]["async"]
+        ax.plot([0, 40], [bf["intercept"], bf["slope"] * 40 + bf["intercept"]], color="tab:green",
+                lw=1.5, label=f"batch async, same trials: n = {line_label(bf['slope'], bf['intercept'], 'd')}")
     for mode in results["modes"]:
-        rows = [r for r in results["rows"] if r["mode"] == mode and r["iterations"] is not None]
+        rows = [r for r in results["rows"] if r["mode"] == mode and r["iterations"] is not None
+                and r.get("engine", "batch") == engine]
         d = np.array([r["diameter"] for r in rows], float)
         n = np.array([r["iterations"] for r in rows], float)
         ax.scatter(d + jitter.uniform(-0.3, 0.3, len(d)), n, s=3, alpha=0.15, color=colours[mode])
@@ -125,7 +196,7 @@ def plot(results: dict, path) -> None:
                 label=f"paper {mode}: n = {line_label(p['slope'], p['intercept'], 'd')}")
     ax.set_xlabel("diameter d of the module graph")
     ax.set_ylabel("iterations n to agree")
-    ax.set_title(f"Direction agreement, {results['trials']} random robots per mode "
+    ax.set_title(f"Direction agreement ({engine}), {results['trials']} random robots per mode "
                  f"(correct: {results['correct_fraction']:.4f})")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
