@@ -108,6 +108,16 @@ class Judge:
         e = float(phase_error(phases, self.nb, offsets))
         return e / e0 if e0 > 0 else 0.0
 
+    def current_ratio(self, obs: Observation) -> float | None:
+        """ε/ε(0) of the latest phases, when every module holds one direction."""
+        n = self.cfg.shape.n
+        if len(obs.latest) < n or len(obs.first) < n:
+            return None
+        dirs = {obs.latest[i].direction for i in range(n)}
+        if len(dirs) != 1 or 0 in dirs:
+            return None
+        return self._eps_ratio(obs, np.array([obs.latest[i].phase for i in range(n)]), dirs.pop())
+
     def update(self, obs: Observation) -> bool:
         """Fold in what is new; True once agreed and ε/ε(0) < 5 %."""
         n = self.cfg.shape.n
@@ -187,7 +197,7 @@ def _summary(config: ConsensusConfig, obs: Observation, judge: Judge, extra: dic
         "agreed_direction": next(iter(dirs)) if agreed else None,
         "direction_iterations": (int(round(judge.agree_iter)) if agreed else None),
         "phase_t_min": int(round(judge.phase_iter)) if done else None,
-        "phase_error_ratio": judge.ratio,
+        "phase_error_ratio": judge.current_ratio(obs),  # of the final phases reported
         **extra,
     }
 
@@ -299,12 +309,20 @@ def run_processes(config: ConsensusConfig, opts: ProcessOptions, out: Path,
                 if done_at is None and judge.update(obs):
                     done_at = time.monotonic()
                     status = "converged" + (f", holding {opts.hold:g} s" if opts.hold else "")
+                elif done_at is not None:
+                    judge.ratio = judge.current_ratio(obs)  # the hold goes on: keep ε current
                 _check_children(group)
                 if on_tick:
                     on_tick(obs, judge, status)
                 now = time.monotonic()
                 if done_at is not None and now - done_at >= opts.hold:
-                    break
+                    # Stop on a consistent picture: the latest phases (those reported as
+                    # final) must themselves be within 5 %; in sync mode they can straddle
+                    # two rounds for a moment.
+                    r = judge.ratio if done_at == now else judge.current_ratio(obs)
+                    if opts.until == "direction" or (r is not None and r < TARGET_RATIO) \
+                            or now - done_at >= opts.hold + 2.0:
+                        break
                 if done_at is None and now > deadline:
                     status = "timed out"
                     break

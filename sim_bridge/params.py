@@ -1,0 +1,105 @@
+"""Every physical parameter of the simulated robot, in one place (SI units: m, kg, s, N).
+
+The module is the hardware's (paper §III-A, Fig. 2; §V-A): four telescoping links 16 cm long
+when contracted, joined at four compliant corner nodes; each link is two linear actuators
+back to back, at most 2.3 cm/s. In the simulation:
+
+* **Link** — one multibody: its base is the actuator housing (a box that rests on the
+  ground); at each end an actuated prismatic joint along the link (the actuator, 0…L), then
+  a *free* vertical prismatic joint, then the rod tip. The free vertical joint lets every
+  part carry its own weight on its own contacts; without it the rigid frame shares the
+  ground's normal force arbitrarily and "the lighter part slides" no longer holds.
+* **Node** — a box foot (it cannot roll: a rolling node just rocks the module back and
+  forth), carried by the rod tip of one of the links that meet there.
+* **Corner** — a fixed constraint between every other rod tip at a node and the node, with
+  a force limit: it keeps the square square and pulls it back, yielding above the limit.
+* **Shared edge** — one link with doubled mass (paper §IV-A): the masses of a link and of a
+  node are multiplied by the number of modules that own it, so every module weighs the same.
+* **Actuation** — position control at most ``vmax`` with force limit ``actuator_force``.
+
+Override any field from a JSON file with ``--params FILE`` (``{"ground_friction": 0.3}``).
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, fields, replace
+from pathlib import Path
+
+
+@dataclass(frozen=True)
+class BodyParams:
+    side: float = 0.16  # link length when contracted: node centre to node centre
+    max_extension: float = 0.06  # L: each actuator extends 0…L
+    vmax: float = 0.023  # actuator speed limit (hardware: 2.3 cm/s)
+    actuator_force: float = 20.0
+    corner_force: float = 50.0  # corner constraint force limit (the compliance)
+    node_half: tuple[float, float, float] = (0.015, 0.015, 0.01)  # box foot
+    housing_half: tuple[float, float, float] = (0.05, 0.01, 0.01)  # along, across, height
+    rod_half: float = 0.005  # rods carry no collision shape; this sets their inertia
+    node_mass: float = 0.03  # per module owning the node
+    housing_mass: float = 0.06  # per module owning the link
+    rod_mass: float = 0.02  # each moving actuator end, per owning module
+    ground_friction: float = 0.6  # Bullet multiplies it by the robot's (1.0)
+    robot_friction: float = 1.0
+    dt: float = 1.0 / 120.0  # physics step
+    solver_iterations: int = 10
+    non_contact_inner_iterations: int = 4  # joint/constraint sub-iterations: keep ≥ 4
+    tick: float = 0.05  # sim seconds between setpoint updates (the clock's tick)
+    gravity: float = 9.81
+
+    def __post_init__(self):
+        for f in fields(self):
+            v = getattr(self, f.name)
+            vals = v if isinstance(v, tuple) else (v,)
+            if not all(isinstance(x, (int, float)) and math.isfinite(x) and x > 0 for x in vals):
+                raise ValueError(f"body parameter {f.name} must be positive and finite, got {v!r}")
+        if self.max_extension >= self.side:
+            raise ValueError("max_extension must be shorter than the link")
+        steps = self.tick / self.dt
+        if abs(steps - round(steps)) > 1e-6:
+            raise ValueError(f"tick ({self.tick}) must be a whole number of steps dt ({self.dt})")
+
+    @property
+    def steps_per_tick(self) -> int:
+        return int(round(self.tick / self.dt))
+
+    @property
+    def cycle_seconds(self) -> float:
+        """The gait's period when its peak actuator speed λω equals vmax: 4L/vmax."""
+        return 4.0 * self.max_extension / self.vmax
+
+    @property
+    def omega(self) -> float:
+        return 2.0 * math.pi / self.cycle_seconds
+
+    @property
+    def module_mass(self) -> float:
+        return 4 * self.node_mass + 4 * (self.housing_mass + 2 * self.rod_mass)
+
+    def with_friction(self, mu: float | None) -> "BodyParams":
+        return self if mu is None else replace(self, ground_friction=mu)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def load_params(path: Path | None) -> BodyParams:
+    """Defaults, overridden by the fields of a JSON file; ValueError naming a bad field."""
+    if path is None:
+        return BodyParams()
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"{path}: cannot read JSON ({exc})") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: expected a JSON object of parameter names to values")
+    known = {f.name for f in fields(BodyParams)}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ValueError(f"{path}: unknown parameter(s) {unknown}; known: {sorted(known)}")
+    data = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
+    try:
+        return replace(BodyParams(), **data)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{path}: {exc}") from None

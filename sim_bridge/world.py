@@ -1,0 +1,255 @@
+"""The simulated robot in a PyBullet world (see :mod:`sim_bridge.params` for the model).
+
+:class:`World` is handed a PyBullet client id (the handle is given, never owned) and a
+shape; it builds the bodies, takes each module's eight actuator setpoints, steps, and
+reports where every module's nodes, faces and centre are. It knows nothing of zenoh: the
+bridge process and in-process experiments both drive it.
+
+Geometry: module (row r, col c) has its centre at (c·side, −r·side); nodes sit on the grid
+points around it. Node (i, j) is at ((i − ½)·side, (j − ½)·side): module (r, c) has nodes
+(c, −r), (c+1, −r), (c, −r+1), (c+1, −r+1). Its link 1 (east) is the vertical link at i = c+1,
+link 2 (west) at i = c, link 3 (north) the horizontal one at j = −r+1, link 4 (south) at j = −r.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pybullet as pb
+
+from module_node.core.gait import ACTUATORS
+from module_node.shapes import Shape
+from sim_bridge.params import BodyParams
+
+GROUND_GROUP, ROBOT_GROUP = 2, 1
+
+
+def module_links(row: int, col: int) -> dict[int, tuple]:
+    """Link key of each of the module's four links (keyed by link number 1-4)."""
+    i, j = col, -row
+    return {1: ("v", i + 1, j), 2: ("v", i, j), 3: ("h", i, j + 1), 4: ("h", i, j)}
+
+
+def link_nodes(key) -> tuple[tuple[int, int], tuple[int, int]]:
+    """(end 0 node, end 1 node): west→east for horizontal links, south→north for vertical."""
+    kind, i, j = key
+    return ((i, j), (i + 1, j)) if kind == "h" else ((i, j), (i, j + 1))
+
+
+def end_of(toward: int) -> int:
+    """Which end of a link lies toward direction ``toward``: east/north = 1, west/south = 0."""
+    return 1 if toward in (1, 3) else 0
+
+
+class World:
+    """A robot of ``shape`` on flat ground in PyBullet client ``client``."""
+
+    def __init__(self, client: int, shape: Shape, params: BodyParams):
+        self.c = client
+        self.shape = shape
+        self.p = params
+        self.t = 0.0
+        self._build()
+
+    # ---- building -----------------------------------------------------------------------
+    def _build(self) -> None:
+        c, P = self.c, self.p
+        pb.resetSimulation(physicsClientId=c)
+        pb.setGravity(0, 0, -P.gravity, physicsClientId=c)
+        pb.setPhysicsEngineParameter(fixedTimeStep=P.dt, numSolverIterations=P.solver_iterations,
+                                     numNonContactInnerIterations=P.non_contact_inner_iterations,
+                                     deterministicOverlappingPairs=1, physicsClientId=c)
+        plane = pb.createCollisionShape(pb.GEOM_PLANE, physicsClientId=c)
+        self.ground = pb.createMultiBody(0, plane, physicsClientId=c)
+        pb.changeDynamics(self.ground, -1, lateralFriction=P.ground_friction, physicsClientId=c)
+        pb.setCollisionFilterGroupMask(self.ground, -1, GROUND_GROUP, ROBOT_GROUP, physicsClientId=c)
+
+        owners: dict[tuple, list[tuple[int, int]]] = {}  # link key -> [(module, link number)]
+        node_owners: dict[tuple[int, int], int] = {}
+        for m, (r, col) in enumerate(self.shape.cells):
+            for k, key in module_links(r, col).items():
+                owners.setdefault(key, []).append((m, k))
+            for n in ((col, -r), (col + 1, -r), (col, -r + 1), (col + 1, -r + 1)):
+                node_owners[n] = node_owners.get(n, 0) + 1
+        self.link_keys = sorted(owners)
+        self.owners = owners
+        ends: dict[tuple[int, int], list[tuple[tuple, int]]] = {}
+        for key in self.link_keys:
+            for e, n in enumerate(link_nodes(key)):
+                ends.setdefault(n, []).append((key, e))
+        self.node_keys = sorted(ends)
+        foot_of = {n: lst[0] for n, lst in ends.items()}  # the link end that carries the node
+
+        node_shape = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=P.node_half, physicsClientId=c)
+        housing_shape = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=P.housing_half, physicsClientId=c)
+        z0 = P.housing_half[2]
+        self.bodies: dict[tuple, int] = {}
+        self.node_at: dict[tuple[int, int], tuple[int, int]] = {}  # node -> (body, link index)
+        orientations = {}
+        for key in self.link_keys:
+            kind = key[0]
+            n_own = len(owners[key])
+            na, nb = link_nodes(key)
+            pa, pb_ = self._node_xy0(na), self._node_xy0(nb)
+            orn = pb.getQuaternionFromEuler([0, 0, 0.0 if kind == "h" else math.pi / 2])
+            masses, shapes, positions, parents, types, axes = [], [], [], [], [], []
+            for e, n in ((0, na), (1, nb)):
+                sign = -1.0 if e == 0 else 1.0
+                foot = foot_of[n] == (key, e)
+                tip_mass = P.rod_mass * n_own * 0.5 + (P.node_mass * node_owners[n] if foot else 0.0)
+                # slide (actuated, along the link), then lift (free, vertical), then the tip
+                masses += [0.5 * P.rod_mass * n_own, tip_mass]
+                shapes += [-1, node_shape if foot else -1]
+                positions += [[sign * P.side / 2, 0, 0], [0, 0, 0]]
+                parents += [0, len(masses) - 1]
+                types += [pb.JOINT_PRISMATIC, pb.JOINT_PRISMATIC]
+                axes += [[sign, 0, 0], [0, 0, 1]]
+            nl = len(masses)
+            body = pb.createMultiBody(
+                P.housing_mass * n_own, housing_shape,
+                basePosition=[*(0.5 * (pa + pb_)), z0], baseOrientation=orn,
+                linkMasses=masses, linkCollisionShapeIndices=shapes,
+                linkVisualShapeIndices=[-1] * nl, linkPositions=positions,
+                linkOrientations=[[0, 0, 0, 1]] * nl,
+                linkInertialFramePositions=[[0, 0, 0]] * nl,
+                linkInertialFrameOrientations=[[0, 0, 0, 1]] * nl,
+                linkParentIndices=parents, linkJointTypes=types, linkJointAxis=axes,
+                physicsClientId=c)
+            pb.changeDynamics(body, -1, lateralFriction=P.robot_friction, physicsClientId=c)
+            pb.setCollisionFilterGroupMask(body, -1, ROBOT_GROUP, GROUND_GROUP, physicsClientId=c)
+            inertia = (2 * P.rod_half) ** 2 / 6
+            for li in range(nl):
+                if shapes[li] < 0:  # no collision shape: give the rods a small cube's inertia
+                    pb.changeDynamics(body, li, localInertiaDiagonal=[masses[li] * inertia] * 3,
+                                      physicsClientId=c)
+            for e, n in ((0, na), (1, nb)):
+                slide, tip = 2 * e, 2 * e + 1
+                if foot_of[n] == (key, e):
+                    self.node_at[n] = (body, tip)
+                    pb.changeDynamics(body, tip, lateralFriction=P.robot_friction, physicsClientId=c)
+                    pb.setCollisionFilterGroupMask(body, tip, ROBOT_GROUP, GROUND_GROUP, physicsClientId=c)
+                pb.setJointMotorControl2(body, tip, pb.VELOCITY_CONTROL, force=0, physicsClientId=c)
+                pb.changeDynamics(body, slide, jointLowerLimit=0.0, jointUpperLimit=P.max_extension,
+                                  physicsClientId=c)
+                # maxVelocity can only be set here; later array commands keep it.
+                pb.setJointMotorControl2(body, slide, pb.POSITION_CONTROL, targetPosition=0.0,
+                                         force=P.actuator_force, maxVelocity=P.vmax, physicsClientId=c)
+            self.bodies[key] = body
+            orientations[key] = orn
+        for n, lst in ends.items():  # corners: tie every other rod tip at a node to it
+            nbody, nlink = self.node_at[n]
+            node_orn = orientations[foot_of[n][0]]
+            for key, e in lst:
+                if (key, e) == foot_of[n]:
+                    continue
+                rel = pb.multiplyTransforms([0, 0, 0], pb.invertTransform([0, 0, 0], node_orn)[1],
+                                            [0, 0, 0], orientations[key])[1]
+                cid = pb.createConstraint(self.bodies[key], 2 * e + 1, nbody, nlink, pb.JOINT_FIXED,
+                                          [0, 0, 0], [0, 0, 0], [0, 0, 0],
+                                          parentFrameOrientation=[0, 0, 0, 1],
+                                          childFrameOrientation=rel, physicsClientId=c)
+                pb.changeConstraint(cid, maxForce=P.corner_force, physicsClientId=c)
+        self._command_tables()
+        self.targets = np.zeros((len(self.link_keys), 2))
+
+    def _node_xy0(self, n) -> np.ndarray:
+        return (np.array(n, float) - 0.5) * self.p.side
+
+    def _command_tables(self) -> None:
+        """Which module setpoint (module, actuator index) drives which (link, end)."""
+        index = {k: i for i, k in enumerate(self.link_keys)}
+        rows = []  # (link index, end, module, actuator index)
+        for m, (r, col) in enumerate(self.shape.cells):
+            links = module_links(r, col)
+            for a, (li, toward) in enumerate(ACTUATORS):
+                rows.append((index[links[li]], end_of(toward), m, a))
+        self._rows = np.array(rows, dtype=np.int64)
+        self._count = np.zeros((len(self.link_keys), 2))
+        np.add.at(self._count, (self._rows[:, 0], self._rows[:, 1]), 1.0)
+        # Module m's node indices in the order SW, SE, NE, NW (for its outline and faces).
+        nidx = {n: i for i, n in enumerate(self.node_keys)}
+        self.module_nodes = np.array([[nidx[(col, -r)], nidx[(col + 1, -r)], nidx[(col + 1, -r + 1)],
+                                       nidx[(col, -r + 1)]] for r, col in self.shape.cells])
+
+    # ---- driving ------------------------------------------------------------------------
+    def set_setpoints(self, setpoints: np.ndarray, active: np.ndarray | None = None) -> None:
+        """Command every actuator. ``setpoints`` (N, 8), order ``ACTUATORS``.
+
+        Where two modules drive one shared link end, the end gets the mean of their
+        setpoints (coordinated modules agree, so the mean changes nothing). ``active`` (N,)
+        False for a module that gives no setpoints (dead): it drives nothing, and an end
+        nobody drives holds where it is.
+        """
+        sp = np.clip(np.asarray(setpoints, float), 0.0, self.p.max_extension)
+        rows = self._rows
+        weight = np.ones(len(rows)) if active is None else np.asarray(active, float)[rows[:, 2]]
+        acc = np.zeros_like(self._count)
+        cnt = np.zeros_like(self._count)
+        np.add.at(acc, (rows[:, 0], rows[:, 1]), sp[rows[:, 2], rows[:, 3]] * weight)
+        np.add.at(cnt, (rows[:, 0], rows[:, 1]), weight)
+        self.targets = np.where(cnt > 0, acc / np.maximum(cnt, 1e-12), self.targets)
+        for li, key in enumerate(self.link_keys):
+            pb.setJointMotorControlArray(self.bodies[key], [0, 2], pb.POSITION_CONTROL,
+                                         targetPositions=list(self.targets[li]),
+                                         forces=[self.p.actuator_force] * 2,
+                                         positionGains=[1.0, 1.0], physicsClientId=self.c)
+
+    def step(self, steps: int = 1) -> None:
+        for _ in range(steps):
+            pb.stepSimulation(physicsClientId=self.c)
+        self.t += steps * self.p.dt
+
+    # ---- reading ------------------------------------------------------------------------
+    def node_xy(self) -> np.ndarray:
+        """(nodes, 2) positions of every node, in ``node_keys`` order."""
+        out = np.empty((len(self.node_keys), 2))
+        for i, n in enumerate(self.node_keys):
+            body, link = self.node_at[n]
+            out[i] = pb.getLinkState(body, link, physicsClientId=self.c)[4][:2]
+        return out
+
+    def module_outlines(self, node_xy: np.ndarray | None = None) -> np.ndarray:
+        """(N, 4, 2) corners of each module: SW, SE, NE, NW."""
+        xy = self.node_xy() if node_xy is None else node_xy
+        return xy[self.module_nodes]
+
+    def module_poses(self, node_xy: np.ndarray | None = None) -> np.ndarray:
+        """(N, 3) centre x, y and yaw of each module (yaw from its south and north links)."""
+        q = self.module_outlines(node_xy)
+        centre = q.mean(axis=1)
+        along = (q[:, 1] - q[:, 0]) + (q[:, 2] - q[:, 3])
+        yaw = np.arctan2(along[:, 1], along[:, 0])
+        return np.column_stack([centre, yaw])
+
+    def faces(self, node_xy: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Face centres and outward unit normals (N, 4, 2), faces in slot order E, W, N, S,
+        in module units (side = 1) so the light field of :mod:`module_node.sensing` applies."""
+        q = self.module_outlines(node_xy) / self.p.side
+        sw, se, ne, nw = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+        centres = np.stack([(se + ne) / 2, (sw + nw) / 2, (nw + ne) / 2, (sw + se) / 2], axis=1)
+        middle = q.mean(axis=1)[:, None, :]
+        normals = centres - middle
+        normals /= np.maximum(np.linalg.norm(normals, axis=-1, keepdims=True), 1e-12)
+        return centres, normals
+
+    def centroid(self, node_xy: np.ndarray | None = None) -> np.ndarray:
+        """The robot's centroid: the mean of its module centres (metres)."""
+        return self.module_poses(node_xy)[:, :2].mean(axis=0)
+
+    def state_vector(self) -> np.ndarray:
+        """Every body pose and actuator position (for determinism checks)."""
+        out = []
+        for key in self.link_keys:
+            pos, orn = pb.getBasePositionAndOrientation(self.bodies[key], physicsClientId=self.c)
+            out += [*pos, *orn]
+            out += [s[0] for s in pb.getJointStates(self.bodies[key], [0, 1, 2, 3], physicsClientId=self.c)]
+        return np.array(out)
+
+
+def connect(gui: bool = False) -> int:
+    """A new PyBullet client: DIRECT unless ``gui`` (which needs a display)."""
+    return pb.connect(pb.GUI if gui else pb.DIRECT)
+
+
+def disconnect(client: int) -> None:
+    pb.disconnect(physicsClientId=client)
