@@ -54,6 +54,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--phases", default="coordinated", choices=PHASE_SCHEMES)
     ap.add_argument("--initial-phase", type=float)
     ap.add_argument("--fault", action="append", default=[], help="sensor fault spec at start (repeatable)")
+    ap.add_argument("--clocked", action="store_true",
+                    help="follow the sim clock: a round every --round-ticks ticks, setpoints every tick")
+    ap.add_argument("--round-ticks", type=int, default=1)
+    ap.add_argument("--gait-l", type=float, default=0.06, help="maximal actuator extension L (m)")
+    ap.add_argument("--cycle-seconds", type=float, default=4 * 0.06 / 0.023, help="gait period (s)")
     return ap
 
 
@@ -69,7 +74,9 @@ def config_from_args(args) -> NodeConfig:
                       period=args.period, jitter=args.jitter, seed=args.seed,
                       params=DirectionParams(outlier_margin=args.outlier_margin), phases=args.phases,
                       initial_phase=args.initial_phase,
-                      faults=tuple(parse_fault(f) for f in args.fault), **extra)
+                      faults=tuple(parse_fault(f) for f in args.fault), clocked=args.clocked,
+                      round_ticks=args.round_ticks, gait_L=args.gait_l,
+                      cycle_seconds=args.cycle_seconds, **extra)
 
 
 def main(argv=None) -> int:

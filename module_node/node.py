@@ -31,14 +31,14 @@ import zenoh
 
 from module_node.core import (
     DirectionParams, NeighbourOffers, Reading, default_alpha, desired_offsets,
-    direction_update, initial_direction_state, phase_update,
+    direction_update, initial_direction_state, phase_update, setpoints,
 )
 from module_node.faults import FaultSpecError, SensorFault, apply_sensor_fault, parse_fault
 from module_node.sensing import STEP, perceive
 from module_node.transport import ZenohOptions, open_session
 from module_node.wire.keys import Keys
 from module_node.wire.messages import (
-    FacesMsg, FaultMsg, InfoMsg, SenseMsg, StateMsg, WireError,
+    ActMsg, ClockMsg, FacesMsg, FaultMsg, InfoMsg, SenseMsg, StateMsg, WireError,
 )
 
 PHASE_SCHEMES = ("coordinated", "synchronized", "random")
@@ -66,6 +66,10 @@ class NodeConfig:
     sensor_step: float = STEP
     neighbour_grace: float = 10.0  # a face-neighbour never seen alive this long is absent
     republish: float = 1.0  # a blocked sync module re-sends its state this often
+    clocked: bool = False  # rounds follow the sim clock's ticks, and setpoints go out per tick
+    round_ticks: int = 1  # clocked: ticks between rounds (async: the mean)
+    gait_L: float = 0.06  # maximal actuator extension L (m)
+    cycle_seconds: float = 4 * 0.06 / 0.023  # gait period 2π/ω: peak speed λω at vmax
 
     def __post_init__(self):
         if self.mode not in ("sync", "async"):
@@ -78,6 +82,10 @@ class NodeConfig:
             raise ValueError(f"jitter must be in [0, 1), got {self.jitter!r}")
         if not 0 < self.alpha <= 1:  # 1 only for a lone module, where α multiplies nothing
             raise ValueError(f"alpha must be in (0, 1], got {self.alpha!r}")
+        if self.round_ticks < 1:
+            raise ValueError(f"round_ticks must be ≥ 1, got {self.round_ticks!r}")
+        if not (self.gait_L > 0 and self.cycle_seconds > 0):
+            raise ValueError("gait_L and cycle_seconds must be > 0")
 
 
 class _Neighbour:
@@ -125,6 +133,8 @@ class ModuleNode:
         self._next_async = None
         self._latest_wire: bytes | None = None
         self._parent = os.getppid()
+        self.tick: ClockMsg | None = None  # clocked: the tick waiting for our setpoints
+        self._next_round_tick = config.round_ticks
 
     # ---- set-up -------------------------------------------------------------------------
     def declare(self) -> None:
@@ -136,6 +146,11 @@ class ModuleNode:
         for key, kind in ((k.sense(self.me), "sense"), (k.faces(self.me), "faces"),
                           (k.fault(self.me), "fault")):
             self._subscribe(key, kind)
+        if self.cfg.clocked:
+            self._subscribe(k.clock(), "clock")
+            self.pub_act = self.session.declare_publisher(
+                k.act(self.me), reliability=zenoh.Reliability.RELIABLE,
+                congestion_control=zenoh.CongestionControl.BLOCK)
         self._subs["q:state"] = self.session.declare_queryable(k.state(self.me), self._on_state_query)
         self._subs["q:info"] = self.session.declare_queryable(k.info(self.me), self._on_info_query)
         if self.cfg.faces is not None:
@@ -222,6 +237,8 @@ class ModuleNode:
                 if msg.module != self.me:
                     raise WireError(f"faces for {msg.module} on my key")
                 self._set_faces(msg.faces)
+            elif kind == "clock":
+                self.tick = ClockMsg.from_wire(payload)
             elif kind == "fault":
                 msg = FaultMsg.from_wire(payload)
                 try:
@@ -302,12 +319,18 @@ class ModuleNode:
         self._publish()
         return True
 
-    def _async_step(self, now: float) -> None:
-        msgs = {nb.id: nb.latest for nb in self._present(now) if nb.latest is not None}
-        self._update(msgs)
+    def _async_step(self, now: float) -> bool:
+        """An update from the latest values held. Not before every present neighbour has
+        been heard once: a module that judged its own reading before knowing its
+        neighbours' could not tell that it is an outlier (§IV-B rule 1)."""
+        present = self._present(now)
+        if any(nb.latest is None for nb in present):
+            return False
+        self._update({nb.id: nb.latest for nb in present})
         for nb in self.neighbours.values():
             nb.by_round.clear()
         self._publish()
+        return True
 
     def _publish(self) -> None:
         ok = self.reading.valid()[0]
@@ -335,8 +358,8 @@ class ModuleNode:
         blocked = False  # sync: waiting at the barrier; any message may release it
         while not stop.is_set():
             now = time.monotonic()
-            if self.state is None:
-                wait = 0.25
+            if self.state is None or cfg.clocked:
+                wait = 0.25  # a message (a tick, a neighbour's state) wakes us sooner
             elif cfg.mode == "sync":
                 due = self._last_step + cfg.period
                 wait = min(0.25, self._last_publish + cfg.republish - now) if blocked and now >= due \
@@ -356,6 +379,9 @@ class ModuleNode:
             if os.getppid() != self._parent:
                 break  # whoever launched us is gone: nobody will stop us, so stop now
             now = time.monotonic()
+            if cfg.clocked:
+                self._clocked_step(now)
+                continue
             if self.state is None:
                 if self.reading is not None and self.faces is not None:
                     self._start()
@@ -369,8 +395,35 @@ class ModuleNode:
                     elif now - self._last_publish >= cfg.republish:
                         self._publish()  # a neighbour that restarted may have missed it
             elif now >= self._next_async:
-                self._async_step(now)
-                self._next_async = now + cfg.period * (1.0 + cfg.jitter * self.rng.uniform(-1, 1))
+                if self._async_step(now):
+                    self._next_async = now + cfg.period * (1.0 + cfg.jitter * self.rng.uniform(-1, 1))
+                else:  # not every neighbour heard yet: look again shortly
+                    self._next_async = now + min(cfg.period, 0.01)
+
+    def _clocked_step(self, now: float) -> None:
+        """On a sim tick: a round if one is due (sync: once the barrier is met), then this
+        tick's setpoints. The bridge waits for them, so sim time follows the slowest module."""
+        tick = self.tick
+        if tick is None:
+            return
+        if self.state is None:
+            if self.reading is None or self.faces is None:
+                return
+            self._start()
+        if tick.tick > 0 and tick.tick >= self._next_round_tick:
+            if self.cfg.mode == "sync":
+                if not self._try_sync_step(now):
+                    return  # wait for the neighbours' previous round
+                self._next_round_tick = tick.tick + self.cfg.round_ticks
+            elif self._async_step(now):
+                spread = self.cfg.round_ticks * (1.0 + self.cfg.jitter * self.rng.uniform(-1, 1))
+                self._next_round_tick = tick.tick + max(1, int(round(spread)))
+        d = int(self.state.direction[0])
+        theta = 2.0 * math.pi * tick.time / self.cfg.cycle_seconds
+        sp = setpoints(theta, self.phase, d, self.cfg.gait_L)
+        self.pub_act.put(ActMsg(self.me, tick.tick, tuple(float(x) for x in sp), d,
+                                float(self.phase)).to_wire())
+        self.tick = None
 
     def wake(self) -> None:
         self.inbox.put(("stop", None, None, None))

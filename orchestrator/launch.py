@@ -29,6 +29,9 @@ class ModuleLaunch:
     lease_ms: int = 1000
     zenoh_config: Path | None = None
     prefix: tuple[str, ...] = ()  # e.g. ("ip", "netns", "exec", "hostB")
+    clocked: bool = False
+    gait_L: float = 0.06
+    cycle_seconds: float = 4 * 0.06 / 0.023
     extra: tuple[str, ...] = ()
 
     def command(self, shape: Shape, module: int, faults: tuple[SensorFault, ...] = ()) -> list[str]:
@@ -45,6 +48,8 @@ class ModuleLaunch:
         for f in faults:
             if f.module == module:
                 cmd += ["--fault", f.spec()]
+        if self.clocked:
+            cmd += ["--clocked", "--gait-l", repr(self.gait_L), "--cycle-seconds", repr(self.cycle_seconds)]
         return cmd + list(self.extra)
 
 

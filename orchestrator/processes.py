@@ -202,6 +202,117 @@ def _summary(config: ConsensusConfig, obs: Observation, judge: Judge, extra: dic
     }
 
 
+class Host:
+    """The orchestrator's side of a run: the hosting zenoh session (router), its liveliness
+    token, what it observes (states, liveliness), ``run.json`` and the registry entry, and
+    the child processes. Leaving the context stops every child and releases everything."""
+
+    def __init__(self, robot: str | None, listen: tuple[str, ...], connect: tuple[str, ...],
+                 zenoh_config: Path | None, out: Path, n: int, sync: bool):
+        self.robot = robot or new_robot_id()
+        self.keys = Keys(self.robot)
+        self.listen = listen or (f"tcp/127.0.0.1:{free_tcp_port()}",)
+        self.zopts = ZenohOptions(mode="router", listen=self.listen, connect=connect,
+                                  config_file=zenoh_config)
+        self.connect_for_children = tuple(e.replace("0.0.0.0", "127.0.0.1") for e in self.listen)
+        self.out, self.n, self.sync = out, n, sync
+        self.obs = Observation(n)
+        self.group = ProcessGroup(out / "logs")
+        self.inbox: queue.SimpleQueue = queue.SimpleQueue()
+        self.alive: set = set()
+        self._lock = threading.Lock()
+        self.registry: Path | None = registry_dir() / f"{self.robot}.json"
+        self.started = time.monotonic()
+        self._decls: list = []
+
+    def __enter__(self) -> "Host":
+        self.session = open_session(self.zopts)
+        try:
+            k, s = self.keys, self.session
+            self._decls = [
+                s.liveliness().declare_token(k.alive(ORCHESTRATOR)),
+                s.liveliness().declare_subscriber(k.all_alive(), self._on_alive, history=True),
+                s.declare_subscriber(k.all_states(), lambda smp: self.inbox.put(smp.payload.to_bytes())),
+            ]
+            self.group.__enter__()
+        except BaseException:
+            self.session.close()
+            raise
+        return self
+
+    def __exit__(self, *exc) -> bool:
+        try:
+            self.group.stop()
+            for d in self._decls:
+                d.undeclare()
+            self.session.close()
+        finally:
+            if self.registry is not None:
+                self.registry.unlink(missing_ok=True)
+        return False
+
+    def _on_alive(self, sample) -> None:
+        try:
+            p = parse_key(str(sample.key_expr))
+        except ValueError:
+            return
+        who = p.module if p.module is not None else p.name
+        with self._lock:
+            (self.alive.add if sample.kind == zenoh.SampleKind.PUT else self.alive.discard)(who)
+
+    def announce(self, info: dict, run_msg: RunMsg | None = None) -> None:
+        """Write ``run.json`` (and the registry entry); answer the ``run`` queryable."""
+        info = {"robot": self.robot, "endpoint": self.listen[0], "endpoints": list(self.listen),
+                "pid": os.getpid(), **info, "out": str(self.out.resolve())}
+        write_json(self.out / "run.json", info)
+        try:
+            write_json(self.registry, info)
+        except OSError:
+            self.registry = None
+        if run_msg is not None:
+            wire, key = run_msg.to_wire(), self.keys.run()
+            self._decls.append(self.session.declare_queryable(key, lambda q: q.reply(key, wire)))
+
+    def wait_ready(self, expected: set, timeout: float) -> float:
+        """Block until every liveliness name in ``expected`` is seen; seconds taken."""
+        deadline = time.monotonic() + timeout
+        while True:
+            with self._lock:
+                missing = expected - self.alive
+            if not missing:
+                return round(time.monotonic() - self.started, 3)
+            self.check_children()
+            if time.monotonic() > deadline:
+                raise RunFailed(f"{sorted(missing, key=str)} did not come up within {timeout:.0f} s")
+            time.sleep(0.02)
+
+    def drain(self, timeout: float) -> None:
+        """Fold the state messages that came in (waiting up to ``timeout`` for the first)."""
+        try:
+            payload = self.inbox.get(timeout=timeout) if timeout > 0 else self.inbox.get_nowait()
+        except queue.Empty:
+            return
+        while payload is not None:
+            try:
+                self.obs.add(StateMsg.from_wire(payload), self.sync)
+            except WireError:
+                self.obs.dropped += 1
+            try:
+                payload = self.inbox.get_nowait()
+            except queue.Empty:
+                payload = None
+
+    def check_children(self) -> None:
+        _check_children(self.group)
+
+    def pids(self) -> list[int | None]:
+        return [self.group.children[i].proc.pid if i in self.group.children else None
+                for i in range(self.n)]
+
+    def dropped(self) -> int:
+        return self.obs.dropped + _module_drops(self.session, self.keys, self.n)
+
+
 def run_processes(config: ConsensusConfig, opts: ProcessOptions, out: Path,
                   on_tick=None) -> dict:
     """Run the robot as processes; returns the summary (also written to out/summary.json).
@@ -211,129 +322,60 @@ def run_processes(config: ConsensusConfig, opts: ProcessOptions, out: Path,
     child is stopped before this returns or raises.
     """
     shape = config.shape
-    robot = opts.robot or new_robot_id()
-    keys = Keys(robot)
-    listen = opts.listen or (f"tcp/127.0.0.1:{free_tcp_port()}",)
-    zopts = ZenohOptions(mode="router", listen=listen, connect=opts.connect,
-                         config_file=opts.zenoh_config)
-    started = time.monotonic()
-    inbox: queue.SimpleQueue = queue.SimpleQueue()
-    alive: set[int] = set()
-    alive_lock = threading.Lock()
-    obs = Observation(shape.n)
     judge = Judge(config, opts.until)
-    sync = config.mode == "sync"
-    registry = registry_dir() / f"{robot}.json"
-    extra: dict = {"robot": robot, "endpoint": listen[0]}
-    group = ProcessGroup(out / "logs")
-    try:
-        with open_session(zopts) as session, group:
-            token = session.liveliness().declare_token(keys.alive(ORCHESTRATOR))
-
-            def on_alive(sample):
-                try:
-                    p = parse_key(str(sample.key_expr))
-                except ValueError:
-                    return
-                if p.module is not None:
-                    with alive_lock:
-                        (alive.add if sample.kind == zenoh.SampleKind.PUT else alive.discard)(p.module)
-
-            def on_state(sample):
-                inbox.put(sample.payload.to_bytes())
-
-            run_wire = RunMsg(shape.to_text(), shape.name, config.mode, opts.period, config.seed,
-                              config.effective_alpha, config.params.outlier_margin, "coordinated",
-                              tuple(f.spec() for f in config.faults), 1000).to_wire()
-            run_q = session.declare_queryable(keys.run(), lambda q: q.reply(keys.run(), run_wire))
-            live_sub = session.liveliness().declare_subscriber(keys.all_alive(), on_alive, history=True)
-            state_sub = session.declare_subscriber(keys.all_states(), on_state)
-            run_info = {"robot": robot, "endpoint": listen[0], "endpoints": list(listen),
-                        "pid": os.getpid(), "shape": shape.name, "modules": shape.n,
-                        "mode": config.mode, "out": str(out.resolve())}
-            write_json(out / "run.json", run_info)
-            try:
-                write_json(registry, run_info)
-            except OSError:
-                registry = None
-            launch = ModuleLaunch(robot=robot, connect=tuple(e.replace("0.0.0.0", "127.0.0.1") for e in listen),
-                                  mode=config.mode, period=opts.period, seed=config.seed,
-                                  alpha=config.effective_alpha,
-                                  outlier_margin=config.params.outlier_margin, prefix=opts.prefix)
-            local = range(shape.n) if opts.spawn is None else sorted(opts.spawn)
-            for i in local:
-                group.start(i, launch.command(shape, i, config.faults))
-            extra["pids"] = [group.children[i].proc.pid if i in group.children else None
-                             for i in range(shape.n)]
-            # Ready = every module's liveliness token seen, within a deadline.
-            ready_by = time.monotonic() + (opts.ready_timeout or 20.0 + 0.5 * shape.n)
-            while True:
-                with alive_lock:
-                    if len(alive) == shape.n:
-                        break
-                _check_children(group)
-                if time.monotonic() > ready_by:
-                    with alive_lock:
-                        missing = sorted(set(range(shape.n)) - alive)
-                    raise RunFailed(f"modules {missing} did not come up within "
-                                    f"{ready_by - started:.0f} s")
-                time.sleep(0.02)
-            extra["ready_seconds"] = round(time.monotonic() - started, 3)
-            centres, normals = grid_faces(shape.positions)
-            readings = face_readings(config.light, centres, normals)
-            publish_inputs = _input_publisher(session, keys, shape, readings)
-            publish_inputs(True)
-            last_inputs = time.monotonic()
-            t0 = time.monotonic()
-            deadline = t0 + opts.timeout
-            done_at = None
-            status = "running"
-            while True:
-                now = time.monotonic()
-                if now - last_inputs >= opts.sense_interval:
-                    publish_inputs(len(obs.first) < shape.n)  # faces until all started
-                    last_inputs = now
-                try:
-                    payload = inbox.get(timeout=0.05)
-                except queue.Empty:
-                    payload = None
-                while payload is not None:
-                    try:
-                        obs.add(StateMsg.from_wire(payload), sync)
-                    except WireError:
-                        obs.dropped += 1
-                    try:
-                        payload = inbox.get_nowait()
-                    except queue.Empty:
-                        payload = None
-                if done_at is None and judge.update(obs):
-                    done_at = time.monotonic()
-                    status = "converged" + (f", holding {opts.hold:g} s" if opts.hold else "")
-                elif done_at is not None:
-                    judge.ratio = judge.current_ratio(obs)  # the hold goes on: keep ε current
-                _check_children(group)
-                if on_tick:
-                    on_tick(obs, judge, status)
-                now = time.monotonic()
-                if done_at is not None and now - done_at >= opts.hold:
-                    # Stop on a consistent picture: the latest phases (those reported as
-                    # final) must themselves be within 5 %; in sync mode they can straddle
-                    # two rounds for a moment.
-                    r = judge.ratio if done_at == now else judge.current_ratio(obs)
-                    if opts.until == "direction" or (r is not None and r < TARGET_RATIO) \
-                            or now - done_at >= opts.hold + 2.0:
-                        break
-                if done_at is None and now > deadline:
-                    status = "timed out"
+    with Host(opts.robot, opts.listen, opts.connect, opts.zenoh_config, out, shape.n,
+              config.mode == "sync") as host:
+        extra: dict = {"robot": host.robot, "endpoint": host.listen[0]}
+        host.announce({"shape": shape.name, "modules": shape.n, "mode": config.mode},
+                      RunMsg(shape.to_text(), shape.name, config.mode, opts.period, config.seed,
+                             config.effective_alpha, config.params.outlier_margin, "coordinated",
+                             tuple(f.spec() for f in config.faults), 1000))
+        launch = ModuleLaunch(robot=host.robot, connect=host.connect_for_children, mode=config.mode,
+                              period=opts.period, seed=config.seed, alpha=config.effective_alpha,
+                              outlier_margin=config.params.outlier_margin, prefix=opts.prefix)
+        for i in (range(shape.n) if opts.spawn is None else sorted(opts.spawn)):
+            host.group.start(i, launch.command(shape, i, config.faults))
+        extra["pids"] = host.pids()
+        # Ready = every module's liveliness token seen, within a deadline.
+        extra["ready_seconds"] = host.wait_ready(set(range(shape.n)),
+                                                 opts.ready_timeout or 20.0 + 0.5 * shape.n)
+        centres, normals = grid_faces(shape.positions)
+        publish_inputs = _input_publisher(host.session, host.keys, shape,
+                                          face_readings(config.light, centres, normals))
+        publish_inputs(True)
+        obs = host.obs
+        last_inputs = t0 = time.monotonic()
+        deadline = t0 + opts.timeout
+        done_at = None
+        status = "running"
+        while True:
+            now = time.monotonic()
+            if now - last_inputs >= opts.sense_interval:
+                publish_inputs(len(obs.first) < shape.n)  # faces until all started
+                last_inputs = now
+            host.drain(0.05)
+            if done_at is None and judge.update(obs):
+                done_at = time.monotonic()
+                status = "converged" + (f", holding {opts.hold:g} s" if opts.hold else "")
+            elif done_at is not None:
+                judge.ratio = judge.current_ratio(obs)  # the hold goes on: keep ε current
+            host.check_children()
+            if on_tick:
+                on_tick(obs, judge, status)
+            now = time.monotonic()
+            if done_at is not None and now - done_at >= opts.hold:
+                # Stop on a consistent picture: the latest phases (those reported as final)
+                # must themselves be within 5 %; in sync mode they can straddle two rounds.
+                r = judge.ratio if done_at == now else judge.current_ratio(obs)
+                if opts.until == "direction" or (r is not None and r < TARGET_RATIO) \
+                        or now - done_at >= opts.hold + 2.0:
                     break
-            extra["wall_seconds"] = round((done_at or time.monotonic()) - t0, 3)
-            extra["status"] = "converged" if done_at else "timeout"
-            extra["dropped_messages"] = obs.dropped + _module_drops(session, keys, shape.n)
-            for decl in (state_sub, live_sub, run_q, token):
-                decl.undeclare()
-    finally:
-        if registry is not None:
-            registry.unlink(missing_ok=True)
+            if done_at is None and now > deadline:
+                status = "timed out"
+                break
+        extra["wall_seconds"] = round((done_at or time.monotonic()) - t0, 3)
+        extra["status"] = "converged" if done_at else "timeout"
+        extra["dropped_messages"] = host.dropped()
     summary = _summary(config, obs, judge, extra)
     write_json(out / "summary.json", summary)
     return summary

@@ -12,6 +12,8 @@ key                                who puts                    what
 ``amorph/R/sim/<id>/sense``        bridge / orchestrator       per-face sensor readings
 ``amorph/R/sim/<id>/faces``        bridge / orchestrator       which face touches whom
 ``amorph/R/sim/clock``             bridge                      sim tick and time
+``amorph/R/sim/status``            bridge                      progress of the physics
+``amorph/R/ctl/sim``               orchestrator                start the physics
 ``amorph/R/ctl/<id>/fault``        orchestrator / inject       an injected sensor fault
 ``amorph/R/alive/<who>``           every process               liveliness token
 ``amorph/R/run``                   orchestrator (queryable)    the run's parameters
@@ -77,6 +79,12 @@ class Keys:
     def clock(self) -> str:
         return f"{self.prefix}/sim/clock"
 
+    def sim_status(self) -> str:
+        return f"{self.prefix}/sim/status"
+
+    def sim_control(self) -> str:
+        return f"{self.prefix}/ctl/sim"
+
     def fault(self, module: int) -> str:
         return f"{self.prefix}/ctl/{_id(module)}/fault"
 
@@ -131,8 +139,10 @@ def parse_key(key: str) -> ParsedKey:
     if area == "alive" and ident and not topic:
         return ParsedKey(m["robot"], area, int(ident) if ident.isdigit() else None, "alive",
                          None if ident.isdigit() else ident)
-    if area == "sim" and ident == "clock" and not topic:
-        return ParsedKey(m["robot"], area, None, "clock")
+    if area == "sim" and ident in ("clock", "status") and not topic:
+        return ParsedKey(m["robot"], area, None, ident)
+    if area == "ctl" and ident == "sim" and not topic:
+        return ParsedKey(m["robot"], area, None, "sim")
     allowed = {"mod": MODULE_TOPICS, "sim": SIM_TOPICS, "ctl": ("fault",)}.get(area, ())
     if ident is None or not ident.isdigit() or topic not in allowed:
         raise WireKeyError(f"not an amorph key: {key!r}")

@@ -172,6 +172,41 @@ class ActMsg(Message):
 
 
 @dataclass(frozen=True)
+class SimControlMsg(Message):
+    """Orchestrator → bridge: run the physics for ``ticks`` ticks (lockstep)."""
+
+    TYPE: ClassVar[str] = "simctl"
+    ticks: int
+
+    @classmethod
+    def _check(cls, d):
+        return dict(ticks=_num(d["ticks"], "ticks", lo=0, hi=10**9, integer=True))
+
+
+@dataclass(frozen=True)
+class SimStatusMsg(Message):
+    """Bridge → observers: where the physics is. ``late``: ticks at which some live module's
+    setpoints had not come in by the deadline (its last ones were used)."""
+
+    TYPE: ClassVar[str] = "simstatus"
+    tick: int
+    ticks: int
+    time: float
+    x: float
+    y: float
+    late: int
+    done: bool
+
+    @classmethod
+    def _check(cls, d):
+        if not isinstance(d["done"], bool):
+            raise WireError("done: expected a boolean")
+        return dict(tick=_num(d["tick"], "tick", **_SEQ), ticks=_num(d["ticks"], "ticks", **_SEQ),
+                    time=_num(d["time"], "time", lo=0.0), x=_num(d["x"], "x"), y=_num(d["y"], "y"),
+                    late=_num(d["late"], "late", **_SEQ), done=d["done"])
+
+
+@dataclass(frozen=True)
 class FaultMsg(Message):
     """An injected sensor fault, as its spec string (parsed by ``module_node.faults``)."""
 
@@ -261,4 +296,4 @@ def decode(cls: type[Message], payload) -> Message:
 
 
 __all__ = ["SCHEMA", "MAX_BYTES", "WireError", "Message", "StateMsg", "SenseMsg", "FacesMsg",
-           "ClockMsg", "ActMsg", "FaultMsg", "InfoMsg", "RunMsg", "decode"]
+           "ClockMsg", "ActMsg", "FaultMsg", "InfoMsg", "RunMsg", "SimControlMsg", "SimStatusMsg", "decode"]

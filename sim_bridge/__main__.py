@@ -1,0 +1,60 @@
+"""``python -m sim_bridge --robot R --shape S …``: the physics process (PyBullet, DIRECT
+unless --gui). Exit codes: 0 on a clean stop, 2 on bad arguments, 3 when the zenoh session
+cannot be opened."""
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+from pathlib import Path
+
+from module_node.sensing import parse_light
+from module_node.shapes import ShapeError, resolve_shape
+from module_node.transport import EndpointError, ZenohOptions
+from module_node.wire.keys import WireKeyError, check_robot
+from sim_bridge.bridge import BridgeConfig, run_bridge
+from sim_bridge.params import load_params
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m sim_bridge", description=__doc__.splitlines()[0])
+    ap.add_argument("--robot", required=True)
+    ap.add_argument("--shape", required=True, help="built-in shape name or shape file")
+    ap.add_argument("--connect", action="append", default=[])
+    ap.add_argument("--zenoh-config", type=Path)
+    ap.add_argument("--light", default="east")
+    ap.add_argument("--friction", type=float, help="ground friction (overrides --params)")
+    ap.add_argument("--params", type=Path, help="JSON file overriding body parameters")
+    ap.add_argument("--out", type=Path, default=Path("."))
+    ap.add_argument("--deadline", type=float, default=2.0, help="seconds to wait for a tick's setpoints")
+    ap.add_argument("--record-every", type=int, default=10)
+    ap.add_argument("--gui", action="store_true", help="open PyBullet's window (needs a display)")
+    args = ap.parse_args(argv)
+    try:
+        check_robot(args.robot)
+        params = load_params(args.params)
+        if args.friction is not None:
+            if not args.friction > 0:
+                raise ValueError(f"--friction must be > 0, got {args.friction}")
+            params = params.with_friction(args.friction)
+        cfg = BridgeConfig(robot=args.robot, shape=resolve_shape(args.shape),
+                           zenoh=ZenohOptions(mode="client", connect=tuple(args.connect),
+                                              config_file=args.zenoh_config),
+                           light=parse_light(args.light), params=params, out=args.out,
+                           deadline=args.deadline, record_every=args.record_every, gui=args.gui)
+    except (ValueError, ShapeError, WireKeyError, EndpointError) as exc:
+        ap.error(str(exc))
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        run_bridge(cfg, stop)
+    except ConnectionError as exc:
+        print(f"bridge: {exc}", file=sys.stderr)
+        return 3
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
