@@ -4,6 +4,7 @@ where, before anything starts."""
 from __future__ import annotations
 
 import json
+import os
 import sys
 from enum import Enum
 from pathlib import Path
@@ -220,6 +221,89 @@ def _run_processes_cli(config, out, timeout, hold, period, robot, listen, connec
     except KeyboardInterrupt:
         err.print("interrupted: every module process was stopped")
         raise typer.Exit(130) from None
+
+
+class Phases(str, Enum):
+    coordinated = "coordinated"
+    synchronized = "synchronized"
+    random = "random"
+
+
+@app.command()
+def run(
+    shape: ShapeOpt,
+    out: OutOpt,
+    light: LightOpt = "east",
+    cycles: Annotated[int, typer.Option(min=1, max=10_000, help="Gait cycles to measure speed over.")] = 10,
+    warmup: Annotated[int, typer.Option(min=0, max=1000, help="Gait cycles walked before measuring (agreement and coordination happen while walking).")] = 1,
+    mode: Annotated[Mode, typer.Option(help="sync: a local barrier per round (reproducible from the seed); async: each module on its own schedule of ticks.")] = Mode.sync,
+    friction: Annotated[Optional[float], typer.Option(help="Ground friction coefficient (default from the body parameters: 0.6).")] = None,
+    phases: Annotated[Phases, typer.Option(help="coordinated: Alg. 1; synchronized: all φ = 0; random: fixed random φ (no coordination).")] = Phases.coordinated,
+    fault: FaultOpt = None,
+    alpha: Annotated[Optional[float], typer.Option(help="Phase gain α, 0 < α < 1/max degree (default 1/(max degree + 1)).")] = None,
+    seed: SeedOpt = 0,
+    outlier_margin: MarginOpt = DEFAULT_OUTLIER_MARGIN,
+    params: Annotated[Optional[Path], typer.Option(help="JSON file overriding body parameters (see sim_bridge/params.py).")] = None,
+    gui: Annotated[bool, typer.Option(help="Open PyBullet's window (needs a display).")] = False,
+    timeout: Annotated[float, typer.Option(min=1.0, help="Give up after this many seconds.")] = 3600.0,
+    robot: Annotated[Optional[str], typer.Option(help="Run id (default a fresh random one).")] = None,
+    listen: EndpointsOpt = None,
+    pictures: Annotated[bool, typer.Option("--pictures/--no-pictures", help="Write run.gif and final.png.")] = True,
+):
+    """The main job: the physics and N module processes agree, coordinate and crawl.
+
+    Writes OUT/summary.json, OUT/trajectory.csv, OUT/run.gif and OUT/final.png."""
+    from module_node.wire.keys import WireKeyError, check_robot
+    from orchestrator.run import RunConfig, run_robot
+    from sim_bridge.params import load_params
+
+    config = build_consensus_config(shape, mode, light, fault, alpha, seed, outlier_margin, out)
+    try:
+        body = load_params(params).with_friction(friction)
+    except ValueError as exc:
+        raise bad_input(f"--params/--friction: {exc}") from None
+    if gui and not os.environ.get("DISPLAY"):
+        raise bad_input("--gui needs a display (DISPLAY is not set)")
+    if robot is not None:
+        try:
+            check_robot(robot)
+        except WireKeyError as exc:
+            raise bad_input(f"--robot: {exc}") from None
+    from orchestrator.processes import ProcessOptions, RunFailed
+
+    rc = RunConfig(consensus=config, cycles=cycles, warmup=warmup, phases=phases.value, body=body,
+                   params_file=params, gui=gui)
+    opts = ProcessOptions(robot=robot, listen=_endpoints(listen, "--listen"), timeout=timeout)
+    _out_dir(out)
+    try:
+        with _progress() as progress:
+            task = progress.add_task("crawling", total=rc.ticks)
+
+            def on_progress(st, obs, judge):
+                dirs = {m.direction for m in obs.latest.values()}
+                agreed = len(dirs) == 1 and 0 not in dirs and len(obs.latest) == config.shape.n
+                ratio = judge.current_ratio(obs)
+                progress.update(task, completed=st.tick, description=(
+                    f"t={st.time:6.1f}s dir={'·' if not agreed else next(iter(dirs))} "
+                    f"ε/ε0={'—' if ratio is None else f'{ratio:.3f}'} x={st.x:+.3f} y={st.y:+.3f}"))
+
+            summary = run_robot(rc, opts, out, on_progress)
+    except RunFailed as exc:
+        err.print(f"[bold red]run failed:[/] {exc}")
+        raise typer.Exit(1) from None
+    except KeyboardInterrupt:
+        err.print("interrupted: every process was stopped")
+        raise typer.Exit(130) from None
+    if pictures:
+        from orchestrator.render import render_run
+
+        render_run(out / "frames.npz", config.light, out / "run.gif", out / "final.png",
+                   title=f"{config.shape.name} ({phases.value})")
+    say.print(f"{config.shape.name}: {config.shape.n} modules, direction {summary['travel_direction']}, "
+              f"{summary['speed_pct_body_per_cycle']:.1f} % body length per cycle "
+              f"(efficiency {summary['efficiency']:.2f}, drift {summary['lateral_drift_m'] * 100:.1f} cm), "
+              f"real-time factor {summary['real_time_factor']:.2f}; wrote {out}/summary.json"
+              + (", run.gif, final.png" if pictures else ""))
 
 
 def _client_session(robot: str, connect: list[str] | None):

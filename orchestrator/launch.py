@@ -55,10 +55,14 @@ class ModuleLaunch:
 
 @dataclass
 class Child:
-    module: int
+    module: int | str  # a module id, or a name such as "bridge"
     proc: subprocess.Popen
     log: Path
     stopping: bool = False
+
+    @property
+    def label(self) -> str:
+        return f"module {self.module}" if isinstance(self.module, int) else str(self.module)
 
 
 @dataclass
@@ -68,11 +72,11 @@ class ProcessGroup:
 
     log_dir: Path
     grace: float = 3.0
-    children: dict[int, Child] = field(default_factory=dict)
+    children: dict[int | str, Child] = field(default_factory=dict)
 
-    def start(self, module: int, cmd: list[str], env: dict | None = None) -> Child:
+    def start(self, module: int | str, cmd: list[str], env: dict | None = None) -> Child:
         self.log_dir.mkdir(parents=True, exist_ok=True)
-        log = self.log_dir / f"module-{module}.log"
+        log = self.log_dir / (f"module-{module}.log" if isinstance(module, int) else f"{module}.log")
         with open(log, "wb") as fh:
             proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=fh, stderr=subprocess.STDOUT,
                                     start_new_session=True, env=env, close_fds=True)

@@ -385,7 +385,7 @@ def _check_children(group: ProcessGroup) -> None:
     crashed = group.crashed()
     if crashed:
         c = crashed[0]
-        raise RunFailed(f"module {c.module} (pid {c.proc.pid}) exited with code "
+        raise RunFailed(f"{c.label} (pid {c.proc.pid}) exited with code "
                         f"{c.proc.returncode}; its log {c.log}:\n{log_tail(c.log)}")
 
 
