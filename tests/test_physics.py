@@ -1,0 +1,187 @@
+"""The simulated body and gait (in-process, PyBullet DIRECT), and `amorph run` end to end."""
+from __future__ import annotations
+
+import csv
+import json
+import math
+
+import numpy as np
+import pybullet as pb
+import pytest
+from typer.testing import CliRunner
+
+from module_node.core import DIRECTIONS, FACE_VECTORS, setpoints
+from module_node.shapes import resolve_shape
+from orchestrator.cli import app
+from sim_bridge.params import BodyParams, load_params
+from sim_bridge.world import World, connect, disconnect
+from tests.helpers import module_processes, pid_alive, read_json
+
+P = BodyParams()
+
+
+def crawl(shape_name, direction, phases, cycles=2, params=P):
+    """Drive a World in-process with the gait core; (efficiency, drift fraction)."""
+    client = connect()
+    try:
+        w = World(client, resolve_shape(shape_name), params)
+        w.step(int(0.5 / params.dt))
+        c0 = w.centroid()
+        for k in range(int(round(cycles * params.cycle_seconds / params.tick))):
+            w.set_setpoints(setpoints(params.omega * k * params.tick, np.asarray(phases, float),
+                                      direction, params.max_extension))
+            w.step(params.steps_per_tick)
+        disp = w.centroid() - c0
+    finally:
+        disconnect(client)
+    u = FACE_VECTORS[direction]
+    along = float(disp @ u)
+    return along / cycles / params.max_extension, abs(float(disp @ np.array([-u[1], u[0]]))) / abs(along)
+
+
+@pytest.mark.parametrize("direction", DIRECTIONS)
+def test_one_module_crawls_each_way(direction):
+    eff, drift = crawl("single", direction, [0.0])
+    assert eff >= 0.5 and drift < 0.10, (eff, drift)
+
+
+def test_coordinated_pair_beats_synchronized():
+    coordinated, _ = crawl("pair-along", 1, [0.0, math.pi])
+    synchronized, _ = crawl("pair-along", 1, [0.0, 0.0])
+    assert coordinated >= 0.5 and coordinated > 3 * max(synchronized, 0.0), (coordinated, synchronized)
+
+
+def test_shared_edge_is_one_link_with_doubled_mass():
+    client = connect()
+    try:
+        w = World(client, resolve_shape("pair-along"), P)
+        # 2 modules × 4 links − 1 shared = 7 links; 6 nodes.
+        assert len(w.link_keys) == 7 and len(w.node_keys) == 6
+        shared = ("v", 1, 0)
+        assert len(w.owners[shared]) == 2
+        body = w.bodies[shared]
+        assert pb.getDynamicsInfo(body, -1, physicsClientId=client)[0] == pytest.approx(2 * P.housing_mass)
+        total = sum(pb.getDynamicsInfo(b, li, physicsClientId=client)[0]
+                    for b in w.bodies.values() for li in range(-1, 4))
+        assert total == pytest.approx(2 * P.module_mass)
+    finally:
+        disconnect(client)
+
+
+def test_shared_end_takes_the_mean_and_a_dead_module_drives_nothing():
+    client = connect()
+    try:
+        w = World(client, resolve_shape("pair-along"), P)
+        sp = np.zeros((2, 8))
+        sp[0, :] = 0.02
+        sp[1, :] = 0.04
+        w.set_setpoints(sp)
+        shared = w.link_keys.index(("v", 1, 0))
+        assert w.targets[shared] == pytest.approx([0.03, 0.03])
+        w.set_setpoints(np.full((2, 8), 0.05), active=np.array([True, False]))
+        assert w.targets[shared] == pytest.approx([0.05, 0.05])  # only module 0 drives it now
+        only_b = w.link_keys.index(("v", 2, 0))  # module 1's east link
+        assert w.targets[only_b] == pytest.approx([0.04, 0.04])  # held where it was
+    finally:
+        disconnect(client)
+
+
+def test_in_process_runs_are_deterministic():
+    def state():
+        client = connect()
+        try:
+            w = World(client, resolve_shape("L"), P)
+            for k in range(60):
+                w.set_setpoints(setpoints(P.omega * k * P.tick, np.linspace(0, 3, 5), 1, P.max_extension))
+                w.step(P.steps_per_tick)
+            return w.state_vector()
+        finally:
+            disconnect(client)
+
+    np.testing.assert_array_equal(state(), state())
+
+
+def test_faces_follow_the_body():
+    client = connect()
+    try:
+        w = World(client, resolve_shape("single"), P)
+        centres, normals = w.faces()
+        np.testing.assert_allclose(centres[0], [[0.5, 0], [-0.5, 0], [0, 0.5], [0, -0.5]], atol=1e-6)
+        np.testing.assert_allclose(normals[0], FACE_VECTORS[1:], atol=1e-6)
+    finally:
+        disconnect(client)
+
+
+def test_params_file(tmp_path):
+    f = tmp_path / "p.json"
+    f.write_text(json.dumps({"ground_friction": 0.3, "max_extension": 0.05}))
+    p = load_params(f)
+    assert p.ground_friction == 0.3 and p.cycle_seconds == pytest.approx(4 * 0.05 / 0.023)
+    f.write_text(json.dumps({"grond_friction": 0.3}))
+    with pytest.raises(ValueError, match="unknown parameter"):
+        load_params(f)
+    f.write_text(json.dumps({"dt": -1}))
+    with pytest.raises(ValueError, match="dt"):
+        load_params(f)
+
+
+# ---- amorph run: the bridge and module processes for real ----------------------------------
+
+runner = CliRunner()
+
+
+def amorph_run(out, *args):
+    r = runner.invoke(app, ["run", "--out", str(out), *map(str, args)])
+    assert r.exit_code == 0, r.output
+    return read_json(out / "summary.json")
+
+
+@pytest.mark.e2e
+def test_run_crawls_toward_the_light_and_draws_it(tmp_path):
+    s = amorph_run(tmp_path, "--shape", "L", "--light", "9,-1", "--cycles", 1, "--seed", 2)
+    assert s["agreed"] and s["agreed_direction"] == 1 == s["travel_direction"]
+    for key in ("cycles", "displacement_m", "speed_pct_body_per_cycle", "lateral_drift_m",
+                "efficiency", "sim_seconds", "real_time_factor", "pids", "phase_error_ratio"):
+        assert key in s, key
+    assert s["displacement_m"] > 0 and s["efficiency"] >= 0.5
+    assert s["speed_pct_body_per_cycle"] == pytest.approx(s["efficiency"] * P.max_extension / P.side * 100)
+    assert s["late_ticks"] == 0
+    rows = list(csv.DictReader(open(tmp_path / "trajectory.csv")))
+    assert {r["module"] for r in rows} == {str(i) for i in range(5)}
+    assert float(rows[-1]["x"]) > float(rows[0]["x"])
+    from PIL import Image
+
+    gif = Image.open(tmp_path / "run.gif")
+    assert gif.n_frames > 10
+    gif.seek(gif.n_frames - 1)
+    colours = {c for _, c in gif.convert("RGB").getcolors(1 << 16)}
+    assert len(colours) > 3  # background, outlines, light and module colours
+    png = Image.open(tmp_path / "final.png")
+    assert png.size[0] > 300
+    assert not any(pid_alive(p) for p in s["pids"] if p)
+    assert module_processes(s["robot"]) == []
+
+
+@pytest.mark.e2e
+def test_same_seed_same_trajectory_in_lockstep(tmp_path):
+    runs = []
+    for k in range(2):
+        amorph_run(tmp_path / str(k), "--shape", "pair-along", "--light", "5,0", "--cycles", 1,
+                   "--warmup", 0, "--seed", 7, "--mode", "sync", "--no-pictures")
+        runs.append(np.loadtxt(tmp_path / str(k) / "trajectory.csv", delimiter=",", skiprows=1))
+    assert runs[0].shape == runs[1].shape
+    np.testing.assert_allclose(runs[0], runs[1], atol=1e-6, rtol=0)
+
+
+@pytest.mark.parametrize("args, what", [
+    (["--friction", "-1"], "--params/--friction"),
+    (["--cycles", "0"], "--cycles"),
+    (["--phases", "wild"], "wild"),
+    (["--shape", "nosuch"], "--shape"),
+])
+def test_run_bad_input_exits_2(tmp_path, args, what):
+    base = ["run", "--out", str(tmp_path / "o")]
+    if "--shape" not in args:
+        base += ["--shape", "L"]
+    r = runner.invoke(app, base + args)
+    assert r.exit_code == 2 and what in r.output, r.output
