@@ -185,3 +185,25 @@ def test_run_bad_input_exits_2(tmp_path, args, what):
         base += ["--shape", "L"]
     r = runner.invoke(app, base + args)
     assert r.exit_code == 2 and what in r.output, r.output
+
+
+@pytest.mark.e2e
+def test_in_process_engine_matches_the_processes(tmp_path):
+    """Same seed, sync, lockstep: the one-process engine and the real processes walk the
+    same path (they share every core function and the order of events per tick)."""
+    from module_node.faults import parse_fault
+    from module_node.sensing import parse_light
+    from orchestrator.config import ConsensusConfig
+    from orchestrator.inprocess import run_in_process
+    from orchestrator.run import RunConfig
+
+    cc = ConsensusConfig(shape=resolve_shape("L"), mode="sync", light=parse_light("9,-1"), seed=3,
+                         faults=(parse_fault("sensor:4:stuck:1.0:south"),))
+    mine = run_in_process(RunConfig(consensus=cc, cycles=1, warmup=0))
+    theirs = amorph_run(tmp_path, "--shape", "L", "--light", "9,-1", "--seed", 3, "--cycles", 1,
+                        "--warmup", 0, "--fault", "sensor:4:stuck:1.0:south", "--no-pictures")
+    assert mine["agreed_direction"] == theirs["agreed_direction"] == 1
+    assert mine["displacement_m"] == pytest.approx(theirs["displacement_m"], abs=1e-6)
+    assert mine["lateral_drift_m"] == pytest.approx(theirs["lateral_drift_m"], abs=1e-6)
+    np.testing.assert_allclose(mine["final_phases"], [m["final"]["phase"] for m in theirs["modules"]],
+                               atol=1e-6)
