@@ -7,15 +7,14 @@ mode and parameters. Exit codes: 0 on a clean stop (SIGTERM/SIGINT), 2 on bad ar
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
-import threading
 from pathlib import Path
 
 from module_node.core import DirectionParams
 from module_node.core.direction import DEFAULT_OUTLIER_MARGIN
 from module_node.faults import FaultSpecError, parse_fault
 from module_node.node import PHASE_SCHEMES, NodeConfig, run_node
+from module_node.service import serve
 from module_node.transport import EndpointError, ZenohOptions
 from module_node.wire.keys import WireKeyError, check_robot
 
@@ -86,20 +85,7 @@ def main(argv=None) -> int:
         config = config_from_args(args)
     except (ValueError, WireKeyError, FaultSpecError, EndpointError, OSError) as exc:
         ap.error(str(exc))  # exits 2
-    stop = threading.Event()
-
-    def on_signal(signum, frame):
-        stop.set()
-
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
-    try:
-        run_node(config, stop)
-    except ConnectionError as exc:
-        print(f"module {config.module}: {exc}", file=sys.stderr)
-        return 3
-    return 0
-
+    return serve(lambda stop: run_node(config, stop), f"module {config.module}")
 
 if __name__ == "__main__":
     sys.exit(main())

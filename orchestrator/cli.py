@@ -3,6 +3,7 @@ calls a function that knows nothing of typer. Bad input exits 2 with what was wr
 where, before anything starts."""
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import sys
@@ -183,7 +184,7 @@ def consensus(
 def _run_processes_cli(config, out, timeout, hold, period, robot, listen, connect, zenoh_config,
                        spawn, live) -> dict:
     from module_node.wire.keys import WireKeyError, check_robot
-    from orchestrator.processes import ProcessOptions, RunFailed, run_processes
+    from orchestrator.processes import ProcessOptions, run_processes
 
     if robot is not None:
         try:
@@ -196,7 +197,7 @@ def _run_processes_cli(config, out, timeout, hold, period, robot, listen, connec
                           period=period, spawn=parse_ids(spawn, config.shape.n))
     _out_dir(out)
     show = err.is_terminal if live is None else live
-    try:
+    with _run_errors():
         if show:
             from rich.live import Live
 
@@ -212,15 +213,6 @@ def _run_processes_cli(config, out, timeout, hold, period, robot, listen, connec
 
                 return run_processes(config, opts, out, on_tick=tick)
         return run_processes(config, opts, out)
-    except RunFailed as exc:
-        err.print(f"[bold red]run failed:[/] {exc}")
-        raise typer.Exit(1) from None
-    except ConnectionError as exc:
-        err.print(f"[bold red]error:[/] {exc}")
-        raise typer.Exit(2) from None
-    except KeyboardInterrupt:
-        err.print("interrupted: every module process was stopped")
-        raise typer.Exit(130) from None
 
 
 class Phases(str, Enum):
@@ -269,31 +261,24 @@ def run(
             check_robot(robot)
         except WireKeyError as exc:
             raise bad_input(f"--robot: {exc}") from None
-    from orchestrator.processes import ProcessOptions, RunFailed
+    from orchestrator.processes import ProcessOptions
 
     rc = RunConfig(consensus=config, cycles=cycles, warmup=warmup, phases=phases.value, body=body,
                    params_file=params, gui=gui)
     opts = ProcessOptions(robot=robot, listen=_endpoints(listen, "--listen"), timeout=timeout)
     _out_dir(out)
-    try:
-        with _progress() as progress:
-            task = progress.add_task("crawling", total=rc.ticks)
+    with _run_errors(), _progress() as progress:
+        task = progress.add_task("crawling", total=rc.ticks)
 
-            def on_progress(st, obs, judge):
-                dirs = {m.direction for m in obs.latest.values()}
-                agreed = len(dirs) == 1 and 0 not in dirs and len(obs.latest) == config.shape.n
-                ratio = judge.current_ratio(obs)
-                progress.update(task, completed=st.tick, description=(
-                    f"t={st.time:6.1f}s dir={'·' if not agreed else next(iter(dirs))} "
-                    f"ε/ε0={'—' if ratio is None else f'{ratio:.3f}'} x={st.x:+.3f} y={st.y:+.3f}"))
+        def on_progress(st, obs, judge):
+            dirs = {m.direction for m in obs.latest.values()}
+            agreed = len(dirs) == 1 and 0 not in dirs and len(obs.latest) == config.shape.n
+            ratio = judge.current_ratio(obs)
+            progress.update(task, completed=st.tick, description=(
+                f"t={st.time:6.1f}s dir={'·' if not agreed else next(iter(dirs))} "
+                f"ε/ε0={'—' if ratio is None else f'{ratio:.3f}'} x={st.x:+.3f} y={st.y:+.3f}"))
 
-            summary = run_robot(rc, opts, out, on_progress)
-    except RunFailed as exc:
-        err.print(f"[bold red]run failed:[/] {exc}")
-        raise typer.Exit(1) from None
-    except KeyboardInterrupt:
-        err.print("interrupted: every process was stopped")
-        raise typer.Exit(130) from None
+        summary = run_robot(rc, opts, out, on_progress)
     if pictures:
         from orchestrator.render import render_run
 
@@ -304,6 +289,25 @@ def run(
               f"(efficiency {summary['efficiency']:.2f}, drift {summary['lateral_drift_m'] * 100:.1f} cm), "
               f"real-time factor {summary['real_time_factor']:.2f}; wrote {out}/summary.json"
               + (", run.gif, final.png" if pictures else ""))
+
+
+@contextlib.contextmanager
+def _run_errors():
+    """How a run that started ends badly: 1 if it failed, 2 if zenoh refused, 130 on Ctrl-C.
+    Every child process is already stopped when these reach here."""
+    from orchestrator.processes import RunFailed
+
+    try:
+        yield
+    except RunFailed as exc:
+        err.print(f"[bold red]run failed:[/] {exc}")
+        raise typer.Exit(1) from None
+    except ConnectionError as exc:
+        err.print(f"[bold red]error:[/] {exc}")
+        raise typer.Exit(2) from None
+    except KeyboardInterrupt:
+        err.print("interrupted: every process was stopped")
+        raise typer.Exit(130) from None
 
 
 def _client_session(robot: str, connect: list[str] | None):
@@ -516,6 +520,112 @@ def phase_scaling(
                   f"R² = {f['r2']:.3f}")
     say.print(f"square below random at {results['square_below_random_fraction']:.0%} of sizes; "
                            f"wrote {out / 'results.json'} and {out / 'phase_scaling.png'}")
+
+
+def _shape_list(text: str) -> list[str]:
+    names = [x.strip() for x in text.split(",") if x.strip()]
+    if not names:
+        raise bad_input("--shapes: give at least one shape")
+    for n in names:
+        _shape(n)  # refused with line and column before anything runs
+    return names
+
+
+def _floats(text: str, option: str) -> list[float]:
+    try:
+        vals = [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise bad_input(f"{option} {text!r}: expected numbers like 0.3,0.6,1.0") from None
+    if not vals or not all(v > 0 for v in vals):
+        raise bad_input(f"{option} {text!r}: expected positive numbers")
+    return vals
+
+
+CyclesOpt = Annotated[int, typer.Option(min=1, max=1000, help="Gait cycles measured per run.")]
+SeedsOpt = Annotated[int, typer.Option(min=1, max=1000, help="Runs per case (different seeds: initial phases).")]
+
+
+@experiment_app.command("phase-schemes")
+def phase_schemes_cmd(
+    out: OutOpt,
+    shapes: Annotated[str, typer.Option(help="Comma-separated built-in names or shape files.")] = "pair-along,L,ladder,fig4,T,comb",
+    cycles: CyclesOpt = 10,
+    seeds: SeedsOpt = 5,
+    friction: Annotated[float, typer.Option(min=0.01, help="Ground friction.")] = 0.6,
+):
+    """Fig. 7A / 8A: speed with coordinated (Alg. 1), synchronized and random phases."""
+    from orchestrator.experiments import locomotion as lo
+
+    names = _shape_list(shapes)
+    _out_dir(out)
+    with _progress() as progress:
+        res = lo.phase_schemes(names, cycles, seeds, out, friction=friction, progress=_tracked(progress))
+    write_json_out(out / "results.json", res)
+    lo.plot_phase_schemes(res, out / "phase_schemes.png")
+    for name, row in res["shapes"].items():
+        say.print(f"{name:>12}: coordinated {row['coordinated']['mean']:6.2f} ± {row['coordinated']['std']:.2f}, "
+                  f"synchronized {row['synchronized']['mean']:6.2f}, random {row['random']['mean']:6.2f} % body/cycle")
+    say.print(f"wrote {out / 'results.json'} and {out / 'phase_schemes.png'}")
+
+
+@experiment_app.command("shapes")
+def shapes_cmd(out: OutOpt, cycles: CyclesOpt = 10, seeds: SeedsOpt = 3,
+               friction: Annotated[float, typer.Option(min=0.01, help="Ground friction.")] = 0.6):
+    """Fig. 8B: shapes and travel directions with the mass at the front or at the back."""
+    from orchestrator.experiments import locomotion as lo
+
+    _out_dir(out)
+    with _progress() as progress:
+        res = lo.shapes_experiment(cycles, seeds, out, friction=friction, progress=_tracked(progress))
+    write_json_out(out / "results.json", res)
+    lo.plot_shapes(res, out / "shapes.png")
+    for r in res["cases"]:
+        say.print(f"{r['shape']:>6} travelling {r['direction']:<5} (mass {r['mass']:<5}): {r['mean']:6.2f} ± {r['std']:.2f}")
+    say.print(f"wrote {out / 'results.json'} and {out / 'shapes.png'}")
+
+
+@experiment_app.command("aggregation")
+def aggregation_cmd(out: OutOpt, frictions: Annotated[str, typer.Option(help="Ground frictions, comma-separated.")] = "0.3,0.6,1.0",
+                    cycles: CyclesOpt = 10, seeds: SeedsOpt = 3):
+    """Fig. 7B / 9: 1-4 modules along and across the travel direction, at several frictions."""
+    from orchestrator.experiments import locomotion as lo
+
+    mus = _floats(frictions, "--frictions")
+    _out_dir(out)
+    with _progress() as progress:
+        res = lo.aggregation(mus, cycles, seeds, out, progress=_tracked(progress))
+    write_json_out(out / "results.json", res)
+    lo.plot_aggregation(res, out / "aggregation.png")
+    for mu, rows in res["by_friction"].items():
+        say.print(f"μ = {mu}: " + ", ".join(f"{k} {r['mean']:.1f} ({r['ratio_to_one']:.2f}×)" for k, r in rows.items()))
+    say.print(f"wrote {out / 'results.json'} and {out / 'aggregation.png'}")
+
+
+@experiment_app.command("all")
+def all_cmd(out: OutOpt, quick: Annotated[bool, typer.Option(help="A small seeded version of every experiment (the test suite runs it).")] = False):
+    """Every experiment, each into its own folder under OUT."""
+    _out_dir(out)
+    if quick:
+        direction_scaling(out=out / "direction-scaling", trials=200, seed=0, outlier_margin=DEFAULT_OUTLIER_MARGIN,
+                          engine=Engine.batch, max_modules=None, period=0.05)
+        phase_scaling(out=out / "phase-scaling", inits=10, seed=0, mode=Mode.sync, max_modules=40)
+        phase_schemes_cmd(out=out / "phase-schemes", shapes="pair-along,L", cycles=1, seeds=1, friction=0.6)
+        shapes_cmd(out=out / "shapes", cycles=1, seeds=1, friction=0.6)
+        aggregation_cmd(out=out / "aggregation", frictions="0.6", cycles=1, seeds=1)
+    else:
+        direction_scaling(out=out / "direction-scaling", trials=5000, seed=0, outlier_margin=DEFAULT_OUTLIER_MARGIN,
+                          engine=Engine.batch, max_modules=None, period=0.05)
+        phase_scaling(out=out / "phase-scaling", inits=100, seed=0, mode=Mode.sync, max_modules=100)
+        phase_schemes_cmd(out=out / "phase-schemes", shapes="pair-along,L,ladder,fig4,T,comb", cycles=10, seeds=5,
+                          friction=0.6)
+        shapes_cmd(out=out / "shapes", cycles=10, seeds=3, friction=0.6)
+        aggregation_cmd(out=out / "aggregation", frictions="0.3,0.6,1.0", cycles=10, seeds=3)
+
+
+def write_json_out(path: Path, data) -> None:
+    from orchestrator.experiments.common import write_json
+
+    write_json(path, data)
 
 
 def main() -> None:

@@ -412,30 +412,26 @@ def _module_drops(session, keys: Keys, n: int) -> int:
     return total
 
 
-def query_infos(session, keys: Keys, timeout: float = 3.0) -> dict[int, InfoMsg]:
+def _query(session, selector: str, cls, timeout: float) -> dict:
+    """Every valid reply of type ``cls`` to a get on ``selector``, by module id."""
     out = {}
-    for reply in session.get(keys.all_infos(), timeout=timeout):
+    for reply in session.get(selector, timeout=timeout):
         if reply.ok is None:
             continue
         try:
-            info = InfoMsg.from_wire(reply.ok.payload.to_bytes())
+            msg = cls.from_wire(reply.ok.payload.to_bytes())
         except WireError:
             continue
-        out[info.module] = info
+        out[msg.module] = msg
     return out
+
+
+def query_infos(session, keys: Keys, timeout: float = 3.0) -> dict[int, InfoMsg]:
+    return _query(session, keys.all_infos(), InfoMsg, timeout)
 
 
 def query_states(session, keys: Keys, timeout: float = 3.0) -> dict[int, StateMsg]:
-    out = {}
-    for reply in session.get(keys.all_states(), timeout=timeout):
-        if reply.ok is None:
-            continue
-        try:
-            st = StateMsg.from_wire(reply.ok.payload.to_bytes())
-        except WireError:
-            continue
-        out[st.module] = st
-    return out
+    return _query(session, keys.all_states(), StateMsg, timeout)
 
 
 def find_endpoint(robot: str) -> str | None:

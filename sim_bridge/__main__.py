@@ -4,12 +4,11 @@ cannot be opened."""
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
-import threading
 from pathlib import Path
 
 from module_node.sensing import parse_light
+from module_node.service import serve
 from module_node.shapes import ShapeError, resolve_shape
 from module_node.transport import EndpointError, ZenohOptions
 from module_node.wire.keys import WireKeyError, check_robot
@@ -45,16 +44,7 @@ def main(argv=None) -> int:
                            deadline=args.deadline, record_every=args.record_every, gui=args.gui)
     except (ValueError, ShapeError, WireKeyError, EndpointError) as exc:
         ap.error(str(exc))
-    stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
-    try:
-        run_bridge(cfg, stop)
-    except ConnectionError as exc:
-        print(f"bridge: {exc}", file=sys.stderr)
-        return 3
-    return 0
-
+    return serve(lambda stop: run_bridge(cfg, stop), "bridge")
 
 if __name__ == "__main__":
     sys.exit(main())

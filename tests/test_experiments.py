@@ -51,3 +51,40 @@ def test_phase_scaling_full(tmp_path):
     res = json.loads((tmp_path / "results.json").read_text())
     assert res["connectivities"]["square"]["fit_means"]["r2"] >= 0.9
     assert res["square_below_random_fraction"] == 1.0
+
+
+def test_all_quick_and_resume(tmp_path):
+    """`amorph experiment all --quick`: every experiment, small and seeded; repeating it with
+    the same --out reuses the finished trials."""
+    r = runner.invoke(app, ["experiment", "all", "--quick", "--out", str(tmp_path)])
+    assert r.exit_code == 0, r.output
+    for sub, png in [("direction-scaling", "direction_scaling.png"), ("phase-scaling", "phase_scaling.png"),
+                     ("phase-schemes", "phase_schemes.png"), ("shapes", "shapes.png"),
+                     ("aggregation", "aggregation.png")]:
+        assert (tmp_path / sub / "results.json").is_file(), sub
+        assert (tmp_path / sub / png).stat().st_size > 5_000, sub
+    ps = json.loads((tmp_path / "phase-schemes" / "results.json").read_text())
+    assert set(ps["shapes"]) == {"pair-along", "L"}
+    for row in ps["shapes"].values():
+        assert {"coordinated", "synchronized", "random"} <= set(row)
+        assert row["coordinated"]["mean"] > row["synchronized"]["mean"]
+    agg = json.loads((tmp_path / "aggregation" / "results.json").read_text())
+    assert set(agg["by_friction"]["0.6"]) >= {"1-one", "2-along", "4-across"}
+    trials = sorted((tmp_path / "phase-schemes" / "trials").glob("*.json"))
+    assert len(trials) == 6
+    stamp = {t: t.stat().st_mtime_ns for t in trials}
+    trials[0].unlink()
+    r = runner.invoke(app, ["experiment", "phase-schemes", "--shapes", "pair-along,L", "--cycles", "1",
+                            "--seeds", "1", "--out", str(tmp_path / "phase-schemes")])
+    assert r.exit_code == 0, r.output
+    assert trials[0].is_file()  # the missing trial ran again
+    assert all(t.stat().st_mtime_ns == stamp[t] for t in trials[1:])  # the others were reused
+    again = json.loads((tmp_path / "phase-schemes" / "results.json").read_text())
+    assert again["shapes"] == ps["shapes"]
+
+
+def test_experiment_bad_input(tmp_path):
+    r = runner.invoke(app, ["experiment", "phase-schemes", "--shapes", "L,nosuch", "--out", str(tmp_path)])
+    assert r.exit_code == 2 and "nosuch" in r.output
+    r = runner.invoke(app, ["experiment", "aggregation", "--frictions", "0.3,x", "--out", str(tmp_path)])
+    assert r.exit_code == 2 and "--frictions" in r.output
