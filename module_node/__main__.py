@@ -13,6 +13,7 @@ from pathlib import Path
 from module_node.core import DirectionParams
 from module_node.core.direction import DEFAULT_OUTLIER_MARGIN
 from module_node.faults import FaultSpecError, parse_fault
+from module_node.link import LinkFaults
 from module_node.node import PHASE_SCHEMES, NodeConfig, run_node
 from module_node.service import serve
 from module_node.transport import EndpointError, ZenohOptions
@@ -53,6 +54,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--phases", default="coordinated", choices=PHASE_SCHEMES)
     ap.add_argument("--initial-phase", type=float)
     ap.add_argument("--fault", action="append", default=[], help="sensor fault spec at start (repeatable)")
+    ap.add_argument("--loss", type=float, default=0.0, help="drop this share of my outgoing states")
+    ap.add_argument("--delay-ms", type=float, default=0.0, help="hold my outgoing states this long")
+    ap.add_argument("--reorder", type=float, default=0.0, help="let this share of them be overtaken")
     ap.add_argument("--clocked", action="store_true",
                     help="follow the sim clock: a round every --round-ticks ticks, setpoints every tick")
     ap.add_argument("--round-ticks", type=int, default=1)
@@ -75,6 +79,7 @@ def config_from_args(args) -> NodeConfig:
                       initial_phase=args.initial_phase,
                       faults=tuple(parse_fault(f) for f in args.fault), clocked=args.clocked,
                       round_ticks=args.round_ticks, gait_L=args.gait_l,
+                      link=LinkFaults(args.loss, args.delay_ms / 1000.0, args.reorder),
                       cycle_seconds=args.cycle_seconds, **extra)
 
 

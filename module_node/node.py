@@ -34,6 +34,7 @@ from module_node.core import (
     direction_update, initial_direction_state, phase_update, setpoints,
 )
 from module_node.faults import FaultSpecError, SensorFault, apply_sensor_fault, parse_fault
+from module_node.link import FaultyLink, LinkFaults
 from module_node.sensing import STEP, perceive
 from module_node.transport import ZenohOptions, open_session
 from module_node.wire.keys import Keys
@@ -65,7 +66,8 @@ class NodeConfig:
     faults: tuple[SensorFault, ...] = ()
     sensor_step: float = STEP
     neighbour_grace: float = 10.0  # a face-neighbour never seen alive this long is absent
-    republish: float = 1.0  # a blocked sync module re-sends its state this often
+    republish: float = 0.25  # a module that has not sent its state this long sends it again
+    link: LinkFaults = field(default_factory=LinkFaults)  # injected on neighbour messages received
     clocked: bool = False  # rounds follow the sim clock's ticks, and setpoints go out per tick
     round_ticks: int = 1  # clocked: ticks between rounds (async: the mean)
     gait_L: float = 0.06  # maximal actuator extension L (m)
@@ -143,6 +145,9 @@ class ModuleNode:
         self.pub_state = self.session.declare_publisher(
             k.state(self.me), reliability=zenoh.Reliability.RELIABLE,
             congestion_control=zenoh.CongestionControl.BLOCK)
+        # Link faults draw from their own stream, so they do not shift the consensus draws.
+        self.link = FaultyLink(self._receive_state, self.cfg.link,
+                               np.random.default_rng([self.cfg.seed, self.me, 1]))
         for key, kind in ((k.sense(self.me), "sense"), (k.faces(self.me), "faces"),
                           (k.fault(self.me), "fault")):
             self._subscribe(key, kind)
@@ -212,6 +217,16 @@ class ModuleNode:
             return
         if kind == "stop":
             return
+        if kind == "state":  # neighbours' messages come over the (possibly faulty) link
+            self.link.put(item, time.monotonic())
+            return
+        self._receive(item)
+
+    def _receive_state(self, item) -> None:
+        self._receive(item)
+
+    def _receive(self, item) -> None:
+        kind, key, nid, payload = item
         self.received[key] = self.received.get(key, 0) + 1
         try:
             if kind == "state":
@@ -338,8 +353,8 @@ class ModuleNode:
                        float(self.state.confidence[0]), float(self.state.tie[0]),
                        float(self.reading.confidence[0]) if ok else None, float(self.phase))
         self._latest_wire = msg.to_wire()
-        self.pub_state.put(self._latest_wire)
         self._last_publish = time.monotonic()
+        self.pub_state.put(self._latest_wire)
 
     # ---- queryables ---------------------------------------------------------------------
     def _on_state_query(self, query) -> None:
@@ -366,6 +381,9 @@ class ModuleNode:
                     else due - now
             else:
                 wait = self._next_async - now
+            held = self.link.next_due()
+            if held is not None:  # a delayed message falls due
+                wait = min(wait, held - now)
             try:
                 item = self.inbox.get(timeout=min(wait, 0.25)) if wait > 0 else self.inbox.get_nowait()
             except queue.Empty:
@@ -379,6 +397,7 @@ class ModuleNode:
             if os.getppid() != self._parent:
                 break  # whoever launched us is gone: nobody will stop us, so stop now
             now = time.monotonic()
+            self.link.flush(now)
             if cfg.clocked:
                 self._clocked_step(now)
                 continue
@@ -392,13 +411,13 @@ class ModuleNode:
                     blocked = not self._try_sync_step(now)
                     if not blocked:
                         self._last_step = now
-                    elif now - self._last_publish >= cfg.republish:
-                        self._publish()  # a neighbour that restarted may have missed it
             elif now >= self._next_async:
                 if self._async_step(now):
                     self._next_async = now + cfg.period * (1.0 + cfg.jitter * self.rng.uniform(-1, 1))
                 else:  # not every neighbour heard yet: look again shortly
                     self._next_async = now + min(cfg.period, 0.01)
+            if self.state is not None and time.monotonic() - self._last_publish >= cfg.republish:
+                self._publish()  # a neighbour that lost it, or restarted, hears it again
 
     def _clocked_step(self, now: float) -> None:
         """On a sim tick: a round if one is due (sync: once the barrier is met), then this

@@ -160,6 +160,9 @@ def consensus(
     zenoh_config: ZConfOpt = None,
     spawn: Annotated[Optional[str], typer.Option(help="processes: module ids to start here, e.g. 0-7 (others are started by `amorph launch` elsewhere).")] = None,
     live: Annotated[Optional[bool], typer.Option("--live/--no-live", help="processes: live terminal view (default when stderr is a terminal).")] = None,
+    loss: Annotated[float, typer.Option(min=0.0, max=0.99, help="processes: each module drops this share of the states it sends.")] = 0.0,
+    delay: Annotated[float, typer.Option(min=0.0, max=10_000.0, help="processes: each module holds the states it sends this many ms.")] = 0.0,
+    reorder: Annotated[float, typer.Option(min=0.0, max=0.99, help="processes: share of sent states overtaken by the next.")] = 0.0,
 ):
     """Agree on a direction, then coordinate phases, without physics; writes OUT/summary.json."""
     from orchestrator.experiments.common import write_json
@@ -173,7 +176,7 @@ def consensus(
         write_json(out / "summary.json", summary)
     else:
         summary = _run_processes_cli(config, out, timeout, hold, period, robot, listen, connect,
-                                     zenoh_config, spawn, live)
+                                     zenoh_config, spawn, live, (loss, delay, reorder))
     verdict = (f"agreed on {summary['agreed_direction']} after {summary['direction_iterations']} iterations"
                if summary["agreed"] else "no agreement")
     t = summary["phase_t_min"]
@@ -182,8 +185,9 @@ def consensus(
 
 
 def _run_processes_cli(config, out, timeout, hold, period, robot, listen, connect, zenoh_config,
-                       spawn, live) -> dict:
+                       spawn, live, link=(0.0, 0.0, 0.0)) -> dict:
     from module_node.wire.keys import WireKeyError, check_robot
+    from module_node.link import LinkFaults
     from orchestrator.processes import ProcessOptions, run_processes
 
     if robot is not None:
@@ -194,7 +198,8 @@ def _run_processes_cli(config, out, timeout, hold, period, robot, listen, connec
     opts = ProcessOptions(robot=robot, listen=_endpoints(listen, "--listen"),
                           connect=_endpoints(connect, "--connect"),
                           zenoh_config=_zenoh_config_file(zenoh_config), timeout=timeout, hold=hold,
-                          period=period, spawn=parse_ids(spawn, config.shape.n))
+                          period=period, spawn=parse_ids(spawn, config.shape.n),
+                          link=LinkFaults(link[0], link[1] / 1000.0, link[2]))
     _out_dir(out)
     show = err.is_terminal if live is None else live
     with _run_errors():

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from module_node.faults import SensorFault
+from module_node.link import LinkFaults
 from module_node.shapes import Shape
 
 
@@ -30,6 +31,7 @@ class ModuleLaunch:
     zenoh_config: Path | None = None
     prefix: tuple[str, ...] = ()  # e.g. ("ip", "netns", "exec", "hostB")
     clocked: bool = False
+    link: LinkFaults = LinkFaults()
     gait_L: float = 0.06
     cycle_seconds: float = 4 * 0.06 / 0.023
     extra: tuple[str, ...] = ()
@@ -48,6 +50,9 @@ class ModuleLaunch:
         for f in faults:
             if f.module == module:
                 cmd += ["--fault", f.spec()]
+        if not self.link.none:
+            cmd += ["--loss", repr(self.link.loss), "--delay-ms", repr(self.link.delay * 1000.0),
+                    "--reorder", repr(self.link.reorder)]
         if self.clocked:
             cmd += ["--clocked", "--gait-l", repr(self.gait_L), "--cycle-seconds", repr(self.cycle_seconds)]
         return cmd + list(self.extra)

@@ -23,6 +23,7 @@ import zenoh
 
 from module_node.core import desired_offsets, phase_error
 from module_node.core.phase import TARGET_RATIO
+from module_node.link import LinkFaults
 from module_node.sensing import face_readings, grid_faces
 from module_node.transport import ZenohOptions, free_tcp_port, open_session
 from module_node.wire.keys import Keys, parse_key
@@ -57,6 +58,7 @@ class ProcessOptions:
     sense_interval: float = 0.5
     live: bool = False
     until: str = "phase"  # "phase": agreed and ε < 5 %; "direction": agreed
+    link: LinkFaults = field(default_factory=LinkFaults)  # injected on every module's sends
 
 
 def new_robot_id() -> str:
@@ -332,7 +334,8 @@ def run_processes(config: ConsensusConfig, opts: ProcessOptions, out: Path,
                              tuple(f.spec() for f in config.faults), 1000))
         launch = ModuleLaunch(robot=host.robot, connect=host.connect_for_children, mode=config.mode,
                               period=opts.period, seed=config.seed, alpha=config.effective_alpha,
-                              outlier_margin=config.params.outlier_margin, prefix=opts.prefix)
+                              outlier_margin=config.params.outlier_margin, prefix=opts.prefix,
+                              link=opts.link)
         for i in (range(shape.n) if opts.spawn is None else sorted(opts.spawn)):
             host.group.start(i, launch.command(shape, i, config.faults))
         extra["pids"] = host.pids()
@@ -357,6 +360,7 @@ def run_processes(config: ConsensusConfig, opts: ProcessOptions, out: Path,
             if done_at is None and judge.update(obs):
                 done_at = time.monotonic()
                 status = "converged" + (f", holding {opts.hold:g} s" if opts.hold else "")
+                host.sync = False  # rounds are judged: keep only the latest states from now on
             elif done_at is not None:
                 judge.ratio = judge.current_ratio(obs)  # the hold goes on: keep ε current
             host.check_children()
