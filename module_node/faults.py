@@ -7,6 +7,10 @@ Sensor faults act on the module's own reading (direction, confidence):
 * ``sensor:ID:nan`` reads NaN; ``sensor:ID:noise:SIGMA`` adds N(0, SIGMA²), clipped to
   [0, 1]; ``sensor:ID:clear`` removes the fault.
 
+Process faults, carried out by the orchestrator at T seconds after the modules start:
+``kill:ID@T`` (SIGKILL), ``stop:ID@T`` (SIGSTOP, a hang), ``cont:ID@T`` (SIGCONT),
+``restart:ID@T`` (a fresh process for that module, with a new random phase).
+
 A reading outside [0, 1] or not finite is no reading at all (see
 :meth:`module_node.core.direction.Reading.valid`); a stuck VALUE may be anything, so that
 such a sensor can be tested.
@@ -38,19 +42,34 @@ class SensorFault:
         return f"sensor:{self.module}:{self.kind}{tail}"
 
 
-def parse_fault(text: str, n_modules: int | None = None) -> SensorFault:
+PROCESS_KINDS = ("kill", "stop", "cont", "restart")
+
+
+@dataclass(frozen=True)
+class ProcessFault:
+    module: int
+    kind: str  # kill | stop | cont | restart
+    at: float  # seconds after the modules start
+
+    def spec(self) -> str:
+        return f"{self.kind}:{self.module}@{self.at:g}"
+
+
+def parse_fault(text: str, n_modules: int | None = None) -> SensorFault | ProcessFault:
     """Parse a fault spec; ``n_modules`` bounds the module id when given."""
+    head = text.strip().split(":", 1)[0]
+    if head in PROCESS_KINDS:
+        return _parse_process_fault(text, n_modules)
     parts = text.strip().split(":")
     if len(parts) < 3 or parts[0] != "sensor":
         raise FaultSpecError(f"fault {text!r}: expected sensor:ID:stuck:VALUE[:DIR], "
-                             "sensor:ID:nan, sensor:ID:noise:SIGMA or sensor:ID:clear")
+                             "sensor:ID:nan, sensor:ID:noise:SIGMA, sensor:ID:clear, "
+                             "kill:ID@T, stop:ID@T, cont:ID@T or restart:ID@T")
     try:
         module = int(parts[1])
     except ValueError:
         raise FaultSpecError(f"fault {text!r}: module id {parts[1]!r} is not a whole number") from None
-    if module < 0 or (n_modules is not None and module >= n_modules):
-        bound = f"0..{n_modules - 1}" if n_modules else "≥ 0"
-        raise FaultSpecError(f"fault {text!r}: module id {module} is not in {bound}")
+    _check_id(text, module, n_modules)
     kind, args = parts[2], parts[3:]
     if kind in ("nan", "clear"):
         if args:
@@ -76,6 +95,28 @@ def parse_fault(text: str, n_modules: int | None = None) -> SensorFault:
         return SensorFault(module, "noise", sigma)
     raise FaultSpecError(f"fault {text!r}: unknown sensor fault {kind!r} "
                          "(stuck, nan, noise or clear)")
+
+
+def _check_id(text: str, module: int, n_modules: int | None) -> None:
+    if module < 0 or (n_modules is not None and module >= n_modules):
+        bound = f"0..{n_modules - 1}" if n_modules else "≥ 0"
+        raise FaultSpecError(f"fault {text!r}: module id {module} is not in {bound}")
+
+
+def _parse_process_fault(text: str, n_modules: int | None) -> ProcessFault:
+    kind, _, rest = text.strip().partition(":")
+    ident, at_sign, when = rest.partition("@")
+    if not at_sign:
+        raise FaultSpecError(f"fault {text!r}: expected {kind}:ID@T (T seconds after start)")
+    try:
+        module = int(ident)
+    except ValueError:
+        raise FaultSpecError(f"fault {text!r}: module id {ident!r} is not a whole number") from None
+    _check_id(text, module, n_modules)
+    at = _number(text, when, "T")
+    if not (math.isfinite(at) and at >= 0):
+        raise FaultSpecError(f"fault {text!r}: T must be a number of seconds ≥ 0")
+    return ProcessFault(module, kind, at)
 
 
 def _number(text: str, token: str, what: str) -> float:

@@ -117,6 +117,8 @@ class ModuleNode:
         self.received: dict[str, int] = {}
         self.dropped = 0
         self.missed = 0  # neighbours' state messages that never arrived (seq gaps)
+        self.detections: list[tuple[int, float, bool]] = []  # (neighbour, epoch s, came back)
+        self._seen_alive: dict[int, bool] = {}  # liveliness as the callbacks last told it
         self._subs: dict[str, object] = {}
         self._nb_decls: dict[int, list] = {}
         self.faces: tuple[int, int, int, int] | None = None
@@ -189,7 +191,12 @@ class ModuleNode:
             inbox = self.inbox
 
             def on_alive(sample, nid=nid):
-                inbox.put(("alive", None, nid, sample.kind == zenoh.SampleKind.PUT))
+                up, when = sample.kind == zenoh.SampleKind.PUT, time.time()
+                seen = self._seen_alive.get(nid)
+                if seen is not None and seen != up:
+                    self.detections.append((nid, when, up))  # noted here, so info has it at once
+                self._seen_alive[nid] = up
+                inbox.put(("alive", None, nid, (up, when)))
 
             state_sub = self._subscribe(self.keys.state(nid), "state", nid)
             alive_sub = self.session.liveliness().declare_subscriber(
@@ -209,10 +216,11 @@ class ModuleNode:
     def _handle(self, item) -> None:
         kind, key, nid, payload = item
         if kind == "alive":
+            up, when = payload
             nb = self.neighbours.get(nid)
             if nb is not None:
-                nb.alive = payload
-                if not payload:  # gone: its values are stale from now on
+                nb.alive = up
+                if not up:  # gone: its values are stale from now on
                     nb.latest, nb.by_round = None, {}
             return
         if kind == "stop":
@@ -364,7 +372,8 @@ class ModuleNode:
 
     def _on_info_query(self, query) -> None:
         info = InfoMsg(self.me, int(self.seq), tuple(self.subscriptions), dict(self.received),
-                       int(self.dropped), int(self.missed), os.getpid())
+                       int(self.dropped), int(self.missed), os.getpid(),
+                       tuple(self.detections[-32:]))
         query.reply(self.keys.info(self.me), info.to_wire())
 
     # ---- the loop -----------------------------------------------------------------------

@@ -65,7 +65,7 @@ def _out_dir(path: Path) -> Path:
 
 ShapeOpt = Annotated[str, typer.Option("--shape", "-s", help="Built-in shape name (see `amorph shapes`) or a shape file.")]
 LightOpt = Annotated[str, typer.Option(help="Light as X,Y in module units (module row 0, col 0 at the origin, x east, y north) or east|west|north|south (far away).")]
-FaultOpt = Annotated[Optional[list[str]], typer.Option("--fault", help="Sensor fault, repeatable: sensor:ID:stuck:VALUE[:DIR], sensor:ID:nan, sensor:ID:noise:SIGMA, sensor:ID:clear.")]
+FaultOpt = Annotated[Optional[list[str]], typer.Option("--fault", help="Fault, repeatable: sensor:ID:stuck:VALUE[:DIR], sensor:ID:nan, sensor:ID:noise:SIGMA, sensor:ID:clear; with module processes also kill:ID@T, stop:ID@T, cont:ID@T, restart:ID@T (T seconds after start).")]
 SeedOpt = Annotated[int, typer.Option(help="Seed of every random draw of the run.")]
 OutOpt = Annotated[Path, typer.Option("--out", "-o", help="Output directory (created if missing).")]
 MarginOpt = Annotated[float, typer.Option(help="How much higher a sensed confidence must be than its neighbours' to count as an outlier (§IV-B).")]
@@ -168,6 +168,8 @@ def consensus(
     from orchestrator.experiments.common import write_json
 
     config = build_consensus_config(shape, mode, light, fault, alpha, seed, outlier_margin, out)
+    if engine is Engine.batch and config.process_faults:
+        raise bad_input(f"--fault {config.process_faults[0].spec()}: process faults need --engine processes")
     if engine is Engine.batch:
         from orchestrator.consensus import run_batch
 
@@ -255,6 +257,9 @@ def run(
     from sim_bridge.params import load_params
 
     config = build_consensus_config(shape, mode, light, fault, alpha, seed, outlier_margin, out)
+    if config.process_faults:
+        raise bad_input(f"--fault {config.process_faults[0].spec()}: process faults are carried out by "
+                        "`amorph consensus --engine processes`; `amorph run` takes sensor faults")
     try:
         body = load_params(params).with_friction(friction)
     except ValueError as exc:
@@ -364,7 +369,7 @@ def status(
 
 @app.command()
 def inject(
-    faults: Annotated[list[str], typer.Argument(help="Fault specs: sensor:ID:stuck:VALUE[:DIR], sensor:ID:nan, sensor:ID:noise:SIGMA, sensor:ID:clear.")],
+    faults: Annotated[list[str], typer.Argument(help="Sensor fault specs: sensor:ID:stuck:VALUE[:DIR], sensor:ID:nan, sensor:ID:noise:SIGMA, sensor:ID:clear.")],
     robot: Annotated[str, typer.Option(help="Run id of the robot (see DIR/run.json).")],
     connect: ConnectOpt = None,
 ):
@@ -379,6 +384,11 @@ def inject(
         specs = [parse_fault(f) for f in faults]
     except FaultSpecError as exc:
         raise bad_input(str(exc)) from None
+    from module_node.faults import SensorFault
+
+    for f in specs:
+        if not isinstance(f, SensorFault):
+            raise bad_input(f"inject takes sensor faults; {f.spec()} is a process fault (use --fault at start)")
     keys = Keys(robot)
     with _client_session(robot, connect) as session:
         present = query_states(session, keys)

@@ -5,7 +5,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from module_node.core import DirectionParams, check_alpha, default_alpha
-from module_node.faults import SensorFault
+from module_node.faults import ProcessFault, SensorFault
 from module_node.sensing import Light
 from module_node.shapes import Shape
 
@@ -18,7 +18,7 @@ class ConsensusConfig:
     shape: Shape
     mode: str = "sync"
     light: Light = Light(direction=1)
-    faults: tuple[SensorFault, ...] = ()
+    faults: tuple[SensorFault | ProcessFault, ...] = ()
     alpha: float | None = None
     seed: int = 0
     params: DirectionParams = field(default_factory=DirectionParams)
@@ -33,6 +33,14 @@ class ConsensusConfig:
                                  f"0..{self.shape.n - 1} for shape {self.shape.name}")
         if self.alpha is not None:
             check_alpha(self.alpha, self.shape.max_degree)
+
+    @property
+    def sensor_faults(self) -> tuple[SensorFault, ...]:
+        return tuple(f for f in self.faults if isinstance(f, SensorFault))
+
+    @property
+    def process_faults(self) -> tuple[ProcessFault, ...]:
+        return tuple(sorted((f for f in self.faults if isinstance(f, ProcessFault)), key=lambda f: f.at))
 
     @property
     def effective_alpha(self) -> float:

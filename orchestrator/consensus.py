@@ -15,7 +15,7 @@ from orchestrator.config import ConsensusConfig
 def sensor_readings(config: ConsensusConfig, rng: np.random.Generator):
     """(true direction, true confidence, sensed Reading) of every module, faults applied."""
     true_dir, true_conf = sense_grid(config.light, config.shape.positions)
-    faults = {f.module: f for f in config.faults}  # the last fault given for a module wins
+    faults = {f.module: f for f in config.sensor_faults}  # the last fault given for a module wins
     d, c = true_dir.copy(), true_conf.astype(float).copy()
     for m, f in sorted(faults.items()):
         d[m], c[m] = apply_sensor_fault(int(true_dir[m]), float(true_conf[m]), f, rng)
@@ -40,7 +40,7 @@ def run_batch(config: ConsensusConfig) -> dict:
     pres = run_phase(fleet, phase0, dres.state.direction, alpha, config.mode, rng_phase,
                      config.max_phase_iterations)
     agreed = bool(dres.agreed[0])
-    faulty = {f.module for f in config.faults if f.kind != "clear"}
+    faulty = {f.module for f in config.sensor_faults if f.kind != "clear"}
     valid = reading.valid()
     modules = []
     for i, (r, c) in enumerate(shape.cells):
@@ -67,7 +67,7 @@ def run_batch(config: ConsensusConfig) -> dict:
         "alpha": config.effective_alpha,
         "light": config.light.describe(),
         "outlier_margin": config.params.outlier_margin,
-        "faults": [f.spec() for f in config.faults],
+        "faults": [{"spec": f.spec(), "at": 0.0} for f in config.faults],
         "modules": modules,
         "agreed": agreed,
         "agreed_direction": int(dres.state.direction[0]) if agreed else None,

@@ -78,11 +78,12 @@ class ProcessGroup:
     log_dir: Path
     grace: float = 3.0
     children: dict[int | str, Child] = field(default_factory=dict)
+    retired: list[Child] = field(default_factory=list)  # replaced by a restart
 
     def start(self, module: int | str, cmd: list[str], env: dict | None = None) -> Child:
         self.log_dir.mkdir(parents=True, exist_ok=True)
         log = self.log_dir / (f"module-{module}.log" if isinstance(module, int) else f"{module}.log")
-        with open(log, "wb") as fh:
+        with open(log, "ab") as fh:  # a restarted module's log goes on after its predecessor's
             proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=fh, stderr=subprocess.STDOUT,
                                     start_new_session=True, env=env, close_fds=True)
         child = Child(module, proc, log)
@@ -96,12 +97,29 @@ class ProcessGroup:
         """Children that exited although nobody asked them to."""
         return [c for c in self.children.values() if not c.stopping and c.proc.poll() is not None]
 
-    def signal(self, module: int, sig: int) -> None:
+    def signal(self, module: int, sig: int, expected_exit: bool = False) -> None:
+        """Send ``sig`` to a child's process group; ``expected_exit``: its end is no crash."""
         c = self.children[module]
+        c.stopping = c.stopping or expected_exit
         if c.proc.poll() is None:
-            os.killpg(c.proc.pid, sig)
+            try:
+                os.killpg(c.proc.pid, sig)
+            except ProcessLookupError:
+                pass
+
+    def restart(self, module: int | str, cmd: list[str]) -> Child:
+        """Kill the child (if it still runs) and start a fresh one in its place."""
+        old = self.children[module]
+        self.signal(module, signal.SIGKILL, expected_exit=True)
+        old.proc.wait()
+        self.retired.append(old)
+        return self.start(module, cmd)
 
     def stop(self) -> None:
+        for c in self.retired:
+            if c.proc.poll() is None:
+                c.proc.kill()
+            c.proc.wait()
         for c in self.children.values():
             c.stopping = True
             if c.proc.poll() is None:

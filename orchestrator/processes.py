@@ -12,10 +12,11 @@ import json
 import math
 import os
 import queue
+import signal
 import threading
 import time
 import uuid
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +34,10 @@ from orchestrator.experiments.common import write_json
 from orchestrator.launch import ModuleLaunch, ProcessGroup, log_tail
 
 ORCHESTRATOR = "orchestrator"
+# Seconds to let a process fault show before judging again: a kill is seen in milliseconds,
+# a hang after the lease (1 s); a restarted or continued module needs to speak again.
+SETTLE_AFTER = {"kill": 2.0, "stop": 2.5, "restart": 30.0, "cont": 5.0}
+DETECTION_GRACE = 2.0  # seconds after the last fault before the detections are collected
 
 
 @dataclass(frozen=True)
@@ -90,8 +95,33 @@ class Observation:
             self.rounds.setdefault(msg.seq, {})[msg.module] = msg
 
 
+def components(neighbours: np.ndarray, live: set[int]) -> list[list[int]]:
+    """Connected components of the live modules (edges between live modules only)."""
+    seen, out = set(), []
+    for start in sorted(live):
+        if start in seen:
+            continue
+        comp, stack = [], [start]
+        seen.add(start)
+        while stack:
+            i = stack.pop()
+            comp.append(i)
+            for j in neighbours[i]:
+                if j >= 0 and int(j) in live and int(j) not in seen:
+                    seen.add(int(j))
+                    stack.append(int(j))
+        out.append(sorted(comp))
+    return out
+
+
 class Judge:
-    """Decides, from observations only, when the run is done and what it measured."""
+    """Decides, from observations only, when the run is done and what it measured.
+
+    It judges the live modules (all, unless told otherwise): every connected component of
+    them must hold one direction, and ε over the edges between live modules (each module's
+    offsets from its own direction) must be below 5 % of ε over the same edges at the start.
+    After a fault, :meth:`rearm` makes it judge afresh and count the updates it takes.
+    """
 
     def __init__(self, config: ConsensusConfig, until: str = "phase"):
         self.cfg = config
@@ -101,63 +131,85 @@ class Judge:
         self.agree_iter: float | None = None
         self.phase_iter: float | None = None
         self.ratio: float | None = None
+        self.live: set[int] = set(range(config.shape.n))
         self._next_round = 0
+        self._since: float = 0.0  # updates at the last rearm
+        self.reagreement: list[float] = []
 
-    def _eps_ratio(self, obs: Observation, phases: np.ndarray, direction: int) -> float:
-        offsets = np.repeat(desired_offsets(direction), self.cfg.shape.n, axis=0)
-        phi0 = np.array([obs.first[i].phase for i in range(self.cfg.shape.n)])
-        e0 = float(phase_error(phi0, self.nb, offsets))
-        e = float(phase_error(phases, self.nb, offsets))
-        return e / e0 if e0 > 0 else 0.0
+    def rearm(self, obs: Observation) -> None:
+        """Judge afresh from now on (after a fault); rounds before now are let go."""
+        if self.sync and obs.rounds:
+            self._next_round = max(self._next_round, max(obs.rounds))
+            for r in [r for r in obs.rounds if r < self._next_round]:
+                del obs.rounds[r]
+        self.agree_iter = self.phase_iter = None
+        self._since = self.now_iter(obs)
+        self._rearmed = True
+
+    def _judge(self, obs: Observation, msgs: dict) -> tuple[bool, float | None]:
+        """(agreed within every live component, ε ratio) of one snapshot of live modules."""
+        live = sorted(self.live)
+        if any(i not in msgs for i in live):
+            return False, None
+        for comp in components(self.nb, self.live):
+            dirs = {msgs[i].direction for i in comp}
+            if len(dirs) != 1 or 0 in dirs:
+                return False, None
+        n = self.cfg.shape.n
+        nb = np.where(np.isin(self.nb, live), self.nb, -1)
+        nb[[i for i in range(n) if i not in self.live]] = -1
+        dirs = np.array([msgs[i].direction if i in msgs else 0 for i in range(n)])
+        offsets = desired_offsets(dirs)
+        phi = np.array([msgs[i].phase if i in msgs else 0.0 for i in range(n)])
+        phi0 = np.array([obs.first[i].phase if i in obs.first else 0.0 for i in range(n)])
+        e0 = float(phase_error(phi0, nb, offsets))
+        e = float(phase_error(phi, nb, offsets))
+        return True, (e / e0 if e0 > 0 else 0.0)
 
     def current_ratio(self, obs: Observation) -> float | None:
-        """ε/ε(0) of the latest phases, when every module holds one direction."""
-        n = self.cfg.shape.n
-        if len(obs.latest) < n or len(obs.first) < n:
-            return None
-        dirs = {obs.latest[i].direction for i in range(n)}
-        if len(dirs) != 1 or 0 in dirs:
-            return None
-        return self._eps_ratio(obs, np.array([obs.latest[i].phase for i in range(n)]), dirs.pop())
+        """ε/ε(0) of the latest phases, when every live component holds one direction."""
+        agreed, ratio = self._judge(obs, obs.latest)
+        return ratio if agreed else None
+
+    def _record(self, agreed: bool, ratio: float | None, at: float) -> bool:
+        if not agreed:
+            self.agree_iter = None  # agreement must hold to count
+            return False
+        if self.agree_iter is None:
+            self.agree_iter = at
+            if getattr(self, "_rearmed", False):
+                self.reagreement.append(at - self._since)
+                self._rearmed = False
+        if self.until == "direction":
+            return True
+        self.ratio = ratio
+        if ratio is not None and ratio < TARGET_RATIO and self.phase_iter is None:
+            self.phase_iter = at
+        return self.phase_iter is not None
 
     def update(self, obs: Observation) -> bool:
         """Fold in what is new; True once agreed and ε/ε(0) < 5 %."""
-        n = self.cfg.shape.n
-        if len(obs.first) < n:
+        if any(i not in obs.first for i in self.live):
             return False
         if self.sync:
-            while len(obs.rounds.get(self._next_round, {})) == n:
+            done = self.phase_iter is not None
+            while self.live and all(i in obs.rounds.get(self._next_round, {}) for i in self.live):
                 msgs = obs.rounds.pop(self._next_round)
                 r = self._next_round
                 self._next_round += 1
-                dirs = {m.direction for m in msgs.values()}
-                if len(dirs) == 1 and 0 not in dirs:
-                    if self.agree_iter is None:
-                        self.agree_iter = r
-                    if self.until == "direction":
-                        return True
-                    phases = np.array([msgs[i].phase for i in range(n)])
-                    self.ratio = self._eps_ratio(obs, phases, dirs.pop())
-                    if self.ratio < TARGET_RATIO and self.phase_iter is None:
-                        self.phase_iter = r
-                        return True
-                else:
-                    self.agree_iter = None  # agreement must hold to count
-            return self.phase_iter is not None
-        latest = [obs.latest[i] for i in range(n)]
-        dirs = {m.direction for m in latest}
-        mean_seq = float(np.mean([m.seq for m in latest]))
-        if len(dirs) == 1 and 0 not in dirs:
-            if self.agree_iter is None:
-                self.agree_iter = mean_seq
-            if self.until == "direction":
-                return True
-            self.ratio = self._eps_ratio(obs, np.array([m.phase for m in latest]), dirs.pop())
-            if self.ratio < TARGET_RATIO and self.phase_iter is None:
-                self.phase_iter = mean_seq
-            return self.phase_iter is not None
-        self.agree_iter = None
-        return False
+                done = self._record(*self._judge(obs, msgs), r)
+                if done:
+                    break
+            return done
+        latest = {i: obs.latest[i] for i in self.live if i in obs.latest}
+        mean_seq = float(np.mean([m.seq for m in latest.values()])) if latest else 0.0
+        return self._record(*self._judge(obs, latest), mean_seq)
+
+    def now_iter(self, obs: Observation) -> float:
+        if self.sync:
+            return float(self._next_round)
+        seqs = [obs.latest[i].seq for i in self.live if i in obs.latest]
+        return float(np.mean(seqs)) if seqs else 0.0
 
 
 class RunFailed(RuntimeError):
@@ -170,7 +222,7 @@ def _finite(x):
 
 def _summary(config: ConsensusConfig, obs: Observation, judge: Judge, extra: dict) -> dict:
     shape = config.shape
-    faulty = {f.module for f in config.faults if f.kind != "clear"}
+    faulty = {f.module for f in config.sensor_faults if f.kind != "clear"}
     modules = []
     for i, (r, c) in enumerate(shape.cells):
         first, last = obs.first.get(i), obs.latest.get(i)
@@ -178,6 +230,7 @@ def _summary(config: ConsensusConfig, obs: Observation, judge: Judge, extra: dic
             "id": i, "row": r, "col": c,
             "faces": {str(k): v for k, v in shape.faces(i).items()},
             "faulty": i in faulty,
+            "alive": i in extra.get("alive", range(shape.n)),
             "initial": {"direction": (first.direction or None) if first and first.sensed is not None else None,
                         "confidence": _finite(first.sensed) if first else None,
                         "phase": first.phase if first else None},
@@ -193,7 +246,7 @@ def _summary(config: ConsensusConfig, obs: Observation, judge: Judge, extra: dic
         "engine": "processes", "mode": config.mode, "shape": shape.name, "seed": config.seed,
         "alpha": config.effective_alpha, "light": config.light.describe(),
         "outlier_margin": config.params.outlier_margin,
-        "faults": [f.spec() for f in config.faults],
+        "faults": [{"spec": f.spec(), "at": 0.0} for f in config.faults],
         "modules": modules,
         "agreed": agreed,
         "agreed_direction": next(iter(dirs)) if agreed else None,
@@ -307,6 +360,20 @@ class Host:
     def check_children(self) -> None:
         _check_children(self.group)
 
+    def live_modules(self) -> set[int]:
+        with self._lock:
+            return {m for m in self.alive if isinstance(m, int) and 0 <= m < self.n}
+
+    def apply(self, fault, restart_cmd) -> None:
+        """Carry out a process fault on a module started here."""
+        sig = {"kill": signal.SIGKILL, "stop": signal.SIGSTOP, "cont": signal.SIGCONT}
+        if fault.module not in self.group.children:
+            raise RunFailed(f"fault {fault.spec()}: module {fault.module} was not started here")
+        if fault.kind == "restart":
+            self.group.restart(fault.module, restart_cmd(fault.module))
+        else:
+            self.group.signal(fault.module, sig[fault.kind], expected_exit=fault.kind == "kill")
+
     def pids(self) -> list[int | None]:
         return [self.group.children[i].proc.pid if i in self.group.children else None
                 for i in range(self.n)]
@@ -325,19 +392,20 @@ def run_processes(config: ConsensusConfig, opts: ProcessOptions, out: Path,
     """
     shape = config.shape
     judge = Judge(config, opts.until)
+    fault_log: list[dict] = []
     with Host(opts.robot, opts.listen, opts.connect, opts.zenoh_config, out, shape.n,
               config.mode == "sync") as host:
         extra: dict = {"robot": host.robot, "endpoint": host.listen[0]}
         host.announce({"shape": shape.name, "modules": shape.n, "mode": config.mode},
                       RunMsg(shape.to_text(), shape.name, config.mode, opts.period, config.seed,
                              config.effective_alpha, config.params.outlier_margin, "coordinated",
-                             tuple(f.spec() for f in config.faults), 1000))
+                             tuple(f.spec() for f in config.sensor_faults), 1000))
         launch = ModuleLaunch(robot=host.robot, connect=host.connect_for_children, mode=config.mode,
                               period=opts.period, seed=config.seed, alpha=config.effective_alpha,
                               outlier_margin=config.params.outlier_margin, prefix=opts.prefix,
                               link=opts.link)
         for i in (range(shape.n) if opts.spawn is None else sorted(opts.spawn)):
-            host.group.start(i, launch.command(shape, i, config.faults))
+            host.group.start(i, launch.command(shape, i, config.sensor_faults))
         extra["pids"] = host.pids()
         # Ready = every module's liveliness token seen, within a deadline.
         extra["ready_seconds"] = host.wait_ready(set(range(shape.n)),
@@ -351,8 +419,38 @@ def run_processes(config: ConsensusConfig, opts: ProcessOptions, out: Path,
         deadline = t0 + opts.timeout
         done_at = None
         status = "running"
+        pending = list(config.process_faults)
+        settle = None
+        restarts = {}
+
+        def restart_cmd(m: int) -> list[str]:
+            restarts[m] = restarts.get(m, 0) + 1  # a fresh seed: a new random phase
+            again = replace(launch, seed=config.seed + 7919 * restarts[m])
+            return again.command(shape, m, config.sensor_faults)
+
         while True:
             now = time.monotonic()
+            while pending and now - t0 >= pending[0].at:
+                f = pending.pop(0)
+                fault_log.append({"spec": f.spec(), "at": f.at, "done_at": round(time.monotonic() - t0, 4),
+                                  "epoch": time.time()})  # taken before: a detection may beat the return
+                host.apply(f, restart_cmd)
+                judge.rearm(obs)
+                host.sync = config.mode == "sync"  # rounds matter again
+                done_at, status = None, f"after {f.spec()}"
+                settle = (f, time.monotonic() + SETTLE_AFTER[f.kind], obs.latest.get(f.module))
+            judge.live = host.live_modules() or judge.live
+            if settle is not None:  # judge again only once the fault has shown
+                f, until, before = settle
+                if f.kind in ("kill", "stop"):
+                    shown = f.module not in judge.live
+                else:  # restarted or continued: alive, and speaking again
+                    shown = f.module in judge.live and obs.latest.get(f.module) is not before
+                if time.monotonic() < until and not shown:
+                    host.drain(0.05)
+                    host.check_children()
+                    continue
+                settle = None
             if now - last_inputs >= opts.sense_interval:
                 publish_inputs(len(obs.first) < shape.n)  # faces until all started
                 last_inputs = now
@@ -360,14 +458,15 @@ def run_processes(config: ConsensusConfig, opts: ProcessOptions, out: Path,
             if done_at is None and judge.update(obs):
                 done_at = time.monotonic()
                 status = "converged" + (f", holding {opts.hold:g} s" if opts.hold else "")
-                host.sync = False  # rounds are judged: keep only the latest states from now on
+                if not pending:
+                    host.sync = False  # rounds are judged: keep only the latest states from now on
             elif done_at is not None:
                 judge.ratio = judge.current_ratio(obs)  # the hold goes on: keep ε current
             host.check_children()
             if on_tick:
                 on_tick(obs, judge, status)
             now = time.monotonic()
-            if done_at is not None and now - done_at >= opts.hold:
+            if done_at is not None and now - done_at >= opts.hold and not pending:
                 # Stop on a consistent picture: the latest phases (those reported as final)
                 # must themselves be within 5 %; in sync mode they can straddle two rounds.
                 r = judge.ratio if done_at == now else judge.current_ratio(obs)
@@ -379,7 +478,13 @@ def run_processes(config: ConsensusConfig, opts: ProcessOptions, out: Path,
                 break
         extra["wall_seconds"] = round((done_at or time.monotonic()) - t0, 3)
         extra["status"] = "converged" if done_at else "timeout"
-        extra["dropped_messages"] = host.dropped()
+        infos = _infos_after_faults(host, config, fault_log)
+        extra["dropped_messages"] = obs.dropped + sum(i.dropped for i in infos.values())
+        extra["faults"] = [{"spec": f.spec(), "at": 0.0, "done_at": 0.0} for f in config.sensor_faults] + \
+            [{k: v for k, v in f.items() if k != "epoch"} for f in fault_log]
+        extra["detections"] = _detections(infos, fault_log)
+        extra["reagreement_iterations"] = judge.reagreement
+        extra["alive"] = sorted(host.live_modules())
     summary = _summary(config, obs, judge, extra)
     write_json(out / "summary.json", summary)
     return summary
@@ -406,6 +511,34 @@ def _input_publisher(session, keys: Keys, shape, readings):
             pub.put(wire)
 
     return publish
+
+
+def _infos_after_faults(host: Host, config: ConsensusConfig, fault_log: list[dict]) -> dict:
+    """Every module's info, once each live neighbour of a module still down has reported
+    losing it (or DETECTION_GRACE after the last fault, whichever is first)."""
+    down = {f.module for f in config.process_faults} - host.live_modules()
+    waiting_for = {(int(j), m) for m in down for j in config.shape.neighbours[m]
+                   if j >= 0 and int(j) in host.live_modules()}
+    deadline = (fault_log[-1]["epoch"] if fault_log else 0.0) + DETECTION_GRACE
+    while True:
+        infos = query_infos(host.session, host.keys)
+        noticed = {(i, nid) for i, info in infos.items() for nid, _, back in info.detections if not back}
+        if waiting_for <= noticed or time.time() > deadline:
+            return infos
+
+
+def _detections(infos: dict, fault_log: list[dict]) -> list[dict]:
+    """Which module noticed which neighbour go (or come back), and how long after the fault
+    on that neighbour that preceded it."""
+    out = []
+    for m, info in sorted(infos.items()):
+        for nid, when, back in info.detections:
+            before = [f for f in fault_log if f["spec"].split(":")[1].split("@")[0] == str(nid)
+                      and f["epoch"] <= when]
+            out.append({"module": m, "neighbour": nid, "event": "back" if back else "lost",
+                        "after_fault_s": round(when - before[-1]["epoch"], 4) if before else None,
+                        "fault": before[-1]["spec"] if before else None})
+    return out
 
 
 def _module_drops(session, keys: Keys, n: int) -> int:

@@ -110,7 +110,7 @@ def run_robot(cfg: RunConfig, opts: ProcessOptions, out: Path, on_progress=None)
                               clocked=True, gait_L=cfg.body.max_extension,
                               cycle_seconds=cfg.body.cycle_seconds)
         for i in range(shape.n):
-            host.group.start(i, launch.command(shape, i, cc.faults))
+            host.group.start(i, launch.command(shape, i, cc.sensor_faults))
         extra["pids"] = host.pids()
         extra["ready_seconds"] = host.wait_ready(set(range(shape.n)) | {"bridge"},
                                                  opts.ready_timeout or 30.0 + 0.5 * shape.n)

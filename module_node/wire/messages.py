@@ -235,12 +235,14 @@ class InfoMsg(Message):
     dropped: int
     missed: int
     pid: int
+    detections: tuple = ()  # (neighbour, epoch seconds, came back?) as liveliness told
 
     def to_wire(self) -> bytes:
         return msgpack.packb({"v": SCHEMA, "t": self.TYPE, "module": self.module, "seq": self.seq,
                               "subscriptions": list(self.subscriptions),
                               "received": dict(self.received), "dropped": self.dropped,
-                              "missed": self.missed, "pid": self.pid}, use_bin_type=True)
+                              "missed": self.missed, "pid": self.pid,
+                              "detections": [list(d) for d in self.detections]}, use_bin_type=True)
 
     @classmethod
     def _check(cls, d):
@@ -254,7 +256,19 @@ class InfoMsg(Message):
                     subscriptions=tuple(subs), received=rec,
                     dropped=_num(d["dropped"], "dropped", **_SEQ),
                     missed=_num(d["missed"], "missed", **_SEQ),
+                    detections=_detections(d["detections"]),
                     pid=_num(d["pid"], "pid", lo=0, hi=2**31, integer=True))
+
+
+def _detections(v) -> tuple:
+    if not isinstance(v, list):
+        raise WireError("detections: expected a list")
+    out = []
+    for k, item in enumerate(v):
+        if not (isinstance(item, list) and len(item) == 3 and isinstance(item[2], bool)):
+            raise WireError(f"detections[{k}]: expected [neighbour, time, back]")
+        out.append((_num(item[0], "neighbour", **_ID), _num(item[1], "time", lo=0.0), item[2]))
+    return tuple(out)
 
 
 @dataclass(frozen=True)
