@@ -36,6 +36,7 @@ from module_node.core import (
 from module_node.faults import FaultSpecError, SensorFault, apply_sensor_fault, parse_fault
 from module_node.link import FaultyLink, LinkFaults
 from module_node.sensing import STEP, perceive
+from module_node.service import drain
 from module_node.transport import ZenohOptions, open_session
 from module_node.wire.keys import Keys
 from module_node.wire.messages import (
@@ -393,16 +394,8 @@ class ModuleNode:
             held = self.link.next_due()
             if held is not None:  # a delayed message falls due
                 wait = min(wait, held - now)
-            try:
-                item = self.inbox.get(timeout=min(wait, 0.25)) if wait > 0 else self.inbox.get_nowait()
-            except queue.Empty:
-                item = None
-            while item is not None:
+            for item in drain(self.inbox, min(wait, 0.25)):
                 self._handle(item)
-                try:
-                    item = self.inbox.get_nowait()
-                except queue.Empty:
-                    item = None
             if os.getppid() != self._parent:
                 break  # whoever launched us is gone: nobody will stop us, so stop now
             now = time.monotonic()

@@ -4,9 +4,7 @@ where, before anything starts."""
 from __future__ import annotations
 
 import contextlib
-import json
 import os
-import sys
 from enum import Enum
 from pathlib import Path
 from typing import Annotated, Optional

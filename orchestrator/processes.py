@@ -26,6 +26,7 @@ from module_node.core import desired_offsets, phase_error
 from module_node.core.phase import TARGET_RATIO
 from module_node.link import LinkFaults
 from module_node.sensing import face_readings, grid_faces
+from module_node.service import drain
 from module_node.transport import ZenohOptions, free_tcp_port, open_session
 from module_node.wire.keys import Keys, parse_key
 from module_node.wire.messages import FacesMsg, InfoMsg, RunMsg, SenseMsg, StateMsg, WireError
@@ -343,19 +344,11 @@ class Host:
 
     def drain(self, timeout: float) -> None:
         """Fold the state messages that came in (waiting up to ``timeout`` for the first)."""
-        try:
-            payload = self.inbox.get(timeout=timeout) if timeout > 0 else self.inbox.get_nowait()
-        except queue.Empty:
-            return
-        while payload is not None:
+        for payload in drain(self.inbox, timeout):
             try:
                 self.obs.add(StateMsg.from_wire(payload), self.sync)
             except WireError:
                 self.obs.dropped += 1
-            try:
-                payload = self.inbox.get_nowait()
-            except queue.Empty:
-                payload = None
 
     def check_children(self) -> None:
         _check_children(self.group)

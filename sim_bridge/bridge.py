@@ -26,6 +26,7 @@ import numpy as np
 import zenoh
 
 from module_node.sensing import Light, face_readings
+from module_node.service import drain
 from module_node.shapes import Shape
 from module_node.transport import ZenohOptions, open_session
 from module_node.wire.keys import Keys, parse_key
@@ -99,30 +100,21 @@ class Bridge:
 
     # ---- inputs -------------------------------------------------------------------------
     def _drain(self, timeout: float) -> None:
-        try:
-            item = self.inbox.get(timeout=timeout) if timeout > 0 else self.inbox.get_nowait()
-        except queue.Empty:
-            return
-        while item is not None:
-            kind, payload = item
+        for kind, payload in drain(self.inbox, timeout):
             if kind == "alive":
                 m, up = payload
                 (self.alive.add if up else self.alive.discard)(m)
-            else:
-                try:
-                    if kind == "act":
-                        a = ActMsg.from_wire(payload)
-                        if a.module >= self.n:
-                            raise WireError(f"act from unknown module {a.module}")
-                        self.acts[a.module] = a
-                    elif kind == "ctl":
-                        self.run_ticks = SimControlMsg.from_wire(payload).ticks
-                except WireError:
-                    self.dropped += 1
+                continue
             try:
-                item = self.inbox.get_nowait()
-            except queue.Empty:
-                item = None
+                if kind == "act":
+                    a = ActMsg.from_wire(payload)
+                    if a.module >= self.n:
+                        raise WireError(f"act from unknown module {a.module}")
+                    self.acts[a.module] = a
+                elif kind == "ctl":
+                    self.run_ticks = SimControlMsg.from_wire(payload).ticks
+            except WireError:
+                self.dropped += 1
 
     # ---- outputs ------------------------------------------------------------------------
     def publish_world(self, faces: bool) -> None:

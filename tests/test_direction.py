@@ -10,7 +10,7 @@ from module_node.core import (
     DirectionParams, NeighbourOffers, Reading, direction_update, initial_direction_state,
 )
 from module_node.sensing import Light, sense_grid
-from module_node.shapes import Shape, random_shape, resolve_shape
+from module_node.shapes import random_shape, resolve_shape
 from orchestrator.batch import Fleet, agreement, direction_steps, run_direction
 
 P = DirectionParams()

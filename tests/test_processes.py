@@ -7,12 +7,10 @@ import uuid
 import pytest
 from typer.testing import CliRunner
 
-import zenoh
 
 from module_node.conformance import check_summary
 from module_node.transport import ZenohOptions, open_session
 from module_node.wire.keys import Keys
-from module_node.wire.messages import StateMsg
 from orchestrator.cli import app
 from orchestrator.processes import query_infos, query_states
 from tests.helpers import (

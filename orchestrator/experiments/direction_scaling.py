@@ -10,7 +10,6 @@ non-outlier reading. Both modes run on the same trials.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Callable
 
