@@ -37,8 +37,12 @@ class SensorFault:
     direction: int | None = None  # stuck: toward this face, None = the real brightest
 
     def spec(self) -> str:
-        tail = {"stuck": f":{self.value:g}" + (f":{self.direction}" if self.direction else ""),
-                "noise": f":{self.value:g}"}.get(self.kind, "")
+        if self.kind == "stuck":
+            tail = f":{self.value:g}" + (f":{self.direction}" if self.direction else "")
+        elif self.kind == "noise":
+            tail = f":{self.value:g}"
+        else:
+            tail = ""
         return f"sensor:{self.module}:{self.kind}{tail}"
 
 

@@ -87,3 +87,55 @@ def test_r3_restarted_module_rejoins_and_falls_into_phase(tmp_path):
 def test_process_faults_need_processes(tmp_path):
     r = runner.invoke(app, ["consensus", "--shape", "L", "--fault", "kill:1@1", "--out", str(tmp_path)])
     assert r.exit_code == 2 and "--engine processes" in r.output
+
+
+def test_f2_nan_inf_and_out_of_range_sensors_are_rejected(tmp_path):
+    light = unique_light("square-3")
+    s, _ = run_with(tmp_path, "square-3", "sync", "sensor:1:nan", "sensor:4:stuck:inf", "sensor:7:stuck:5",
+                    light=light)
+    assert s["status"] == "converged" and s["alive"] == list(range(9))
+    for i in (1, 4, 7):
+        assert s["modules"][i]["initial"]["confidence"] is None  # no reading at all
+    # The rest decide as if those three had no sensor.
+    shape = resolve_shape("square-3")
+    x, y = (float(v) for v in light.split(","))
+    d, c = sense_grid(Light(x, y), shape.positions)
+    c = c.astype(float)
+    c[[1, 4, 7]] = float("nan")
+    assert s["agreed_direction"] in expected_directions(d, c, shape.neighbours, 0.4)
+
+
+def test_s3_malformed_messages_are_dropped_and_counted(tmp_path):
+    import zenoh
+
+    from module_node.transport import ZenohOptions, open_session
+    from module_node.wire.keys import Keys
+    from orchestrator.processes import query_infos, query_states
+    from tests.helpers import start_amorph, wait_for
+    import signal
+
+    out = tmp_path / "held"
+    p = start_amorph("consensus", "--engine", "processes", "--shape", "square-3", "--light", "east",
+                     "--hold", 120, "--timeout", 120, "--period", 0.02, "--no-live", "--out", out)
+    try:
+        run = wait_for(lambda: read_json(out / "run.json"), 60, "run.json")
+        keys = Keys(run["robot"])
+        with open_session(ZenohOptions(mode="client", connect=(run["endpoint"],))) as s:
+            wait_for(lambda: len(query_states(s, keys)) == 9, 60, "all nine modules")
+            junk = [b"", b"\xc1\xc1", b"\x93\x01\x02\x03", b"\x81\xa1v\x02", b"x" * 9000,
+                    __import__("msgpack").packb({"v": 1, "t": "state", "module": 4, "seq": 1, "direction": 1,
+                                                 "confidence": float("nan"), "tie": 0.0, "sensed": 0.5,
+                                                 "phase": 0.0})]
+            for payload in junk:
+                for key in (keys.state(4), keys.sense(1), keys.faces(1), keys.fault(1)):
+                    s.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+            # Module 1 hears 4's state key? No: its neighbours are 0, 2 and 4 — yes, 4 is below it.
+            want = len(junk) * 4  # state (from "4"), sense, faces, fault: all to module 1
+            infos = wait_for(lambda: (lambda i: i if i.get(1) and i[1].dropped >= want else None)(
+                query_infos(s, keys)), 30, "module 1 to count the junk")
+            assert infos[1].dropped == want
+            assert len(query_states(s, keys)) == 9  # nobody crashed
+    finally:
+        p.send_signal(signal.SIGINT)
+        p.wait(timeout=30)
+    assert module_processes(run["robot"]) == []

@@ -60,6 +60,8 @@ def test_parse_faults():
     assert parse_fault("sensor:1:noise:0.1").value == 0.1
     assert parse_fault("sensor:1:clear").kind == "clear"
     assert parse_fault("sensor:2:stuck:0.5:w").spec() == "sensor:2:stuck:0.5:2"
+    for spec in ("sensor:1:nan", "sensor:1:clear", "sensor:1:noise:0.1", "sensor:3:stuck:inf"):
+        assert parse_fault(parse_fault(spec).spec()) == parse_fault(spec)  # specs round-trip
 
 
 @pytest.mark.parametrize("spec, what", [
