@@ -72,6 +72,18 @@ class Bridge:
         self.last_sp = np.zeros((self.n, 8))
         self.phase = np.zeros(self.n)
         self.direction = np.zeros(self.n, dtype=np.int64)
+        self._xy: np.ndarray | None = None  # node positions since the last step
+
+    def node_xy(self) -> np.ndarray:
+        """Node positions, read from PyBullet once per step (sensing, recording and status
+        all use them)."""
+        if self._xy is None:
+            self._xy = self.world.node_xy()
+        return self._xy
+
+    def step(self, steps: int) -> None:
+        self.world.step(steps)
+        self._xy = None
 
     def declare(self) -> None:
         k, s = self.keys, self.session
@@ -119,7 +131,7 @@ class Bridge:
     # ---- outputs ------------------------------------------------------------------------
     def publish_world(self, faces: bool) -> None:
         """Every module's sensor readings from its actual faces (and, if asked, its faces)."""
-        centres, normals = self.world.faces()
+        centres, normals = self.world.faces(self.node_xy())
         readings = face_readings(self.cfg.light, centres, normals)
         for i in range(self.n):
             if faces:
@@ -127,7 +139,7 @@ class Bridge:
             self.pub_sense[i].put(SenseMsg(i, tuple(float(np.clip(x, 0.0, 1.0)) for x in readings[i])).to_wire())
 
     def _status(self, tick: int, ticks: int, done: bool) -> None:
-        x, y = self.world.centroid()
+        x, y = self.world.centroid(self.node_xy())
         self.pub_status.put(SimStatusMsg(tick, ticks, self.world.t, float(x), float(y), self.late, done).to_wire())
 
     # ---- the run ------------------------------------------------------------------------
@@ -146,7 +158,7 @@ class Bridge:
         P, w = self.cfg.params, self.world
         t0 = w.t
         record, frames_t, frames_xy, frames_phase, frames_dir = [], [], [], [], []
-        centroids = [(0.0, *w.centroid())]  # after every tick: the speed is measured on this
+        centroids = [(0.0, *w.centroid(self.node_xy()))]  # after every tick: speed is measured on this
         wall0 = time.monotonic()
         wait_s = 0.0
         for k in range(ticks + 1):
@@ -156,7 +168,7 @@ class Bridge:
                 self.publish_world(faces=k == 0)
             self.pub_clock.put(ClockMsg(k, round(w.t - t0, 9)).to_wire())
             if k % self.cfg.record_every == 0 or k == ticks:
-                xy = w.node_xy()
+                xy = self.node_xy()
                 frames_t.append(w.t - t0)
                 frames_xy.append(xy)
                 frames_phase.append(self.phase.copy())
@@ -186,8 +198,8 @@ class Bridge:
                     self.direction[m] = a.direction
                     active[m] = True
             w.set_setpoints(self.last_sp, active)
-            w.step(P.steps_per_tick)
-            centroids.append((w.t - t0, *w.centroid()))
+            self.step(P.steps_per_tick)
+            centroids.append((w.t - t0, *w.centroid(self.node_xy())))
             if k % 20 == 0:
                 self._status(k, ticks, False)
         wall = time.monotonic() - wall0
