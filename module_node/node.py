@@ -171,9 +171,7 @@ class ModuleNode:
         def on_sample(sample, kind=kind, key=key, nid=nid):
             inbox.put((kind, key, nid, sample.payload.to_bytes()))
 
-        # Called on zenoh's own thread (not via an extra Python thread per subscriber): the
-        # callback only enqueues, so it holds the GIL for a moment.
-        sub = self.session.declare_subscriber(key, zenoh.handlers.Callback(on_sample, indirect=False))
+        sub = self.session.declare_subscriber(key, on_sample)
         self.subscriptions.append(key)
         return sub
 

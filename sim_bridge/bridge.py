@@ -89,8 +89,7 @@ class Bridge:
         k, s = self.keys, self.session
         inbox = self.inbox
         self._decls = [
-            s.declare_subscriber(k.all_acts(), zenoh.handlers.Callback(
-                lambda smp: inbox.put(("act", smp.payload.to_bytes())), indirect=False)),
+            s.declare_subscriber(k.all_acts(), lambda smp: inbox.put(("act", smp.payload.to_bytes()))),
             s.declare_subscriber(k.sim_control(), lambda smp: inbox.put(("ctl", smp.payload.to_bytes()))),
             s.liveliness().declare_subscriber(k.all_alive(), self._on_alive, history=True),
         ]
