@@ -88,3 +88,13 @@ def test_experiment_bad_input(tmp_path):
     assert r.exit_code == 2 and "nosuch" in r.output
     r = runner.invoke(app, ["experiment", "aggregation", "--frictions", "0.3,x", "--out", str(tmp_path)])
     assert r.exit_code == 2 and "--frictions" in r.output
+
+
+@pytest.mark.e2e
+@pytest.mark.parametrize("name, key", [("batch", "trials_per_second"), ("consensus", "sync_excess_over_eccentricity"),
+                                       ("latency", "at_20hz"), ("fleet", "max_modules"), ("sim", "rtf")])
+def test_bench_quick(tmp_path, name, key):
+    r = runner.invoke(app, ["bench", name, "--quick", "--out", str(tmp_path)])
+    assert r.exit_code == 0, r.output
+    res = json.loads((tmp_path / "results.json").read_text())[name]
+    assert key in res

@@ -145,3 +145,23 @@ def run_fleet(shape: Shape, topology: str = "client", period: float = 0.05, seco
 def median_result(results: list[FleetResult]) -> dict:
     keys = ("delivered_fraction", "cpu_fraction", "tcp_links", "updates_per_second", "ready_seconds")
     return {k: float(np.median([getattr(r, k) for r in results])) for k in keys}
+
+
+def largest_fleet(sizes=range(2, 13), seconds: float = 10.0, period: float = 0.05,
+                  delivered_min: float = 0.99, cpu_max: float = 0.80) -> dict:
+    """The largest square (async, at ``period``) that keeps ≥ ``delivered_min`` of its
+    neighbour messages delivered at ≤ ``cpu_max`` of the machine; stops at the first miss."""
+    from module_node.shapes import square
+
+    runs, best = [], 0
+    for k in sizes:
+        r = run_fleet(square(k), "client", period, seconds)
+        ok = r.delivered_fraction >= delivered_min and r.cpu_fraction <= cpu_max
+        runs.append({"modules": r.modules, "delivered_fraction": r.delivered_fraction,
+                     "cpu_fraction": r.cpu_fraction, "updates_per_second": r.updates_per_second,
+                     "within_limits": ok})
+        if not ok:
+            break
+        best = r.modules
+    return {"max_modules": best, "runs": runs, "limits": {"delivered_min": delivered_min, "cpu_max": cpu_max},
+            "period": period, "seconds": seconds}

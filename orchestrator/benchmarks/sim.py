@@ -1,0 +1,82 @@
+"""Benchmark: the bridge's real-time factor (sim seconds per wall second, lockstep) with live
+module processes, for square robots of 1, 4, 16 and 64 modules; beside it, in the same run,
+the physics alone (the same World driven in-process by the same gait, no messaging).
+
+    .venv/bin/python -m bench.sim_rtf [--sizes 1,4,16,64] [--cycles 1] [--repeats 3]
+    amorph bench sim [--quick] --out DIR
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from module_node.core import setpoints
+from module_node.shapes import resolve_shape
+from sim_bridge.params import BodyParams
+from sim_bridge.world import World, connect, disconnect
+
+SHAPES = {1: "single", 4: "square-2", 16: "square-4", 64: "square-8"}
+
+
+def physics_only(name: str, seconds: float, P: BodyParams) -> float:
+    shape = resolve_shape(name)
+    phases = np.array([math.pi * (c % 2) for _, c in shape.cells])
+    client = connect()
+    try:
+        w = World(client, shape, P)
+        t0 = time.perf_counter()
+        for k in range(int(round(seconds / P.tick))):
+            w.set_setpoints(setpoints(P.omega * k * P.tick, phases, 1, P.max_extension))
+            w.step(P.steps_per_tick)
+        return seconds / (time.perf_counter() - t0)
+    finally:
+        disconnect(client)
+
+
+def with_processes(name: str, cycles: int) -> dict:
+    with tempfile.TemporaryDirectory() as tmp:
+        r = subprocess.run([sys.executable, "-m", "orchestrator.cli", "run", "--shape", name, "--light", "east",
+                            "--cycles", str(cycles), "--warmup", "0", "--no-pictures", "--out", tmp],
+                           capture_output=True, text=True, timeout=3600)
+        if r.returncode != 0:
+            raise RuntimeError(r.stderr)
+        s = json.loads((Path(tmp) / "summary.json").read_text())
+        return {"rtf": s["real_time_factor"], "late_ticks": s["late_ticks"], "efficiency": s["efficiency"]}
+
+
+def measure(sizes=(1, 4, 16, 64), cycles: int = 1, repeats: int = 3) -> dict:
+    P = BodyParams()
+    out = {}
+    for n in sizes:
+        name = SHAPES[n]
+        runs = [with_processes(name, cycles) for _ in range(repeats)]
+        alone = [physics_only(name, cycles * P.cycle_seconds, P) for _ in range(repeats)]
+        out[str(n)] = {"shape": name, "rtf": statistics.median(r["rtf"] for r in runs),
+                       "rtf_runs": [round(r["rtf"], 3) for r in runs],
+                       "late_ticks": [r["late_ticks"] for r in runs],
+                       "physics_only_rtf": statistics.median(alone),
+                       "physics_only_runs": [round(a, 3) for a in alone]}
+    return {"benchmark": "sim", "cycles": cycles, "repeats": repeats,
+            "rtf": {k: round(v["rtf"], 3) for k, v in out.items()}, "detail": out}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", default="1,4,16,64")
+    ap.add_argument("--cycles", type=int, default=1)
+    ap.add_argument("--repeats", type=int, default=3)
+    args = ap.parse_args()
+    print(json.dumps(measure(tuple(int(x) for x in args.sizes.split(",")), args.cycles, args.repeats), indent=1))
+
+
+if __name__ == "__main__":
+    main()
