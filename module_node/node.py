@@ -149,7 +149,7 @@ class ModuleNode:
             k.state(self.me), reliability=zenoh.Reliability.RELIABLE,
             congestion_control=zenoh.CongestionControl.BLOCK)
         # Link faults draw from their own stream, so they do not shift the consensus draws.
-        self.link = FaultyLink(self._receive_state, self.cfg.link,
+        self.link = FaultyLink(self._receive, self.cfg.link,
                                np.random.default_rng([self.cfg.seed, self.me, 1]))
         for key, kind in ((k.sense(self.me), "sense"), (k.faces(self.me), "faces"),
                           (k.fault(self.me), "fault")):
@@ -229,9 +229,6 @@ class ModuleNode:
         if kind == "state":  # neighbours' messages come over the (possibly faulty) link
             self.link.put(item, time.monotonic())
             return
-        self._receive(item)
-
-    def _receive_state(self, item) -> None:
         self._receive(item)
 
     def _receive(self, item) -> None:

@@ -135,6 +135,7 @@ class Judge:
         self.live: set[int] = set(range(config.shape.n))
         self._next_round = 0
         self._since: float = 0.0  # updates at the last rearm
+        self._rearmed = False  # a fault happened and re-agreement is not counted yet
         self.reagreement: list[float] = []
 
     def rearm(self, obs: Observation) -> None:
@@ -178,7 +179,7 @@ class Judge:
             return False
         if self.agree_iter is None:
             self.agree_iter = at
-            if getattr(self, "_rearmed", False):
+            if self._rearmed:
                 self.reagreement.append(at - self._since)
                 self._rearmed = False
         if self.until == "direction":
@@ -371,8 +372,10 @@ class Host:
         return [self.group.children[i].proc.pid if i in self.group.children else None
                 for i in range(self.n)]
 
-    def dropped(self) -> int:
-        return self.obs.dropped + _module_drops(self.session, self.keys, self.n)
+    def dropped(self, infos: dict | None = None) -> int:
+        """Invalid messages dropped here and by every module (asks them unless ``infos``)."""
+        infos = query_infos(self.session, self.keys) if infos is None else infos
+        return self.obs.dropped + sum(i.dropped for i in infos.values())
 
 
 def run_processes(config: ConsensusConfig, opts: ProcessOptions, out: Path,
@@ -472,7 +475,7 @@ def run_processes(config: ConsensusConfig, opts: ProcessOptions, out: Path,
         extra["wall_seconds"] = round((done_at or time.monotonic()) - t0, 3)
         extra["status"] = "converged" if done_at else "timeout"
         infos = _infos_after_faults(host, config, fault_log)
-        extra["dropped_messages"] = obs.dropped + sum(i.dropped for i in infos.values())
+        extra["dropped_messages"] = host.dropped(infos)
         extra["faults"] = [{"spec": f.spec(), "at": 0.0, "done_at": 0.0} for f in config.sensor_faults] + \
             [{k: v for k, v in f.items() if k != "epoch"} for f in fault_log]
         extra["detections"] = _detections(infos, fault_log)
@@ -532,14 +535,6 @@ def _detections(infos: dict, fault_log: list[dict]) -> list[dict]:
                         "after_fault_s": round(when - before[-1]["epoch"], 4) if before else None,
                         "fault": before[-1]["spec"] if before else None})
     return out
-
-
-def _module_drops(session, keys: Keys, n: int) -> int:
-    """Sum of the invalid messages every module reports having dropped."""
-    total = 0
-    for info in query_infos(session, keys).values():
-        total += info.dropped
-    return total
 
 
 def _query(session, selector: str, cls, timeout: float) -> dict:
