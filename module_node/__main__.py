@@ -58,8 +58,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--delay-ms", type=float, default=0.0, help="hold my outgoing states this long")
     ap.add_argument("--reorder", type=float, default=0.0, help="let this share of them be overtaken")
     ap.add_argument("--clocked", action="store_true",
-                    help="follow the sim clock: a round every --round-ticks ticks, setpoints every tick")
-    ap.add_argument("--round-ticks", type=int, default=1)
+                    help="follow the sim clock: a round every --round-steps control steps, "
+                         "setpoints for every tick of each step")
+    ap.add_argument("--round-steps", type=int, default=1)
     ap.add_argument("--gait-l", type=float, default=0.06, help="maximal actuator extension L (m)")
     ap.add_argument("--cycle-seconds", type=float, default=4 * 0.06 / 0.023, help="gait period (s)")
     return ap
@@ -78,7 +79,7 @@ def config_from_args(args) -> NodeConfig:
                       params=DirectionParams(outlier_margin=args.outlier_margin), phases=args.phases,
                       initial_phase=args.initial_phase,
                       faults=tuple(parse_fault(f) for f in args.fault), clocked=args.clocked,
-                      round_ticks=args.round_ticks, gait_L=args.gait_l,
+                      round_steps=args.round_steps, gait_L=args.gait_l,
                       link=LinkFaults(args.loss, args.delay_ms / 1000.0, args.reorder),
                       cycle_seconds=args.cycle_seconds, **extra)
 

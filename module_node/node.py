@@ -31,7 +31,7 @@ import zenoh
 
 from module_node.core import (
     DirectionParams, NeighbourOffers, Reading, default_alpha, desired_offsets,
-    direction_update, initial_direction_state, phase_update, setpoints,
+    direction_update, initial_direction_state, phase_update, step_setpoints,
 )
 from module_node.faults import FaultSpecError, SensorFault, apply_sensor_fault, parse_fault
 from module_node.link import FaultyLink, LinkFaults
@@ -69,8 +69,8 @@ class NodeConfig:
     neighbour_grace: float = 10.0  # a face-neighbour never seen alive this long is absent
     republish: float = 0.25  # a module that has not sent its state this long sends it again
     link: LinkFaults = field(default_factory=LinkFaults)  # injected on neighbour messages received
-    clocked: bool = False  # rounds follow the sim clock's ticks, and setpoints go out per tick
-    round_ticks: int = 1  # clocked: ticks between rounds (async: the mean)
+    clocked: bool = False  # rounds follow the sim clock, setpoints go out per control step
+    round_steps: int = 1  # clocked: control steps between rounds (async: the mean)
     gait_L: float = 0.06  # maximal actuator extension L (m)
     cycle_seconds: float = 4 * 0.06 / 0.023  # gait period 2π/ω: peak speed λω at vmax
 
@@ -85,8 +85,8 @@ class NodeConfig:
             raise ValueError(f"jitter must be in [0, 1), got {self.jitter!r}")
         if not 0 < self.alpha <= 1:  # 1 only for a lone module, where α multiplies nothing
             raise ValueError(f"alpha must be in (0, 1], got {self.alpha!r}")
-        if self.round_ticks < 1:
-            raise ValueError(f"round_ticks must be ≥ 1, got {self.round_ticks!r}")
+        if self.round_steps < 1:
+            raise ValueError(f"round_steps must be ≥ 1, got {self.round_steps!r}")
         if not (self.gait_L > 0 and self.cycle_seconds > 0):
             raise ValueError("gait_L and cycle_seconds must be > 0")
 
@@ -139,7 +139,7 @@ class ModuleNode:
         self._latest_wire: bytes | None = None
         self._parent = os.getppid()
         self.tick: ClockMsg | None = None  # clocked: the tick waiting for our setpoints
-        self._next_round_tick = config.round_ticks
+        self._next_round_tick = 1  # clocked: no round at tick 0, where the sensors are first read
 
     # ---- set-up -------------------------------------------------------------------------
     def declare(self) -> None:
@@ -419,8 +419,9 @@ class ModuleNode:
                 self._publish()  # a neighbour that lost it, or restarted, hears it again
 
     def _clocked_step(self, now: float) -> None:
-        """On a sim tick: a round if one is due (sync: once the barrier is met), then this
-        tick's setpoints. The bridge waits for them, so sim time follows the slowest module."""
+        """On a control step of the sim clock: a round if one is due (sync: once the barrier
+        is met), then the setpoints for each tick of the step. The bridge waits for them, so
+        sim time follows the slowest module."""
         tick = self.tick
         if tick is None:
             return
@@ -432,14 +433,14 @@ class ModuleNode:
             if self.cfg.mode == "sync":
                 if not self._try_sync_step(now):
                     return  # wait for the neighbours' previous round
-                self._next_round_tick = tick.tick + self.cfg.round_ticks
+                self._next_round_tick = tick.tick + self.cfg.round_steps * tick.ticks
             elif self._async_step(now):
-                spread = self.cfg.round_ticks * (1.0 + self.cfg.jitter * self.rng.uniform(-1, 1))
-                self._next_round_tick = tick.tick + max(1, int(round(spread)))
+                spread = self.cfg.round_steps * (1.0 + self.cfg.jitter * self.rng.uniform(-1, 1))
+                self._next_round_tick = tick.tick + max(1, int(round(spread))) * tick.ticks
         d = int(self.state.direction[0])
-        theta = 2.0 * math.pi * tick.time / self.cfg.cycle_seconds
-        sp = setpoints(theta, self.phase, d, self.cfg.gait_L)
-        self.pub_act.put(ActMsg(self.me, tick.tick, tuple(float(x) for x in sp), d,
+        sp = step_setpoints(tick.time, tick.dt, tick.ticks, self.phase, d, self.cfg.cycle_seconds,
+                            self.cfg.gait_L)
+        self.pub_act.put(ActMsg(self.me, tick.tick, tuple(float(x) for x in sp.ravel()), d,
                                 float(self.phase)).to_wire())
         self.tick = None
 

@@ -1,10 +1,11 @@
 """`amorph run` in one process, for experiments with many trials.
 
-The same World, the same core functions, the same order of events per tick as the bridge
-and the module processes in lockstep (sensors read, a consensus round per module, then
-setpoints, then the step), and each module with its own rng seeded as its process seeds
-it. So a synchronous run here gives the same trajectory as ``amorph run --mode sync`` with
-the same seed (a test holds them to 1e-6); only the scheduling differs, never the logic.
+The same World, the same core functions, the same order of events per control step as the
+bridge and the module processes in lockstep (sensors read, a consensus round per module,
+then setpoints for each of the step's ticks, then the physics), and each module with its
+own rng seeded as its process seeds it. So a synchronous run here gives the same
+trajectory as ``amorph run --mode sync`` with the same seed (a test holds them to 1e-6);
+only the scheduling differs, never the logic.
 Asynchronous runs are not offered here: their timing is the processes' own.
 """
 from __future__ import annotations
@@ -16,7 +17,7 @@ import numpy as np
 
 from module_node.core import (
     NeighbourOffers, Reading, desired_offsets, direction_update, initial_direction_state,
-    phase_update, setpoints,
+    phase_update, step_setpoints,
 )
 from module_node.faults import apply_sensor_fault
 from module_node.sensing import face_readings, perceive
@@ -65,9 +66,9 @@ def run_in_process(cfg: RunConfig, settle: float = 0.5) -> dict:
         j = np.where(present, nb, 0)
         centroids = [(0.0, *world.centroid())]
         wall0 = time.perf_counter()
-        for k in range(cfg.ticks + 1):
+        for k in range(0, cfg.ticks, P.control_ticks):  # control steps, as the bridge makes them
             reading = read()
-            if k >= 1:  # a round per tick, as the clocked modules make it
+            if k >= 1:  # a round per control step, as the clocked modules make it
                 valid = reading.valid()
                 sensed = np.array([s if v else np.nan for s, v in zip(reading.confidence, valid)])
                 offers = _offers(shape, states, sensed)
@@ -80,13 +81,15 @@ def run_in_process(cfg: RunConfig, settle: float = 0.5) -> dict:
                 if cfg.phases == "coordinated":
                     d = np.array([s.direction[0] for s in states])
                     phase = phase_update(phase, phase[j], desired_offsets(d), present, cc.effective_alpha)
-            if k == cfg.ticks:
-                break
-            theta = 2.0 * math.pi * round(world.t - t0, 9) / P.cycle_seconds
+            n_k = min(P.control_ticks, cfg.ticks - k)
+            t_k = round(world.t - t0, 9)
             d = np.array([s.direction[0] for s in states])
-            world.set_setpoints(np.stack([setpoints(theta, phase[i], d[i], P.max_extension) for i in range(n)]))
-            world.step(P.steps_per_tick)
-            centroids.append((world.t - t0, *world.centroid()))
+            sp = np.stack([step_setpoints(t_k, P.tick, n_k, phase[i], d[i], P.cycle_seconds, P.max_extension)
+                           for i in range(n)])
+            for i in range(n_k):
+                world.set_setpoints(sp[:, i])
+                world.step(P.steps_per_tick)
+                centroids.append((world.t - t0, *world.centroid()))
         wall = time.perf_counter() - wall0
         final_dirs = {int(s.direction[0]) for s in states}
     finally:

@@ -2,8 +2,8 @@
 the light, coordinate phases, and crawl.
 
 Everything runs on the bridge's clock in lockstep: a module makes one consensus round per
-tick (so with ``--mode sync`` a run is reproducible from its seed) and sends its setpoints
-for every tick; the robot walks from the first tick on, with whatever direction and phase
+control step of ``control_ticks`` ticks (so with ``--mode sync`` a run is reproducible from
+its seed) and sends its setpoints for each tick of the step; the robot walks from the first tick on, with whatever direction and phase
 each module holds (the paper's Fig. 4: agree, walk uncoordinated, fall into step). Speed is
 measured over the ``cycles`` gait cycles that follow ``warmup`` cycles.
 """

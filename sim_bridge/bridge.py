@@ -2,9 +2,12 @@
 
 It tells each module what it touches (faces) and what its sensors read (from the module's
 actual pose, light in the world), ticks the clock, and drives the actuators with the
-setpoints the modules publish for each tick. **Lockstep**: tick k is simulated once every
-live module's setpoints for tick k are in; after ``deadline`` seconds the last setpoints
-are used and the tick is counted late. So results do not depend on how fast the machine
+setpoints the modules publish. It does this once per *control step* of
+``params.control_ticks`` ticks: the sensors, the clock and one setpoint message per module
+(with setpoints for each tick of the step) go over the wire once per step, and the actuators
+take each tick's setpoints as the physics reaches it. **Lockstep**: a step is simulated once
+every live module's setpoints for it are in; after ``deadline`` seconds the last setpoints
+are used and the step is counted late. So results do not depend on how fast the machine
 is. A module whose liveliness token is gone gives no setpoints: its body stays in the
 world as passive weight, its actuators holding where they are.
 
@@ -48,7 +51,6 @@ class BridgeConfig:
     params: BodyParams = field(default_factory=BodyParams)
     out: Path = Path(".")
     deadline: float = 2.0  # seconds to wait for a tick's setpoints before using the last
-    sense_every: int = 1  # ticks between sensor messages
     record_every: int = 10  # ticks between recorded frames
     settle: float = 0.5  # seconds of physics before the first tick (the robot comes to rest)
     gui: bool = False
@@ -161,25 +163,24 @@ class Bridge:
         centroids = [(0.0, *w.centroid(self.node_xy()))]  # after every tick: speed is measured on this
         wall0 = time.monotonic()
         wait_s = 0.0
-        for k in range(ticks + 1):
-            if stop.is_set():
-                break
-            if k % self.cfg.sense_every == 0:
-                self.publish_world(faces=k == 0)
-            self.pub_clock.put(ClockMsg(k, round(w.t - t0, 9)).to_wire())
-            if k % self.cfg.record_every == 0 or k == ticks:
-                xy = self.node_xy()
-                frames_t.append(w.t - t0)
-                frames_xy.append(xy)
-                frames_phase.append(self.phase.copy())
-                frames_dir.append(self.direction.copy())
-                for m, (x, y, yaw) in enumerate(w.module_poses(xy)):
-                    record.append((round(w.t - t0, 6), m, x, y, yaw))
-            if k == ticks:
-                break
+
+        def keep() -> None:  # a frame, and the trajectory's rows, now
+            xy = self.node_xy()
+            frames_t.append(w.t - t0)
+            frames_xy.append(xy)
+            frames_phase.append(self.phase.copy())
+            frames_dir.append(self.direction.copy())
+            for m, (x, y, yaw) in enumerate(w.module_poses(xy)):
+                record.append((round(w.t - t0, 6), m, x, y, yaw))
+
+        k = 0
+        while k < ticks and not stop.is_set():
+            n_k = min(P.control_ticks, ticks - k)  # one control step: ticks k … k + n_k − 1
+            self.publish_world(faces=k == 0)
+            self.pub_clock.put(ClockMsg(k, round(w.t - t0, 9), n_k, P.tick).to_wire())
             deadline = time.monotonic() + self.cfg.deadline
             t_wait = time.monotonic()
-            while True:  # lockstep: every live module's setpoints for tick k
+            while True:  # lockstep: every live module's setpoints for this step
                 self._drain(0.0)
                 missing = [m for m in self.alive if m < self.n and
                            (m not in self.acts or self.acts[m].tick < k)]
@@ -190,18 +191,27 @@ class Bridge:
                     break
                 self._drain(min(0.01, max(0.0, deadline - time.monotonic())))
             wait_s += time.monotonic() - t_wait
+            fresh = {m: a for m, a in self.acts.items() if m in self.alive and a.tick == k}
             active = np.zeros(self.n, bool)
             for m, a in self.acts.items():
                 if m in self.alive:
-                    self.last_sp[m] = a.setpoints
                     self.phase[m] = a.phase
                     self.direction[m] = a.direction
                     active[m] = True
-            w.set_setpoints(self.last_sp, active)
-            self.step(P.steps_per_tick)
-            centroids.append((w.t - t0, *w.centroid(self.node_xy())))
-            if k % 20 == 0:
-                self._status(k, ticks, False)
+            for i in range(n_k):
+                if k % self.cfg.record_every == 0:
+                    keep()
+                for m, a in fresh.items():  # a late module's last setpoints stay in last_sp
+                    if i < a.ticks:
+                        self.last_sp[m] = a.at(i)
+                w.set_setpoints(self.last_sp, active)
+                self.step(P.steps_per_tick)
+                centroids.append((w.t - t0, *w.centroid(self.node_xy())))
+                if k % 20 == 0:
+                    self._status(k, ticks, False)
+                k += 1
+        if not stop.is_set():
+            keep()
         wall = time.monotonic() - wall0
         out = self.cfg.out
         out.mkdir(parents=True, exist_ok=True)

@@ -16,6 +16,9 @@ back to back, at most 2.3 cm/s. In the simulation:
 * **Shared edge** — one link with doubled mass (paper §IV-A): the masses of a link and of a
   node are multiplied by the number of modules that own it, so every module weighs the same.
 * **Actuation** — position control at most ``vmax`` with force limit ``actuator_force``.
+* **Control** — the actuators take new setpoints every ``tick``; the modules sense, make a
+  consensus round and send the setpoints for the next ``control_ticks`` ticks once per
+  control step (``control_ticks × tick`` = 0.2 s by default, the modules' control rate).
 
 Override any field from a JSON file with ``--params FILE`` (``{"ground_friction": 0.3}``).
 """
@@ -25,6 +28,8 @@ import json
 import math
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
+
+from module_node.wire.messages import MAX_CONTROL_TICKS
 
 
 @dataclass(frozen=True)
@@ -46,6 +51,7 @@ class BodyParams:
     solver_iterations: int = 10
     non_contact_inner_iterations: int = 4  # joint/constraint sub-iterations: keep ≥ 4
     tick: float = 0.05  # sim seconds between setpoint updates (the clock's tick)
+    control_ticks: int = 4  # ticks per control step: sensors, a consensus round, one setpoint message
     gravity: float = 9.81
 
     def __post_init__(self):
@@ -56,6 +62,9 @@ class BodyParams:
                 raise ValueError(f"body parameter {f.name} must be positive and finite, got {v!r}")
         if self.max_extension >= self.side:
             raise ValueError("max_extension must be shorter than the link")
+        if not isinstance(self.control_ticks, int) or not 1 <= self.control_ticks <= MAX_CONTROL_TICKS:
+            raise ValueError(f"control_ticks must be a whole number 1…{MAX_CONTROL_TICKS}, "
+                             f"got {self.control_ticks!r}")
         steps = self.tick / self.dt
         if abs(steps - round(steps)) > 1e-6:
             raise ValueError(f"tick ({self.tick}) must be a whole number of steps dt ({self.dt})")

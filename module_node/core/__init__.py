@@ -7,7 +7,7 @@ from module_node.core.compass import (
     EAST, WEST, NORTH, SOUTH, NONE, DIRECTIONS, FACE_VECTORS, opposite, gamma, parse_direction,
     direction_name,
 )
-from module_node.core.gait import ACTUATORS, actuation, setpoints
+from module_node.core.gait import ACTUATORS, actuation, setpoints, step_setpoints
 from module_node.core.direction import (
     DirectionParams, DirectionState, NeighbourOffers, Reading, initial_direction_state,
     direction_update, own_outlier,
@@ -20,7 +20,7 @@ from module_node.core.phase import (
 __all__ = [
     "EAST", "WEST", "NORTH", "SOUTH", "NONE", "DIRECTIONS", "FACE_VECTORS", "opposite", "gamma",
     "parse_direction", "direction_name",
-    "ACTUATORS", "actuation", "setpoints",
+    "ACTUATORS", "actuation", "setpoints", "step_setpoints",
     "DirectionParams", "DirectionState", "NeighbourOffers", "Reading", "initial_direction_state",
     "direction_update", "own_outlier",
     "AlphaError", "check_alpha", "default_alpha", "desired_offsets", "module_errors", "phase_update",

@@ -60,3 +60,10 @@ def setpoints(theta, phi, d, L: float) -> np.ndarray:
         for k, is_front in moving:
             out[..., k] = np.where(sel, front if is_front else back, out[..., k])
     return out
+
+
+def step_setpoints(t0: float, dt: float, ticks: int, phi, d, cycle_seconds: float, L: float) -> np.ndarray:
+    """Setpoints (ticks, 8) for the ticks of one control step: tick i at sim time t0 + i·dt,
+    θ = 2π t / cycle_seconds. The module process and the in-process engine both call this."""
+    theta = _TWO_PI * (t0 + dt * np.arange(ticks)) / cycle_seconds
+    return setpoints(theta, phi, d, L)

@@ -13,6 +13,7 @@ import msgpack
 
 SCHEMA = 1
 MAX_BYTES = 4096
+MAX_CONTROL_TICKS = 20  # ticks per control step (20 × 8 setpoints fit in MAX_BYTES)
 
 
 class WireError(ValueError):
@@ -38,6 +39,13 @@ def _vec(v, name, n, **kw):
     if not isinstance(v, (list, tuple)) or len(v) != n:
         raise WireError(f"{name}: expected a list of {n}")
     return tuple(_num(x, f"{name}[{k}]", **kw) for k, x in enumerate(v))
+
+
+def _steps(v, name):
+    """Eight setpoints per tick, one to MAX_CONTROL_TICKS ticks."""
+    if not isinstance(v, (list, tuple)) or not v or len(v) % 8 or len(v) > 8 * MAX_CONTROL_TICKS:
+        raise WireError(f"{name}: expected 8 setpoints per tick for 1…{MAX_CONTROL_TICKS} ticks")
+    return _vec(v, name, len(v), lo=0.0, hi=1.0)
 
 
 _ID = dict(lo=0, hi=1_000_000, integer=True)
@@ -143,18 +151,27 @@ class FacesMsg(Message):
 
 @dataclass(frozen=True)
 class ClockMsg(Message):
+    """Bridge → modules: a control step. It covers ``ticks`` ticks of ``dt`` sim seconds
+    from tick ``tick`` (sim time ``time``); every live module answers with one
+    :class:`ActMsg` holding its setpoints for each of those ticks."""
+
     TYPE: ClassVar[str] = "clock"
     tick: int
     time: float
+    ticks: int = 1
+    dt: float = 0.05
 
     @classmethod
     def _check(cls, d):
-        return dict(tick=_num(d["tick"], "tick", **_SEQ), time=_num(d["time"], "time", lo=0.0))
+        return dict(tick=_num(d["tick"], "tick", **_SEQ), time=_num(d["time"], "time", lo=0.0),
+                    ticks=_num(d["ticks"], "ticks", lo=1, hi=MAX_CONTROL_TICKS, integer=True),
+                    dt=_num(d["dt"], "dt", lo=1e-6, hi=10.0))
 
 
 @dataclass(frozen=True)
 class ActMsg(Message):
-    """A module's eight actuator setpoints (order ``core.gait.ACTUATORS``) for ``tick``."""
+    """A module's actuator setpoints for the control step starting at ``tick``: eight per
+    tick (order ``core.gait.ACTUATORS``), ticks one after the other (``ticks`` of them)."""
 
     TYPE: ClassVar[str] = "act"
     module: int
@@ -163,10 +180,18 @@ class ActMsg(Message):
     direction: int
     phase: float
 
+    @property
+    def ticks(self) -> int:
+        return len(self.setpoints) // 8
+
+    def at(self, i: int) -> tuple[float, ...]:
+        """The eight setpoints for tick ``self.tick + i``."""
+        return self.setpoints[8 * i:8 * i + 8]
+
     @classmethod
     def _check(cls, d):
         return dict(module=_num(d["module"], "module", **_ID), tick=_num(d["tick"], "tick", **_SEQ),
-                    setpoints=_vec(d["setpoints"], "setpoints", 8, lo=0.0, hi=1.0),
+                    setpoints=_steps(d["setpoints"], "setpoints"),
                     direction=_num(d["direction"], "direction", lo=0, hi=4, integer=True),
                     phase=_num(d["phase"], "phase", **_PHASE))
 
