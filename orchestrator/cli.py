@@ -64,7 +64,7 @@ def _out_dir(path: Path) -> Path:
 
 ShapeOpt = Annotated[str, typer.Option("--shape", "-s", help="Built-in shape name (see `amorph shapes`) or a shape file.")]
 LightOpt = Annotated[str, typer.Option(help="Light as X,Y in module units (module row 0, col 0 at the origin, x east, y north) or east|west|north|south (far away).")]
-FaultOpt = Annotated[Optional[list[str]], typer.Option("--fault", help="Fault, repeatable: sensor:ID:stuck:VALUE[:DIR], sensor:ID:nan, sensor:ID:noise:SIGMA, sensor:ID:clear; with module processes also kill:ID@T, stop:ID@T, cont:ID@T, restart:ID@T (T seconds after start).")]
+FaultOpt = Annotated[Optional[list[str]], typer.Option("--fault", help="Fault, repeatable: sensor:ID:stuck:VALUE[:DIR], sensor:ID:nan, sensor:ID:noise:SIGMA, sensor:ID:clear; with module processes also kill:ID@T, stop:ID@T, cont:ID@T, restart:ID@T (T seconds after start: wall seconds for consensus, sim seconds for run).")]
 SeedOpt = Annotated[int, typer.Option(help="Seed of every random draw of the run.")]
 OutOpt = Annotated[Path, typer.Option("--out", "-o", help="Output directory (created if missing).")]
 MarginOpt = Annotated[float, typer.Option(help="How much higher a sensed confidence must be than its neighbours' to count as an outlier (§IV-B).")]
@@ -256,9 +256,6 @@ def run(
     from sim_bridge.params import load_params
 
     config = build_consensus_config(shape, mode, light, fault, alpha, seed, outlier_margin, out)
-    if config.process_faults:
-        raise bad_input(f"--fault {config.process_faults[0].spec()}: process faults are carried out by "
-                        "`amorph consensus --engine processes`; `amorph run` takes sensor faults")
     try:
         body = load_params(params).with_friction(friction)
     except ValueError as exc:

@@ -417,12 +417,7 @@ def run_processes(config: ConsensusConfig, opts: ProcessOptions, out: Path,
         status = "running"
         pending = list(config.process_faults)
         settle = None
-        restarts = {}
-
-        def restart_cmd(m: int) -> list[str]:
-            restarts[m] = restarts.get(m, 0) + 1  # a fresh seed: a new random phase
-            again = replace(launch, seed=config.seed + 7919 * restarts[m])
-            return again.command(shape, m, config.sensor_faults)
+        restart_cmd = restarter(launch, config)
 
         while True:
             now = time.monotonic()
@@ -474,16 +469,33 @@ def run_processes(config: ConsensusConfig, opts: ProcessOptions, out: Path,
                 break
         extra["wall_seconds"] = round((done_at or time.monotonic()) - t0, 3)
         extra["status"] = "converged" if done_at else "timeout"
-        infos = _infos_after_faults(host, config, fault_log)
-        extra["dropped_messages"] = host.dropped(infos)
-        extra["faults"] = [{"spec": f.spec(), "at": 0.0, "done_at": 0.0} for f in config.sensor_faults] + \
-            [{k: v for k, v in f.items() if k != "epoch"} for f in fault_log]
-        extra["detections"] = _detections(infos, fault_log)
-        extra["reagreement_iterations"] = judge.reagreement
-        extra["alive"] = sorted(host.live_modules())
+        extra.update(fault_report(host, config, judge, fault_log))
     summary = _summary(config, obs, judge, extra)
     write_json(out / "summary.json", summary)
     return summary
+
+
+def restarter(launch: ModuleLaunch, config: ConsensusConfig):
+    """The command that restarts module m: a fresh seed each time, so a new random phase."""
+    restarts: dict[int, int] = {}
+
+    def command(m: int) -> list[str]:
+        restarts[m] = restarts.get(m, 0) + 1
+        return replace(launch, seed=config.seed + 7919 * restarts[m]).command(config.shape, m, config.sensor_faults)
+
+    return command
+
+
+def fault_report(host: "Host", config: ConsensusConfig, judge: Judge, fault_log: list[dict]) -> dict:
+    """The summary's fault fields: what was injected and when, who noticed, the updates
+    each re-agreement took, who is alive; and the dropped-message count."""
+    infos = _infos_after_faults(host, config, fault_log)
+    return {"dropped_messages": host.dropped(infos),
+            "faults": [{"spec": f.spec(), "at": 0.0, "done_at": 0.0} for f in config.sensor_faults]
+            + [{k: v for k, v in f.items() if k != "epoch"} for f in fault_log],
+            "detections": _detections(infos, fault_log),
+            "reagreement_iterations": judge.reagreement,
+            "alive": sorted(host.live_modules())}
 
 
 def _check_children(group: ProcessGroup) -> None:

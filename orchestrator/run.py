@@ -24,7 +24,7 @@ from module_node.wire.messages import SimControlMsg, SimStatusMsg, WireError
 from orchestrator.config import ConsensusConfig
 from orchestrator.experiments.common import write_json
 from orchestrator.launch import ModuleLaunch
-from orchestrator.processes import Host, Judge, ProcessOptions, RunFailed, _summary
+from orchestrator.processes import Host, Judge, ProcessOptions, RunFailed, _summary, fault_report, restarter
 from sim_bridge.params import BodyParams
 
 PHASE_SCHEMES = ("coordinated", "synchronized", "random")
@@ -79,7 +79,11 @@ def crawl_metrics(centroids, direction: int | None, cycles: int, warmup: int, bo
 
 
 def run_robot(cfg: RunConfig, opts: ProcessOptions, out: Path, on_progress=None) -> dict:
-    """Run the physics with module processes; returns the summary (also written)."""
+    """Run the physics with module processes; returns the summary (also written).
+
+    Process faults (``kill``/``stop``/``cont``/``restart:ID@T``) fall due at T seconds of
+    *sim* time (the bridge's status, once per control step); a dead or hung module's body
+    stays in the physics as passive weight, and a restarted one is told its faces again."""
     cc = cfg.consensus
     shape = cc.shape
     out.mkdir(parents=True, exist_ok=True)
@@ -117,8 +121,12 @@ def run_robot(cfg: RunConfig, opts: ProcessOptions, out: Path, on_progress=None)
         host.session.put(host.keys.sim_control(), SimControlMsg(ticks).to_wire())
         t0 = time.monotonic()
         last = None
+        pending = sorted(cc.process_faults, key=lambda f: f.at)
+        restart_cmd = restarter(launch, cc)
+        fault_log: list[dict] = []
         while True:
             host.drain(0.05)
+            judge.live = host.live_modules() or judge.live
             judge.update(host.obs)
             try:
                 while True:
@@ -127,6 +135,12 @@ def run_robot(cfg: RunConfig, opts: ProcessOptions, out: Path, on_progress=None)
                 pass
             except WireError:
                 pass
+            while pending and last is not None and last.time >= pending[0].at and not last.done:
+                f = pending.pop(0)  # process faults fall due on the sim clock
+                fault_log.append({"spec": f.spec(), "at": f.at, "done_at": round(last.time, 4),
+                                  "epoch": time.time()})
+                host.apply(f, restart_cmd)
+                judge.rearm(host.obs)
             host.check_children()
             if on_progress and last is not None:
                 on_progress(last, host.obs, judge)
@@ -135,7 +149,7 @@ def run_robot(cfg: RunConfig, opts: ProcessOptions, out: Path, on_progress=None)
             if time.monotonic() - t0 > opts.timeout:
                 raise RunFailed(f"the physics did not finish {ticks} ticks within {opts.timeout:g} s "
                                 f"(at tick {last.tick if last else 0})")
-        extra["dropped_messages"] = host.dropped()
+        extra.update(fault_report(host, cc, judge, fault_log))
     sim = json.loads((out / "sim.json").read_text())
     summary = _summary(cc, host.obs, judge, extra)
     direction = summary["agreed_direction"]

@@ -75,6 +75,8 @@ class Bridge:
         self.phase = np.zeros(self.n)
         self.direction = np.zeros(self.n, dtype=np.int64)
         self._xy: np.ndarray | None = None  # node positions since the last step
+        self.t0 = world.t  # sim time of tick 0 (after the settling)
+        self._faces_due: set[int] = set()  # modules (re)started since their faces were sent
 
     def node_xy(self) -> np.ndarray:
         """Node positions, read from PyBullet once per step (sensing, recording and status
@@ -118,6 +120,8 @@ class Bridge:
             if kind == "alive":
                 m, up = payload
                 (self.alive.add if up else self.alive.discard)(m)
+                if up:
+                    self._faces_due.add(m)  # a restarted module knows nothing yet
                 continue
             try:
                 if kind == "act":
@@ -135,14 +139,15 @@ class Bridge:
         """Every module's sensor readings from its actual faces (and, if asked, its faces)."""
         centres, normals = self.world.faces(self.node_xy())
         readings = face_readings(self.cfg.light, centres, normals)
+        due, self._faces_due = self._faces_due, set()
         for i in range(self.n):
-            if faces:
+            if faces or i in due:
                 self.pub_faces[i].put(FacesMsg(i, tuple(int(f) for f in self.cfg.shape.neighbours[i])).to_wire())
             self.pub_sense[i].put(SenseMsg(i, tuple(float(np.clip(x, 0.0, 1.0)) for x in readings[i])).to_wire())
 
     def _status(self, tick: int, ticks: int, done: bool) -> None:
         x, y = self.world.centroid(self.node_xy())
-        self.pub_status.put(SimStatusMsg(tick, ticks, self.world.t, float(x), float(y), self.late, done).to_wire())
+        self.pub_status.put(SimStatusMsg(tick, ticks, self.world.t - self.t0, float(x), float(y), self.late, done).to_wire())
 
     # ---- the run ------------------------------------------------------------------------
     def wait_for_start(self, stop: threading.Event) -> bool:
@@ -158,7 +163,7 @@ class Bridge:
 
     def run(self, ticks: int, stop: threading.Event) -> dict:
         P, w = self.cfg.params, self.world
-        t0 = w.t
+        t0 = self.t0
         record, frames_t, frames_xy, frames_phase, frames_dir = [], [], [], [], []
         centroids = [(0.0, *w.centroid(self.node_xy()))]  # after every tick: speed is measured on this
         wall0 = time.monotonic()
@@ -207,9 +212,8 @@ class Bridge:
                 w.set_setpoints(self.last_sp, active)
                 self.step(P.steps_per_tick)
                 centroids.append((w.t - t0, *w.centroid(self.node_xy())))
-                if k % 20 == 0:
-                    self._status(k, ticks, False)
                 k += 1
+            self._status(k, ticks, False)  # once per step: process faults fall due on this clock
         if not stop.is_set():
             keep()
         wall = time.monotonic() - wall0

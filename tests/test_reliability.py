@@ -1,6 +1,7 @@
 """Crashed, hung and restarted modules (small seeded versions; the square-6 ones are slow)."""
 from __future__ import annotations
 
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
@@ -139,3 +140,34 @@ def test_s3_malformed_messages_are_dropped_and_counted(tmp_path):
         p.send_signal(signal.SIGINT)
         p.wait(timeout=30)
     assert module_processes(run["robot"]) == []
+
+
+def _module_track(out, m):
+    rows = np.loadtxt(out / "trajectory.csv", delimiter=",", skiprows=1)
+    return rows[rows[:, 1] == m]
+
+
+def test_run_killed_module_is_passive_weight_and_a_restart_rejoins(tmp_path):
+    """`amorph run` with process faults on the sim clock: the dead module's body is dragged
+    along by the others, its neighbours notice within 100 ms, and its restart walks again."""
+    from tests.test_physics import amorph_run
+
+    s = amorph_run(tmp_path / "kill", "--shape", "square-3", "--light", "east", "--cycles", 2,
+                   "--fault", "kill:4@2", "--no-pictures")
+    assert [f["spec"] for f in s["faults"]] == ["kill:4@2"] and s["faults"][0]["done_at"] >= 2.0
+    assert s["alive"] == [0, 1, 2, 3, 5, 6, 7, 8] and s["modules"][4]["alive"] is False
+    lost = [d for d in s["detections"] if d["neighbour"] == 4 and d["event"] == "lost"]
+    assert {d["module"] for d in lost} == {1, 3, 5, 7}
+    assert all(d["after_fault_s"] < 0.1 for d in lost), lost
+    assert s["agreed_direction"] == 1 and s["efficiency"] > 0.3  # the rest walk, carrying it
+    dead = _module_track(tmp_path / "kill", 4)
+    assert dead[-1, 2] - dead[0, 2] > 0.1  # its body came along (x, m)
+    assert module_processes(s["robot"]) == []
+
+    s = amorph_run(tmp_path / "restart", "--shape", "square-3", "--light", "east", "--cycles", 2,
+                   "--fault", "kill:4@2", "--fault", "restart:4@5", "--no-pictures")
+    assert 4 in s["alive"] and s["modules"][4]["alive"] is True
+    assert [d["event"] for d in s["detections"] if d["module"] == 1 and d["neighbour"] == 4] == ["lost", "back"]
+    assert s["modules"][4]["final"]["direction"] == 1  # it adopted the agreed direction
+    assert s["phase_error_ratio"] < 0.05  # and fell back into phase
+    assert module_processes(s["robot"]) == []

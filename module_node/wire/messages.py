@@ -210,8 +210,9 @@ class SimControlMsg(Message):
 
 @dataclass(frozen=True)
 class SimStatusMsg(Message):
-    """Bridge → observers: where the physics is. ``late``: ticks at which some live module's
-    setpoints had not come in by the deadline (its last ones were used)."""
+    """Bridge → observers: where the physics is (``time``: sim seconds since tick 0; sent
+    once per control step). ``late``: control steps at which some live module's setpoints
+    had not come in by the deadline (its last ones were used)."""
 
     TYPE: ClassVar[str] = "simstatus"
     tick: int
