@@ -54,9 +54,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--phases", default="coordinated", choices=PHASE_SCHEMES)
     ap.add_argument("--initial-phase", type=float)
     ap.add_argument("--fault", action="append", default=[], help="sensor fault spec at start (repeatable)")
-    ap.add_argument("--loss", type=float, default=0.0, help="drop this share of my outgoing states")
-    ap.add_argument("--delay-ms", type=float, default=0.0, help="hold my outgoing states this long")
-    ap.add_argument("--reorder", type=float, default=0.0, help="let this share of them be overtaken")
+    ap.add_argument("--loss", type=float, default=0.0, help="lose this share of the neighbour states I receive")
+    ap.add_argument("--delay-ms", type=float, default=0.0, help="receive neighbour states this many ms late")
+    ap.add_argument("--reorder", type=float, default=0.0, help="let this share of them be overtaken by the next")
     ap.add_argument("--clocked", action="store_true",
                     help="follow the sim clock: a round every --round-steps control steps, "
                          "setpoints for every tick of each step")

@@ -14,6 +14,7 @@ import numpy as np
 from module_node.core import desired_offsets, own_outlier, phase_error
 from module_node.core.direction import DEFAULT_OUTLIER_MARGIN
 from module_node.core.phase import TARGET_RATIO
+from module_node.sensing import Light, sense_grid
 
 
 def expected_directions(direction, confidence, neighbours, margin: float) -> set[int]:
@@ -29,6 +30,19 @@ def expected_directions(direction, confidence, neighbours, margin: float) -> set
         return set()
     best = conf[ok].max()
     return {int(d) for d, c, k in zip(direction, conf, ok) if k and c == best}
+
+
+def unique_winner_light(shape) -> Light:
+    """A point light whose highest reading on ``shape`` is unique (one expected direction)
+    and that not every module already points toward, so agreement has work to do."""
+    lo, hi = shape.positions.min(axis=0) - 2, shape.positions.max(axis=0) + 2
+    for x in np.arange(lo[0], hi[0] + 0.01, 0.5):
+        for y in np.arange(lo[1], hi[1] + 0.01, 0.5):
+            d, c = sense_grid(Light(float(x), float(y)), shape.positions)
+            exp = expected_directions(d, c, shape.neighbours, DEFAULT_OUTLIER_MARGIN)
+            if len(exp) == 1 and (shape.n == 1 or len(set(d)) > 1):
+                return Light(float(x), float(y))
+    raise ValueError(f"no light with a unique winner for {shape.name}")
 
 
 @dataclass

@@ -159,9 +159,9 @@ def consensus(
     zenoh_config: ZConfOpt = None,
     spawn: Annotated[Optional[str], typer.Option(help="processes: module ids to start here, e.g. 0-7 (others are started by `amorph launch` elsewhere).")] = None,
     live: Annotated[Optional[bool], typer.Option("--live/--no-live", help="processes: live terminal view (default when stderr is a terminal).")] = None,
-    loss: Annotated[float, typer.Option(min=0.0, max=0.99, help="processes: each module drops this share of the states it sends.")] = 0.0,
-    delay: Annotated[float, typer.Option(min=0.0, max=10_000.0, help="processes: each module holds the states it sends this many ms.")] = 0.0,
-    reorder: Annotated[float, typer.Option(min=0.0, max=0.99, help="processes: share of sent states overtaken by the next.")] = 0.0,
+    loss: Annotated[float, typer.Option(min=0.0, max=0.99, help="processes: each module loses this share of the neighbour states it receives.")] = 0.0,
+    delay: Annotated[float, typer.Option(min=0.0, max=10_000.0, help="processes: each module receives its neighbours' states this many ms late.")] = 0.0,
+    reorder: Annotated[float, typer.Option(min=0.0, max=0.99, help="processes: share of received states overtaken by the next.")] = 0.0,
 ):
     """Agree on a direction, then coordinate phases, without physics; writes OUT/summary.json."""
     from orchestrator.experiments.common import write_json
@@ -612,6 +612,31 @@ def aggregation_cmd(out: OutOpt, frictions: Annotated[str, typer.Option(help="Gr
     say.print(f"wrote {out / 'results.json'} and {out / 'aggregation.png'}")
 
 
+@experiment_app.command("reliability")
+def reliability_cmd(out: OutOpt, quick: Annotated[bool, typer.Option(help="square-3 and six scenarios (the test suite runs it).")] = False,
+                    shape: Annotated[Optional[str], typer.Option("--shape", "-s", help="A square shape (default square-6; square-3 with --quick).")] = None,
+                    seed: SeedOpt = 0):
+    """Faults on real module processes: stuck/NaN sensors, SIGKILL, SIGSTOP, restart, loss, delay."""
+    from orchestrator.experiments import reliability as rel
+
+    if shape is not None:
+        s = _shape(shape)
+        if not s.name.startswith("square-"):
+            raise bad_input(f"--shape {shape}: the scenarios pick modules of a square (square-N)")
+    _out_dir(out)
+    with _progress() as progress:
+        res = rel.run(shape, quick, out, seed, progress=_tracked(progress))
+    write_json_out(out / "results.json", res)
+    rel.plot(res, out / "reliability.png")
+    for name, r in res["scenarios"].items():
+        det = f", detected in ≤ {r['detect_max_s'] * 1000:.0f} ms" if r["detect_max_s"] is not None else ""
+        say.print(f"{name:>22}: {'pass' if r['pass'] else 'FAIL'} — {r['status']}, components "
+                  f"{r['component_directions']}, ε ratio {r['phase_error_ratio']}{det}")
+    say.print(f"wrote {out / 'results.json'} and {out / 'reliability.png'}")
+    if not res["all_pass"]:
+        raise typer.Exit(1)
+
+
 @experiment_app.command("all")
 def all_cmd(out: OutOpt, quick: Annotated[bool, typer.Option(help="A small seeded version of every experiment (the test suite runs it).")] = False):
     """Every experiment, each into its own folder under OUT."""
@@ -623,6 +648,7 @@ def all_cmd(out: OutOpt, quick: Annotated[bool, typer.Option(help="A small seede
         phase_schemes_cmd(out=out / "phase-schemes", shapes="pair-along,L", cycles=1, seeds=1, friction=0.6)
         shapes_cmd(out=out / "shapes", cycles=1, seeds=1, friction=0.6)
         aggregation_cmd(out=out / "aggregation", frictions="0.6", cycles=1, seeds=1)
+        reliability_cmd(out=out / "reliability", quick=True, shape=None, seed=0)
     else:
         direction_scaling(out=out / "direction-scaling", trials=5000, seed=0, outlier_margin=DEFAULT_OUTLIER_MARGIN,
                           engine=Engine.batch, max_modules=None, period=0.05)
@@ -631,6 +657,7 @@ def all_cmd(out: OutOpt, quick: Annotated[bool, typer.Option(help="A small seede
                           friction=0.6)
         shapes_cmd(out=out / "shapes", cycles=10, seeds=3, friction=0.6)
         aggregation_cmd(out=out / "aggregation", frictions="0.3,0.6,1.0", cycles=10, seeds=3)
+        reliability_cmd(out=out / "reliability", quick=False, shape=None, seed=0)
 
 
 bench_app = typer.Typer(no_args_is_help=True, help="Benchmarks: results JSON into OUT (figures in docs/benchmarks.md).")

@@ -136,7 +136,9 @@ class Judge:
         self._next_round = 0
         self._since: float = 0.0  # updates at the last rearm
         self._rearmed = False  # a fault happened and re-agreement is not counted yet
-        self.reagreement: list[float] = []
+        self._rephase = False  # … and the return of ε below 5 % is not counted yet
+        self.reagreement: list[float] = []  # updates from each fault to agreement again
+        self.rephase: list[float] = []  # … and to ε < 5 % again
 
     def rearm(self, obs: Observation) -> None:
         """Judge afresh from now on (after a fault); rounds before now are let go."""
@@ -146,7 +148,7 @@ class Judge:
                 del obs.rounds[r]
         self.agree_iter = self.phase_iter = None
         self._since = self.now_iter(obs)
-        self._rearmed = True
+        self._rearmed = self._rephase = True
 
     def _judge(self, obs: Observation, msgs: dict) -> tuple[bool, float | None]:
         """(agreed within every live component, ε ratio) of one snapshot of live modules."""
@@ -187,6 +189,9 @@ class Judge:
         self.ratio = ratio
         if ratio is not None and ratio < TARGET_RATIO and self.phase_iter is None:
             self.phase_iter = at
+            if self._rephase:
+                self.rephase.append(at - self._since)
+                self._rephase = False
         return self.phase_iter is not None
 
     def update(self, obs: Observation) -> bool:
@@ -409,7 +414,7 @@ def run_processes(config: ConsensusConfig, opts: ProcessOptions, out: Path,
         centres, normals = grid_faces(shape.positions)
         publish_inputs = _input_publisher(host.session, host.keys, shape,
                                           face_readings(config.light, centres, normals))
-        publish_inputs(True)
+        publish_inputs()
         obs = host.obs
         last_inputs = t0 = time.monotonic()
         deadline = t0 + opts.timeout
@@ -431,6 +436,9 @@ def run_processes(config: ConsensusConfig, opts: ProcessOptions, out: Path,
                 done_at, status = None, f"after {f.spec()}"
                 settle = (f, time.monotonic() + SETTLE_AFTER[f.kind], obs.latest.get(f.module))
             judge.live = host.live_modules() or judge.live
+            if now - last_inputs >= opts.sense_interval:
+                publish_inputs()  # faces too: a restarted module knows nothing yet
+                last_inputs = now
             if settle is not None:  # judge again only once the fault has shown
                 f, until, before = settle
                 if f.kind in ("kill", "stop"):
@@ -442,9 +450,6 @@ def run_processes(config: ConsensusConfig, opts: ProcessOptions, out: Path,
                     host.check_children()
                     continue
                 settle = None
-            if now - last_inputs >= opts.sense_interval:
-                publish_inputs(len(obs.first) < shape.n)  # faces until all started
-                last_inputs = now
             host.drain(0.05)
             if done_at is None and judge.update(obs):
                 done_at = time.monotonic()
@@ -495,6 +500,7 @@ def fault_report(host: "Host", config: ConsensusConfig, judge: Judge, fault_log:
             + [{k: v for k, v in f.items() if k != "epoch"} for f in fault_log],
             "detections": _detections(infos, fault_log),
             "reagreement_iterations": judge.reagreement,
+            "rephase_iterations": judge.rephase,
             "alive": sorted(host.live_modules())}
 
 
@@ -514,8 +520,8 @@ def _input_publisher(session, keys: Keys, shape, readings):
     faces = [(session.declare_publisher(keys.faces(i), reliability=rel),
               FacesMsg(i, tuple(int(f) for f in shape.neighbours[i])).to_wire()) for i in range(shape.n)]
 
-    def publish(faces_too: bool) -> None:
-        for pub, wire in (sense + faces) if faces_too else sense:
+    def publish() -> None:
+        for pub, wire in sense + faces:
             pub.put(wire)
 
     return publish

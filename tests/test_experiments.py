@@ -60,7 +60,7 @@ def test_all_quick_and_resume(tmp_path):
     assert r.exit_code == 0, r.output
     for sub, png in [("direction-scaling", "direction_scaling.png"), ("phase-scaling", "phase_scaling.png"),
                      ("phase-schemes", "phase_schemes.png"), ("shapes", "shapes.png"),
-                     ("aggregation", "aggregation.png")]:
+                     ("aggregation", "aggregation.png"), ("reliability", "reliability.png")]:
         assert (tmp_path / sub / "results.json").is_file(), sub
         assert (tmp_path / sub / png).stat().st_size > 5_000, sub
     ps = json.loads((tmp_path / "phase-schemes" / "results.json").read_text())
@@ -70,6 +70,12 @@ def test_all_quick_and_resume(tmp_path):
         assert row["coordinated"]["mean"] > row["synchronized"]["mean"]
     agg = json.loads((tmp_path / "aggregation" / "results.json").read_text())
     assert set(agg["by_friction"]["0.6"]) >= {"1-one", "2-along", "4-across"}
+    rel = json.loads((tmp_path / "reliability" / "results.json").read_text())
+    assert rel["shape"] == "square-3" and rel["all_pass"]
+    assert {r["scenario"]["group"] for r in rel["scenarios"].values()} == {"F1", "R1", "R2", "R3", "R4", "R5"}
+    kill = rel["scenarios"]["R1-kill-1-after"]
+    assert kill["alive"] == [0, 1, 2, 3, 5, 6, 7, 8] and kill["detect_max_s"] < 0.1
+    assert all(r["leftover_processes"] == 0 for r in rel["scenarios"].values())
     trials = sorted((tmp_path / "phase-schemes" / "trials").glob("*.json"))
     assert len(trials) == 6
     stamp = {t: t.stat().st_mtime_ns for t in trials}
@@ -88,6 +94,8 @@ def test_experiment_bad_input(tmp_path):
     assert r.exit_code == 2 and "nosuch" in r.output
     r = runner.invoke(app, ["experiment", "aggregation", "--frictions", "0.3,x", "--out", str(tmp_path)])
     assert r.exit_code == 2 and "--frictions" in r.output
+    r = runner.invoke(app, ["experiment", "reliability", "--shape", "L", "--out", str(tmp_path)])
+    assert r.exit_code == 2 and "square-N" in r.output
 
 
 @pytest.mark.e2e

@@ -113,14 +113,14 @@ def run_fleet(shape: Shape, topology: str = "client", period: float = 0.05, seco
         ready = time.monotonic() - t_start
         centres, normals = grid_faces(shape.positions)
         publish = _input_publisher(session, keys, shape, face_readings(Light(direction=1), centres, normals))
-        publish(True)
+        publish()
         time.sleep(1.0)  # let every module start its updates before the window opens
         pids = list(group.pids().values())
         r0 = query_infos(session, keys)  # one query: every module's counters at one moment
         c0, w0, o0 = _cpu_seconds(pids), time.monotonic(), time.process_time()
         t_end = w0 + seconds
         while time.monotonic() < t_end:
-            publish(False)
+            publish()
             time.sleep(min(0.5, max(0.0, t_end - time.monotonic())))
         c1, w1, o1 = _cpu_seconds(pids), time.monotonic(), time.process_time()
         links = _tcp_links(ports)
