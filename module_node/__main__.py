@@ -2,7 +2,8 @@
 
 Everything the module may know comes in here: its id, its faces, zenoh endpoints, update
 mode and parameters. Exit codes: 0 on a clean stop (SIGTERM/SIGINT), 2 on bad arguments,
-3 when the zenoh session cannot be opened.
+3 when the zenoh session cannot be opened. In ``--secure`` runs the credentials come as
+``--user NAME --password-file PATH``: the path, never the password, is on the command line.
 """
 from __future__ import annotations
 
@@ -44,7 +45,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--zenoh-config", type=Path, help="a zenoh JSON5 config file as the base")
     ap.add_argument("--lease-ms", type=int, default=1000, help="zenoh lease: how soon a hang is noticed")
     ap.add_argument("--user", help="zenoh user name (secure runs)")
-    ap.add_argument("--password-file", type=Path, help="file holding the zenoh password")
+    ap.add_argument("--password-file", type=Path,
+                    help="file holding the zenoh password (secure runs; never the password itself)")
     ap.add_argument("--mode", default="sync", choices=["sync", "async"])
     ap.add_argument("--period", type=float, default=0.05, help="seconds between updates (sync: at least)")
     ap.add_argument("--jitter", type=float, default=0.2, help="async: relative jitter of the period")
@@ -68,10 +70,9 @@ def build_parser() -> argparse.ArgumentParser:
 def config_from_args(args) -> NodeConfig:
     check_robot(args.robot)
     faces = parse_faces(args.faces) if args.faces else None
-    password = args.password_file.read_text().strip() if args.password_file else None
     zopts = ZenohOptions(mode=args.zenoh_mode, connect=tuple(args.connect), listen=tuple(args.listen),
                          config_file=args.zenoh_config, lease_ms=args.lease_ms, user=args.user,
-                         password=password)
+                         password_file=args.password_file)
     extra = {} if args.alpha is None else {"alpha": args.alpha}
     return NodeConfig(robot=args.robot, module=args.id, zenoh=zopts, faces=faces, mode=args.mode,
                       period=args.period, jitter=args.jitter, seed=args.seed,

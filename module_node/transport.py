@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 import re
 import socket
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import zenoh
@@ -46,7 +46,10 @@ class ZenohOptions:
 
     ``config_file``: a standard zenoh JSON5 config used as the base; endpoints given here
     are added on top. ``lease_ms``: how long a hung process stays "alive" to others.
-    ``user``/``password``: credentials for ``--secure`` runs.
+    ``user``/``password_file``: this process's credentials in ``--secure`` runs (the file
+    holds the password, so it never appears in a command line or a repr). For the hosting
+    router: ``dictionary_file`` (``user:password`` lines it accepts; every link must then
+    authenticate) and ``access_control`` (zenoh's ``access_control`` section).
     """
 
     mode: str = "client"
@@ -55,7 +58,9 @@ class ZenohOptions:
     config_file: Path | None = None
     lease_ms: int = 1000
     user: str | None = None
-    password: str | None = None
+    password_file: Path | None = None
+    dictionary_file: Path | None = None
+    access_control: dict | None = field(default=None, hash=False)
     extra: tuple[tuple[str, object], ...] = ()
 
     def __post_init__(self):
@@ -65,10 +70,13 @@ class ZenohOptions:
             check_endpoint(e)
         if self.config_file is None and self.mode == "client" and not self.connect:
             raise EndpointError("a client needs at least one --connect endpoint")
+        if (self.user is None) != (self.password_file is None):
+            raise ValueError("zenoh credentials need both a user and a password file")
 
 
 def zenoh_config(opts: ZenohOptions) -> zenoh.Config:
-    """The zenoh.Config for ``opts``. Raises ValueError with the reason when zenoh refuses."""
+    """The zenoh.Config for ``opts``. Raises ValueError with the reason when zenoh refuses
+    (or the password file cannot be read)."""
     try:
         if opts.config_file is not None:
             conf = zenoh.Config.from_file(str(opts.config_file))
@@ -89,7 +97,11 @@ def zenoh_config(opts: ZenohOptions) -> zenoh.Config:
             _set(conf, "listen/endpoints", list(opts.listen))
         if opts.user is not None:
             _set(conf, "transport/auth/usrpwd/user", opts.user)
-            _set(conf, "transport/auth/usrpwd/password", opts.password or "")
+            _set(conf, "transport/auth/usrpwd/password", _read_password(opts.password_file))
+        if opts.dictionary_file is not None:
+            _set(conf, "transport/auth/usrpwd/dictionary_file", str(opts.dictionary_file))
+        if opts.access_control is not None:
+            _set(conf, "access_control", opts.access_control)
         for key, value in opts.extra:
             _set(conf, key, value)
     except zenoh.ZError as exc:
@@ -97,17 +109,24 @@ def zenoh_config(opts: ZenohOptions) -> zenoh.Config:
     return conf
 
 
+def _read_password(path: Path) -> str:
+    try:
+        return path.read_text().strip()
+    except OSError as exc:
+        raise ValueError(f"password file {path}: {exc.strerror}") from None
+
+
 def _set(conf: zenoh.Config, key: str, value) -> None:
     conf.insert_json5(key, json.dumps(value))
 
 
 def open_session(opts: ZenohOptions) -> zenoh.Session:
-    """Open a session; ConnectionError with zenoh's reason if it cannot."""
-    conf = zenoh_config(opts)
+    """Open a session; ConnectionError with zenoh's reason if it cannot (with ``--secure``:
+    also when the credentials are refused, once ``connect/timeout_ms`` has passed)."""
+    where = ", ".join(opts.connect or opts.listen) or "(from config file)"
     try:
-        return zenoh.open(conf)
-    except zenoh.ZError as exc:
-        where = ", ".join(opts.connect or opts.listen) or "(from config file)"
+        return zenoh.open(zenoh_config(opts))
+    except (zenoh.ZError, ValueError) as exc:
         raise ConnectionError(f"cannot open a zenoh session to {where}: {exc}") from None
 
 

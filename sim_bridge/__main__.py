@@ -1,6 +1,7 @@
 """``python -m sim_bridge --robot R --shape S …``: the physics process (PyBullet, DIRECT
 unless --gui). Exit codes: 0 on a clean stop, 2 on bad arguments, 3 when the zenoh session
-cannot be opened."""
+cannot be opened. In ``--secure`` runs the credentials come as ``--user NAME --password-file
+PATH``: the path, never the password, is on the command line."""
 from __future__ import annotations
 
 import argparse
@@ -22,6 +23,9 @@ def main(argv=None) -> int:
     ap.add_argument("--shape", required=True, help="built-in shape name or shape file")
     ap.add_argument("--connect", action="append", default=[])
     ap.add_argument("--zenoh-config", type=Path)
+    ap.add_argument("--user", help="zenoh user name (secure runs)")
+    ap.add_argument("--password-file", type=Path,
+                    help="file holding the zenoh password (secure runs; never the password itself)")
     ap.add_argument("--light", default="east")
     ap.add_argument("--friction", type=float, help="ground friction (overrides --params)")
     ap.add_argument("--params", type=Path, help="JSON file overriding body parameters")
@@ -39,7 +43,8 @@ def main(argv=None) -> int:
             params = params.with_friction(args.friction)
         cfg = BridgeConfig(robot=args.robot, shape=resolve_shape(args.shape),
                            zenoh=ZenohOptions(mode="client", connect=tuple(args.connect),
-                                              config_file=args.zenoh_config),
+                                              config_file=args.zenoh_config, user=args.user,
+                                              password_file=args.password_file),
                            light=parse_light(args.light), params=params, out=args.out,
                            deadline=args.deadline, record_every=args.record_every, gui=args.gui)
     except (ValueError, ShapeError, WireKeyError, EndpointError) as exc:
