@@ -98,7 +98,8 @@ class Keys:
             raise WireKeyError(f"liveliness name must be a module id or a word, got {who!r}")
         return f"{self.prefix}/alive/{name}"
 
-    # Wildcards: only observers (orchestrator, bridge, status) use these, never a module.
+    # Wildcards: only observers (orchestrator, bridge, status) and the access rules of
+    # --secure use these, never a module.
     def all_states(self) -> str:
         return f"{self.prefix}/mod/*/state"
 
@@ -110,6 +111,16 @@ class Keys:
 
     def all_alive(self) -> str:
         return f"{self.prefix}/alive/*"
+
+    def all_senses(self) -> str:
+        return f"{self.prefix}/sim/*/sense"
+
+    def all_faces(self) -> str:
+        return f"{self.prefix}/sim/*/faces"
+
+    def everything(self) -> str:
+        """Every key of this robot (access rules and observers)."""
+        return f"{self.prefix}/**"
 
     def module_inputs(self, module: int) -> tuple[str, ...]:
         """What a module subscribes to of its own: sense, faces, fault, and the clock."""
