@@ -97,6 +97,15 @@ def build_consensus_config(shape: str, mode: Mode, light: str, faults: list[str]
 EndpointsOpt = Annotated[Optional[list[str]], typer.Option("--listen", help="Endpoint the hosting zenoh session listens on, repeatable (default a free port on 127.0.0.1).")]
 ConnectOpt = Annotated[Optional[list[str]], typer.Option("--connect", help="zenoh endpoint to connect to, repeatable.")]
 ZConfOpt = Annotated[Optional[Path], typer.Option("--zenoh-config", help="A zenoh JSON5 config file as the base of the hosting session.")]
+SecureOpt = Annotated[bool, typer.Option("--secure", help="Per-run credentials for every process (random passwords, private files) and access rules on the router: a module may publish only its own keys and hear only its neighbours and its own inputs; only the bridge and the orchestrator publish sense, faces and clock; a session without credentials cannot connect. One host only (not with --spawn, --connect, --zenoh-config or `amorph launch`).")]
+
+
+def _check_secure(secure: bool, **unsupported) -> None:
+    """Exit 2 when --secure meets an option it cannot secure (multi-host set-ups)."""
+    for option, given in unsupported.items():
+        if secure and given:
+            raise bad_input(f"--secure is not supported with {option}: "
+                            "a robot across hosts (or on a custom zenoh config) runs unsecured")
 
 
 def parse_ids(text: str | None, n: int) -> frozenset[int] | None:
@@ -162,6 +171,7 @@ def consensus(
     loss: Annotated[float, typer.Option(min=0.0, max=0.99, help="processes: each module drops this share of the states it sends.")] = 0.0,
     delay: Annotated[float, typer.Option(min=0.0, max=10_000.0, help="processes: each module holds the states it sends this many ms.")] = 0.0,
     reorder: Annotated[float, typer.Option(min=0.0, max=0.99, help="processes: share of sent states overtaken by the next.")] = 0.0,
+    secure: SecureOpt = False,
 ):
     """Agree on a direction, then coordinate phases, without physics; writes OUT/summary.json."""
     from orchestrator.experiments.common import write_json
@@ -169,6 +179,9 @@ def consensus(
     config = build_consensus_config(shape, mode, light, fault, alpha, seed, outlier_margin, out)
     if engine is Engine.batch and config.process_faults:
         raise bad_input(f"--fault {config.process_faults[0].spec()}: process faults need --engine processes")
+    if engine is Engine.batch and secure:
+        raise bad_input("--secure needs --engine processes (the batch engine has no network)")
+    _check_secure(secure, **{"--spawn": spawn, "--connect": connect, "--zenoh-config": zenoh_config})
     if engine is Engine.batch:
         from orchestrator.consensus import run_batch
 
@@ -177,7 +190,7 @@ def consensus(
         write_json(out / "summary.json", summary)
     else:
         summary = _run_processes_cli(config, out, timeout, hold, period, robot, listen, connect,
-                                     zenoh_config, spawn, live, (loss, delay, reorder))
+                                     zenoh_config, spawn, live, (loss, delay, reorder), secure)
     verdict = (f"agreed on {summary['agreed_direction']} after {summary['direction_iterations']} iterations"
                if summary["agreed"] else "no agreement")
     t = summary["phase_t_min"]
@@ -186,7 +199,7 @@ def consensus(
 
 
 def _run_processes_cli(config, out, timeout, hold, period, robot, listen, connect, zenoh_config,
-                       spawn, live, link=(0.0, 0.0, 0.0)) -> dict:
+                       spawn, live, link=(0.0, 0.0, 0.0), secure=False) -> dict:
     from module_node.wire.keys import WireKeyError, check_robot
     from module_node.link import LinkFaults
     from orchestrator.processes import ProcessOptions, run_processes
@@ -200,7 +213,7 @@ def _run_processes_cli(config, out, timeout, hold, period, robot, listen, connec
                           connect=_endpoints(connect, "--connect"),
                           zenoh_config=_zenoh_config_file(zenoh_config), timeout=timeout, hold=hold,
                           period=period, spawn=parse_ids(spawn, config.shape.n),
-                          link=LinkFaults(link[0], link[1] / 1000.0, link[2]))
+                          link=LinkFaults(link[0], link[1] / 1000.0, link[2]), secure=secure)
     _out_dir(out)
     show = err.is_terminal if live is None else live
     with _run_errors():
@@ -247,6 +260,7 @@ def run(
     robot: Annotated[Optional[str], typer.Option(help="Run id (default a fresh random one).")] = None,
     listen: EndpointsOpt = None,
     pictures: Annotated[bool, typer.Option("--pictures/--no-pictures", help="Write run.gif and final.png.")] = True,
+    secure: SecureOpt = False,
 ):
     """The main job: the physics and N module processes agree, coordinate and crawl.
 
@@ -274,7 +288,8 @@ def run(
 
     rc = RunConfig(consensus=config, cycles=cycles, warmup=warmup, phases=phases.value, body=body,
                    params_file=params, gui=gui)
-    opts = ProcessOptions(robot=robot, listen=_endpoints(listen, "--listen"), timeout=timeout)
+    opts = ProcessOptions(robot=robot, listen=_endpoints(listen, "--listen"), timeout=timeout,
+                          secure=secure)
     _out_dir(out)
     with _run_errors(), _progress() as progress:
         task = progress.add_task("crawling", total=rc.ticks)
@@ -322,12 +337,14 @@ def _run_errors():
 def _client_session(robot: str, connect: list[str] | None):
     from module_node.transport import ZenohOptions, open_session
     from module_node.wire.keys import WireKeyError, check_robot
-    from orchestrator.processes import find_endpoint
+    from orchestrator.processes import find_endpoint, find_run
 
     try:
         check_robot(robot)
     except WireKeyError as exc:
         raise bad_input(f"--robot: {exc}") from None
+    if find_run(robot).get("secure"):
+        raise bad_input(f"--robot {robot}: runs with --secure, which admits only its own processes")
     endpoints = _endpoints(connect, "--connect")
     if not endpoints:
         found = find_endpoint(robot)
@@ -410,12 +427,15 @@ def launch(
     ids: Annotated[str, typer.Option(help="Module ids to start on this host, e.g. 8-15.")],
     logs: Annotated[Path, typer.Option(help="Directory for the modules' logs.")] = Path("amorph-logs"),
     wait: Annotated[float, typer.Option(min=0.1, help="Seconds to wait for the orchestrator.")] = 30.0,
+    secure: Annotated[bool, typer.Option("--secure", help="Not supported: a robot across hosts runs unsecured.")] = False,
 ):
     """Start some of a running robot's modules on this host (a robot across several hosts).
 
     The run's parameters come from the orchestrator; the modules stop when it does.
     """
     from orchestrator.remote import LaunchFailed, launch_remote
+
+    _check_secure(secure, **{"amorph launch": True})
 
     endpoints = _endpoints(connect, "--connect")
     if not endpoints:

@@ -13,6 +13,7 @@ from pathlib import Path
 from module_node.faults import SensorFault
 from module_node.link import LinkFaults
 from module_node.shapes import Shape
+from orchestrator.secure import Credentials, module_user
 
 
 @dataclass(frozen=True)
@@ -34,6 +35,7 @@ class ModuleLaunch:
     link: LinkFaults = LinkFaults()
     gait_L: float = 0.06
     cycle_seconds: float = 4 * 0.06 / 0.023
+    credentials: Credentials | None = None  # --secure: each module logs in as its own user
     extra: tuple[str, ...] = ()
 
     def command(self, shape: Shape, module: int, faults: tuple[SensorFault, ...] = ()) -> list[str]:
@@ -47,6 +49,8 @@ class ModuleLaunch:
             cmd += ["--connect", e]
         if self.zenoh_config is not None:
             cmd += ["--zenoh-config", str(self.zenoh_config)]
+        if self.credentials is not None:
+            cmd += self.credentials.args(module_user(module))
         for f in faults:
             if f.module == module:
                 cmd += ["--fault", f.spec()]

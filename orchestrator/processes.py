@@ -12,7 +12,9 @@ import json
 import math
 import os
 import queue
+import shutil
 import signal
+import tempfile
 import threading
 import time
 import uuid
@@ -33,6 +35,7 @@ from module_node.wire.messages import FacesMsg, InfoMsg, RunMsg, SenseMsg, State
 from orchestrator.config import ConsensusConfig
 from orchestrator.experiments.common import write_json
 from orchestrator.launch import ModuleLaunch, ProcessGroup, log_tail
+from orchestrator.secure import Credentials, create_credentials, router_options
 
 ORCHESTRATOR = "orchestrator"
 # Seconds to let a process fault show before judging again: a kill is seen in milliseconds,
@@ -65,6 +68,7 @@ class ProcessOptions:
     live: bool = False
     until: str = "phase"  # "phase": agreed and ε < 5 %; "direction": agreed
     link: LinkFaults = field(default_factory=LinkFaults)  # injected on every module's sends
+    secure: bool = False  # per-run credentials and access control (orchestrator/secure.py)
 
 
 def new_robot_id() -> str:
@@ -262,18 +266,23 @@ def _summary(config: ConsensusConfig, obs: Observation, judge: Judge, extra: dic
 class Host:
     """The orchestrator's side of a run: the hosting zenoh session (router), its liveliness
     token, what it observes (states, liveliness), ``run.json`` and the registry entry, and
-    the child processes. Leaving the context stops every child and releases everything."""
+    the child processes. Leaving the context stops every child and releases everything.
+
+    ``secure``: the router authenticates every link and enforces the access rules of
+    :mod:`orchestrator.secure`; :attr:`credentials` (in a private temporary directory,
+    removed on leaving) are what the children log in with."""
 
     def __init__(self, robot: str | None, listen: tuple[str, ...], connect: tuple[str, ...],
-                 zenoh_config: Path | None, out: Path, n: int, sync: bool):
+                 zenoh_config: Path | None, out: Path, shape, sync: bool, secure: bool = False):
         self.robot = robot or new_robot_id()
         self.keys = Keys(self.robot)
         self.listen = listen or (f"tcp/127.0.0.1:{free_tcp_port()}",)
         self.zopts = ZenohOptions(mode="router", listen=self.listen, connect=connect,
                                   config_file=zenoh_config)
         self.connect_for_children = tuple(e.replace("0.0.0.0", "127.0.0.1") for e in self.listen)
-        self.out, self.n, self.sync = out, n, sync
-        self.obs = Observation(n)
+        self.out, self.shape, self.n, self.sync, self.secure = out, shape, shape.n, sync, secure
+        self.credentials: Credentials | None = None
+        self.obs = Observation(self.n)
         self.group = ProcessGroup(out / "logs")
         self.inbox: queue.SimpleQueue = queue.SimpleQueue()
         self.alive: set = set()
@@ -283,7 +292,16 @@ class Host:
         self._decls: list = []
 
     def __enter__(self) -> "Host":
-        self.session = open_session(self.zopts)
+        zopts = self.zopts
+        if self.secure:
+            self.credentials = create_credentials(
+                Path(tempfile.mkdtemp(prefix=f"amorph-{self.robot}-")), range(self.n))
+            zopts = router_options(zopts, self.credentials, self.keys, self.shape.neighbours)
+        try:
+            self.session = open_session(zopts)
+        except BaseException:
+            self._forget_credentials()
+            raise
         try:
             k, s = self.keys, self.session
             self._decls = [
@@ -294,6 +312,7 @@ class Host:
             self.group.__enter__()
         except BaseException:
             self.session.close()
+            self._forget_credentials()
             raise
         return self
 
@@ -306,7 +325,12 @@ class Host:
         finally:
             if self.registry is not None:
                 self.registry.unlink(missing_ok=True)
+            self._forget_credentials()
         return False
+
+    def _forget_credentials(self) -> None:
+        if self.credentials is not None:
+            shutil.rmtree(self.credentials.dir, ignore_errors=True)
 
     def _on_alive(self, sample) -> None:
         try:
@@ -321,6 +345,8 @@ class Host:
         """Write ``run.json`` (and the registry entry); answer the ``run`` queryable."""
         info = {"robot": self.robot, "endpoint": self.listen[0], "endpoints": list(self.listen),
                 "pid": os.getpid(), **info, "out": str(self.out.resolve())}
+        if self.credentials is not None:  # where the run's (private) credentials are
+            info.update(secure=True, credentials=str(self.credentials.dir))
         write_json(self.out / "run.json", info)
         try:
             write_json(self.registry, info)
@@ -389,8 +415,8 @@ def run_processes(config: ConsensusConfig, opts: ProcessOptions, out: Path,
     shape = config.shape
     judge = Judge(config, opts.until)
     fault_log: list[dict] = []
-    with Host(opts.robot, opts.listen, opts.connect, opts.zenoh_config, out, shape.n,
-              config.mode == "sync") as host:
+    with Host(opts.robot, opts.listen, opts.connect, opts.zenoh_config, out, shape,
+              config.mode == "sync", opts.secure) as host:
         extra: dict = {"robot": host.robot, "endpoint": host.listen[0]}
         host.announce({"shape": shape.name, "modules": shape.n, "mode": config.mode},
                       RunMsg(shape.to_text(), shape.name, config.mode, opts.period, config.seed,
@@ -399,7 +425,7 @@ def run_processes(config: ConsensusConfig, opts: ProcessOptions, out: Path,
         launch = ModuleLaunch(robot=host.robot, connect=host.connect_for_children, mode=config.mode,
                               period=opts.period, seed=config.seed, alpha=config.effective_alpha,
                               outlier_margin=config.params.outlier_margin, prefix=opts.prefix,
-                              link=opts.link)
+                              link=opts.link, credentials=host.credentials)
         for i in (range(shape.n) if opts.spawn is None else sorted(opts.spawn)):
             host.group.start(i, launch.command(shape, i, config.sensor_faults))
         extra["pids"] = host.pids()
@@ -559,9 +585,16 @@ def query_states(session, keys: Keys, timeout: float = 3.0) -> dict[int, StateMs
     return _query(session, keys.all_states(), StateMsg, timeout)
 
 
+def find_run(robot: str) -> dict:
+    """What a running robot announced in the registry ({} if nothing)."""
+    try:
+        entry = json.loads((registry_dir() / f"{robot}.json").read_text())
+    except (OSError, ValueError):
+        return {}
+    return entry if isinstance(entry, dict) else {}
+
+
 def find_endpoint(robot: str) -> str | None:
     """The endpoint a running robot announced in the registry, if any."""
-    try:
-        return json.loads((registry_dir() / f"{robot}.json").read_text())["endpoint"]
-    except (OSError, ValueError, KeyError):
-        return None
+    endpoint = find_run(robot).get("endpoint")
+    return endpoint if isinstance(endpoint, str) else None

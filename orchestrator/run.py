@@ -25,6 +25,7 @@ from orchestrator.config import ConsensusConfig
 from orchestrator.experiments.common import write_json
 from orchestrator.launch import ModuleLaunch
 from orchestrator.processes import Host, Judge, ProcessOptions, RunFailed, _summary
+from orchestrator.secure import BRIDGE_USER
 from sim_bridge.params import BodyParams
 
 PHASE_SCHEMES = ("coordinated", "synchronized", "random")
@@ -86,8 +87,8 @@ def run_robot(cfg: RunConfig, opts: ProcessOptions, out: Path, on_progress=None)
     (out / "shape.txt").write_text(shape.to_text() + "\n")
     judge = Judge(cc)
     ticks = cfg.ticks
-    with Host(opts.robot, opts.listen, opts.connect, opts.zenoh_config, out, shape.n,
-              cc.mode == "sync") as host:
+    with Host(opts.robot, opts.listen, opts.connect, opts.zenoh_config, out, shape,
+              cc.mode == "sync", opts.secure) as host:
         extra: dict = {"robot": host.robot, "endpoint": host.listen[0]}
         host.announce({"shape": shape.name, "modules": shape.n, "mode": cc.mode, "physics": True})
         status_q: queue.SimpleQueue = queue.SimpleQueue()
@@ -99,6 +100,8 @@ def run_robot(cfg: RunConfig, opts: ProcessOptions, out: Path, on_progress=None)
                   "--out", str(out), "--deadline", repr(cfg.deadline)]
         for e in host.connect_for_children:
             bridge += ["--connect", e]
+        if host.credentials is not None:
+            bridge += host.credentials.args(BRIDGE_USER)
         if cfg.params_file is not None:
             bridge += ["--params", str(cfg.params_file)]
         if cfg.gui:
@@ -108,7 +111,7 @@ def run_robot(cfg: RunConfig, opts: ProcessOptions, out: Path, on_progress=None)
                               seed=cc.seed, alpha=cc.effective_alpha,
                               outlier_margin=cc.params.outlier_margin, phases=cfg.phases,
                               clocked=True, gait_L=cfg.body.max_extension,
-                              cycle_seconds=cfg.body.cycle_seconds)
+                              cycle_seconds=cfg.body.cycle_seconds, credentials=host.credentials)
         for i in range(shape.n):
             host.group.start(i, launch.command(shape, i, cc.sensor_faults))
         extra["pids"] = host.pids()
