@@ -53,6 +53,12 @@ class Credentials:
     dir: Path
     users: tuple[str, ...]
 
+    @classmethod
+    def from_dir(cls, directory: Path) -> "Credentials":
+        """The credentials a run wrote into ``directory`` (run.json names it)."""
+        lines = (Path(directory) / "users.txt").read_text().splitlines()
+        return cls(Path(directory), tuple(line.split(":", 1)[0] for line in lines if line))
+
     @property
     def dictionary_file(self) -> Path:
         return self.dir / "users.txt"
