@@ -28,6 +28,7 @@ from module_node.core import desired_offsets, phase_error
 from module_node.core.phase import TARGET_RATIO
 from module_node.link import LinkFaults
 from module_node.sensing import face_readings, grid_faces
+from module_node.shapes import Shape
 from module_node.service import drain
 from module_node.transport import ZenohOptions, free_tcp_port, open_session
 from module_node.wire.keys import Keys, parse_key
@@ -273,7 +274,8 @@ class Host:
     removed on leaving) are what the children log in with."""
 
     def __init__(self, robot: str | None, listen: tuple[str, ...], connect: tuple[str, ...],
-                 zenoh_config: Path | None, out: Path, shape, sync: bool, secure: bool = False):
+                 zenoh_config: Path | None, out: Path, shape: Shape, sync: bool,
+                 secure: bool = False):
         self.robot = robot or new_robot_id()
         self.keys = Keys(self.robot)
         self.listen = listen or (f"tcp/127.0.0.1:{free_tcp_port()}",)
@@ -282,6 +284,7 @@ class Host:
         self.connect_for_children = tuple(e.replace("0.0.0.0", "127.0.0.1") for e in self.listen)
         self.out, self.shape, self.n, self.sync, self.secure = out, shape, shape.n, sync, secure
         self.credentials: Credentials | None = None
+        self._private: Path | None = None  # the run's private directory (--secure)
         self.obs = Observation(self.n)
         self.group = ProcessGroup(out / "logs")
         self.inbox: queue.SimpleQueue = queue.SimpleQueue()
@@ -292,13 +295,8 @@ class Host:
         self._decls: list = []
 
     def __enter__(self) -> "Host":
-        zopts = self.zopts
-        if self.secure:
-            self.credentials = create_credentials(
-                Path(tempfile.mkdtemp(prefix=f"amorph-{self.robot}-")), range(self.n))
-            zopts = router_options(zopts, self.credentials, self.keys, self.shape.neighbours)
         try:
-            self.session = open_session(zopts)
+            self.session = open_session(self._router_options())
         except BaseException:
             self._forget_credentials()
             raise
@@ -328,9 +326,16 @@ class Host:
             self._forget_credentials()
         return False
 
+    def _router_options(self) -> ZenohOptions:
+        if not self.secure:
+            return self.zopts
+        self._private = Path(tempfile.mkdtemp(prefix=f"amorph-{self.robot}-"))  # mode 0700
+        self.credentials = create_credentials(self._private, range(self.n))
+        return router_options(self.zopts, self.credentials, self.keys, self.shape.neighbours)
+
     def _forget_credentials(self) -> None:
-        if self.credentials is not None:
-            shutil.rmtree(self.credentials.dir, ignore_errors=True)
+        if self._private is not None:
+            shutil.rmtree(self._private, ignore_errors=True)
 
     def _on_alive(self, sample) -> None:
         try:

@@ -213,6 +213,8 @@ def test_secure_run_crawls(tmp_path):
     (["consensus", "--engine", "processes", "--shape", "L", "--secure", "--spawn", "0-2"], "--spawn"),
     (["consensus", "--engine", "processes", "--shape", "L", "--secure", "--connect",
       "tcp/127.0.0.1:7447"], "--connect"),
+    (["consensus", "--engine", "processes", "--shape", "L", "--secure", "--zenoh-config",
+      "router.json5"], "--zenoh-config"),
     (["launch", "--robot", "r1", "--connect", "tcp/127.0.0.1:7447", "--ids", "0", "--secure"],
      "amorph launch"),
 ])
