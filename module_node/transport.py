@@ -10,6 +10,7 @@ to one router do not hear each other at all.
 from __future__ import annotations
 
 import json
+import os
 import re
 import socket
 from dataclasses import dataclass, field
@@ -72,6 +73,8 @@ class ZenohOptions:
             raise EndpointError("a client needs at least one --connect endpoint")
         if (self.user is None) != (self.password_file is None):
             raise ValueError("zenoh credentials need both a user and a password file")
+        if self.password_file is not None and not os.access(self.password_file, os.R_OK):
+            raise ValueError(f"password file {self.password_file}: cannot be read")
 
 
 def zenoh_config(opts: ZenohOptions) -> zenoh.Config:
@@ -123,10 +126,11 @@ def _set(conf: zenoh.Config, key: str, value) -> None:
 def open_session(opts: ZenohOptions) -> zenoh.Session:
     """Open a session; ConnectionError with zenoh's reason if it cannot (with ``--secure``:
     also when the credentials are refused, once ``connect/timeout_ms`` has passed)."""
-    where = ", ".join(opts.connect or opts.listen) or "(from config file)"
+    conf = zenoh_config(opts)
     try:
-        return zenoh.open(zenoh_config(opts))
-    except (zenoh.ZError, ValueError) as exc:
+        return zenoh.open(conf)
+    except zenoh.ZError as exc:
+        where = ", ".join(opts.connect or opts.listen) or "(from config file)"
         raise ConnectionError(f"cannot open a zenoh session to {where}: {exc}") from None
 
 
