@@ -9,7 +9,6 @@ from pathlib import Path
 
 from module_node.conformance import unique_winner_light
 from module_node.shapes import resolve_shape
-from orchestrator.launch import module_processes, pid_alive  # noqa: F401 (the tests' census)
 
 ROOT = Path(__file__).resolve().parents[1]
 

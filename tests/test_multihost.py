@@ -11,7 +11,8 @@ import pytest
 from typer.testing import CliRunner
 
 from orchestrator.cli import app
-from tests.helpers import ROOT, module_processes, read_json, unique_light, wait_for
+from orchestrator.launch import module_processes
+from tests.helpers import ROOT, read_json, unique_light, wait_for
 
 pytestmark = pytest.mark.e2e
 

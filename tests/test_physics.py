@@ -15,7 +15,8 @@ from module_node.shapes import resolve_shape
 from orchestrator.cli import app
 from sim_bridge.params import BodyParams, load_params
 from sim_bridge.world import World, connect, disconnect
-from tests.helpers import module_processes, pid_alive, read_json
+from orchestrator.launch import module_processes, pid_alive
+from tests.helpers import read_json
 
 P = BodyParams()
 

@@ -13,9 +13,8 @@ from module_node.transport import ZenohOptions, open_session
 from module_node.wire.keys import Keys
 from orchestrator.cli import app
 from orchestrator.processes import query_infos, query_states
-from tests.helpers import (
-    amorph, module_processes, pid_alive, read_json, start_amorph, unique_light, wait_for,
-)
+from orchestrator.launch import module_processes, pid_alive
+from tests.helpers import amorph, read_json, start_amorph, unique_light, wait_for
 
 pytestmark = pytest.mark.e2e
 runner = CliRunner()

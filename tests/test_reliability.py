@@ -9,7 +9,8 @@ from module_node.conformance import expected_directions
 from module_node.sensing import Light, sense_grid
 from module_node.shapes import resolve_shape
 from orchestrator.cli import app
-from tests.helpers import module_processes, pid_alive, read_json, unique_light
+from orchestrator.launch import module_processes, pid_alive
+from tests.helpers import read_json, unique_light
 
 pytestmark = pytest.mark.e2e
 runner = CliRunner()
