@@ -72,7 +72,7 @@ def test_all_quick_and_resume(tmp_path):
     assert set(agg["by_friction"]["0.6"]) >= {"1-one", "2-along", "4-across"}
     rel = json.loads((tmp_path / "reliability" / "results.json").read_text())
     assert rel["shape"] == "square-3" and rel["all_pass"]
-    assert {r["scenario"]["group"] for r in rel["scenarios"].values()} == {"F1", "R1", "R2", "R3", "R4", "R5"}
+    assert {r["scenario"]["group"] for r in rel["scenarios"].values()} == {"R0", "F1", "R1", "R2", "R3", "R4", "R5"}
     kill = rel["scenarios"]["R1-kill-1-after"]
     assert kill["alive"] == [0, 1, 2, 3, 5, 6, 7, 8] and kill["detect_max_s"] < 0.1
     assert all(r["leftover_processes"] == 0 for r in rel["scenarios"].values())

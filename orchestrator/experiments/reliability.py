@@ -50,6 +50,7 @@ def scenarios(shape: Shape, quick: bool) -> list[Scenario]:
     corner_cut = (1, w, mid + w + 1)  # 1 and w cut module 0 off; a third elsewhere
     far = w - 1  # the north-east corner: far from a south-west light
     one = [
+        Scenario("R0-no-fault", "R0", "sync", what="no fault: the baseline"),
         Scenario("F1-stuck-high", "F1", "sync", (f"sensor:{far}:stuck:1.0:north",), what="one sensor stuck high"),
         Scenario("R1-kill-1-after", "R1", "sync", (f"kill:{mid}@3",), what="kill 1 after agreement"),
         Scenario("R2-stop", "R2", "sync", (f"stop:{mid}@1.5",), what="SIGSTOP 1"),
@@ -59,17 +60,17 @@ def scenarios(shape: Shape, quick: bool) -> list[Scenario]:
     ]
     if quick:
         return one
-    return one[:1] + [
+    return one[:2] + [
         Scenario("F1-stuck-high-async", "F1", "async", (f"sensor:{far}:stuck:1.0:north",), what="one sensor stuck high"),
         Scenario("F2-nan-inf-range", "F2", "sync", (f"sensor:{far}:nan", f"sensor:{mid}:stuck:inf",
                                                     f"sensor:{mid + 1}:stuck:5"), what="NaN, inf, out of range"),
         Scenario("R1-kill-1-during", "R1", "sync", (f"kill:{mid}@0",), what="kill 1 during direction consensus"),
-        one[1],
+        one[2],
         Scenario("R1-kill-3-during", "R1", "async", tuple(f"kill:{m}@0" for m in corner_cut),
                  what="kill 3 during direction consensus"),
         Scenario("R1-kill-3-after", "R1", "async", tuple(f"kill:{m}@3" for m in corner_cut),
                  what="kill 3 after agreement"),
-        one[2], one[3],
+        one[3], one[4],
         *[Scenario(f"R4-loss-{int(p * 100)}", "R4", "sync", loss=p, what=f"{int(p * 100)} % message loss")
           for p in (0.1, 0.3, 0.6)],
         *[Scenario(f"R5-delay-{k}", "R5", "sync", delay_ticks=k, reorder=0.3,
@@ -190,16 +191,18 @@ def plot(results: dict, path: Path) -> None:
     ax.set_ylabel("updates after the last process fault (or the start)\n(rounds; async: mean per module)")
     ax.set_title(f"{results['shape']}: every scenario")
     ax.legend(fontsize=8)
-    ax = axes[2]  # rounds against link faults
-    for group, key, label in (("R4", "loss", "loss (%)"), ("R5", "delay_ticks", "delay (ticks)")):
-        pts = sorted((r["scenario"][key], r["phase_t_min"]) for r in rows
-                     if r["scenario"]["group"] == group and r["phase_t_min"] is not None)
-        if pts:
-            xs = [p[0] * (100 if key == "loss" else 1) for p in pts]
-            ax.plot(xs, [p[1] for p in pts], "o-", label=f"{group}: {label}")
-    ax.set_xlabel("loss (%) / delay (ticks of 50 ms)")
-    ax.set_ylabel("rounds to ε < 5 %")
-    ax.set_title("Lossy and late links")
+    ax = axes[2]  # what lossy and late links cost: time (rounds written beside each point)
+    base = [r for r in rows if r["scenario"]["group"] == "R0"]
+    for group, key, scale, label in (("R4", "loss", 100, "R4: loss (%)"), ("R5", "delay_ticks", 1, "R5: delay (ticks)")):
+        pts = sorted((r["scenario"][key] * scale, r["wall_seconds"], r["phase_t_min"]) for r in rows + base
+                     if r["scenario"]["group"] in (group, "R0"))
+        if len(pts) > 1:
+            ax.plot([p[0] for p in pts], [p[1] for p in pts], "o-", label=label)
+            for x, y, n in pts:
+                ax.annotate(f"{n}", (x, y), textcoords="offset points", xytext=(4, 4), fontsize=7)
+    ax.set_xlabel("loss (%) / delay (ticks of 50 ms, 30 % reordered)")
+    ax.set_ylabel("seconds to ε < 5 % (rounds beside each point)")
+    ax.set_title("Lossy and late links (sync)")
     ax.legend(fontsize=8)
     for a in axes:
         a.grid(alpha=0.3)
