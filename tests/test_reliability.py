@@ -172,3 +172,14 @@ def test_run_killed_module_is_passive_weight_and_a_restart_rejoins(tmp_path):
     assert s["modules"][4]["final"]["direction"] == 1  # it adopted the agreed direction
     assert s["phase_error_ratio"] < 0.05  # and fell back into phase
     assert module_processes(s["robot"]) == []
+
+
+@pytest.mark.slow
+def test_every_reliability_scenario_on_square_6(tmp_path):
+    """The full-size scenarios behind docs/reliability.md (about 3 minutes)."""
+    r = runner.invoke(app, ["experiment", "reliability", "--out", str(tmp_path)])
+    res = read_json(tmp_path / "results.json")
+    assert r.exit_code == 0, r.output
+    assert res["shape"] == "square-6" and res["all_pass"] and len(res["scenarios"]) == 16
+    kill3 = res["scenarios"]["R1-kill-3-during"]
+    assert sorted(kill3["components"]) == [1, 32]  # module 0 cut off, agreeing on its own
