@@ -224,8 +224,6 @@ class ModuleNode:
                 if not up:  # gone: its values are stale from now on
                     nb.latest, nb.by_round = None, {}
             return
-        if kind == "stop":
-            return
         if kind == "state":  # neighbours' messages come over the (possibly faulty) link
             self.link.put(item, time.monotonic())
             return
@@ -391,7 +389,14 @@ class ModuleNode:
             held = self.link.next_due()
             if held is not None:  # a delayed message falls due
                 wait = min(wait, held - now)
-            for item in drain(self.inbox, min(wait, 0.25)):
+            wait = min(wait, 0.25)
+            if self.state is not None and not cfg.clocked and not blocked and wait > 0:
+                # Nothing a message says changes what happens before the next update is
+                # due: sleep until then and take the messages in one go (one wake-up per
+                # update instead of one per message; detections are stamped on arrival).
+                stop.wait(wait)
+                wait = 0.0
+            for item in drain(self.inbox, wait):
                 self._handle(item)
             if os.getppid() != self._parent:
                 break  # whoever launched us is gone: nobody will stop us, so stop now
@@ -443,9 +448,6 @@ class ModuleNode:
         self.pub_act.put(ActMsg(self.me, tick.tick, tuple(float(x) for x in sp.ravel()), d,
                                 float(self.phase)).to_wire())
         self.tick = None
-
-    def wake(self) -> None:
-        self.inbox.put(("stop", None, None, None))
 
     def close(self) -> None:
         for decl in list(self._subs.values()) + [d for ds in self._nb_decls.values() for d in ds]:
