@@ -13,6 +13,13 @@ back to back, at most 2.3 cm/s. In the simulation:
   forth), carried by the rod tip of one of the links that meet there.
 * **Corner** — a fixed constraint between every other rod tip at a node and the node, with
   a force limit: it keeps the square square and pulls it back, yielding above the limit.
+  A module's own corner holds up to ``corner_force``; where a tip belongs to a link that
+  shares no module with the link carrying the node, the tie is the *connector between two
+  modules* and holds only ``inter_module_force`` (a latch that slips above ~250 g-force and
+  springs back below it). With rigid connectors, synchronized phases walk T-, comb- and
+  ladder-shaped robots as if they were one big module, which the paper's Fig. 8A does not see.
+* **Stepping** — ``dt`` 1/60 s (3 steps per tick) needs ~30 solver iterations to resolve the
+  friction of a line of modules at μ = 1 (fewer than ~15 and the actuators stall).
 * **Shared edge** — one link with doubled mass (paper §IV-A): the masses of a link and of a
   node are multiplied by the number of modules that own it, so every module weighs the same.
 * **Actuation** — position control at most ``vmax`` with force limit ``actuator_force``.
@@ -38,7 +45,8 @@ class BodyParams:
     max_extension: float = 0.06  # L: each actuator extends 0…L
     vmax: float = 0.023  # actuator speed limit (hardware: 2.3 cm/s)
     actuator_force: float = 20.0
-    corner_force: float = 50.0  # corner constraint force limit (the compliance)
+    corner_force: float = 50.0  # a module's own corner: force limit of the tie (stiff)
+    inter_module_force: float = 2.5  # tie between two modules' parts at a shared node: the connector slips above this
     node_half: tuple[float, float, float] = (0.015, 0.015, 0.01)  # box foot
     housing_half: tuple[float, float, float] = (0.05, 0.01, 0.01)  # along, across, height
     rod_half: float = 0.005  # rods carry no collision shape; this sets their inertia
@@ -47,8 +55,8 @@ class BodyParams:
     rod_mass: float = 0.02  # each moving actuator end, per owning module
     ground_friction: float = 0.6  # Bullet multiplies it by the robot's (1.0)
     robot_friction: float = 1.0
-    dt: float = 1.0 / 120.0  # physics step
-    solver_iterations: int = 10
+    dt: float = 1.0 / 60.0  # physics step (3 per 0.05 s tick)
+    solver_iterations: int = 30  # at dt 1/60: fewer than ~15 under-resolve friction, 20 leave lines across 11 % slow at μ = 1
     non_contact_inner_iterations: int = 4  # joint/constraint sub-iterations: keep ≥ 4
     tick: float = 0.05  # sim seconds between setpoint updates (the clock's tick)
     control_ticks: int = 4  # ticks per control step: sensors, a consensus round, one setpoint message

@@ -148,7 +148,12 @@ class World:
                                           [0, 0, 0], [0, 0, 0], [0, 0, 0],
                                           parentFrameOrientation=[0, 0, 0, 1],
                                           childFrameOrientation=rel, physicsClientId=c)
-                pb.changeConstraint(cid, maxForce=P.corner_force, physicsClientId=c)
+                # A tip whose link shares a module with the node's carrier is that module's own
+                # corner (stiff); otherwise the tie stands for the connector between two modules'
+                # coincident nodes, which slips (and is pulled back) above inter_module_force.
+                own = {m for m, _ in owners[key]} & {m for m, _ in owners[foot_of[n][0]]}
+                force = P.corner_force if own else P.inter_module_force
+                pb.changeConstraint(cid, maxForce=force, physicsClientId=c)
         self._command_tables()
         self.targets = np.zeros((len(self.link_keys), 2))
 
