@@ -41,9 +41,22 @@ class Trial:
 
     @property
     def key(self) -> str:
+        """Names the trial's file: its parameters and the body model's fingerprint, so a
+        changed model never resumes from trials of another."""
         safe = self.shape.replace("/", "_").replace(":", "_")
         return (f"{safe}-d{self.direction}-{self.phases}-s{self.seed}-mu{self.friction:g}"
-                f"-c{self.cycles}w{self.warmup}")
+                f"-c{self.cycles}w{self.warmup}-{body_fingerprint()}")
+
+
+def body_fingerprint() -> str:
+    """8 hex digits of the default body parameters (all but the ground friction)."""
+    import hashlib
+
+    from sim_bridge.params import BodyParams
+
+    d = BodyParams().to_dict()
+    d.pop("ground_friction")
+    return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:8]
 
 
 def _run_trial(trial: Trial) -> dict:
