@@ -52,6 +52,31 @@ def test_coordinated_pair_beats_synchronized():
     assert coordinated >= 0.5 and coordinated > 3 * max(synchronized, 0.0), (coordinated, synchronized)
 
 
+@pytest.mark.parametrize("shape_name", ["comb", "ladder"])
+def test_synchronized_phases_stall_where_modules_are_joined_by_connectors(shape_name):
+    """Fig. 8A on shapes whose columns are odd and symmetric: with rigid ties between modules
+    they walked synchronized as one big module; the 2.5 N connectors slip instead."""
+    cells = resolve_shape(shape_name).cells
+    coordinated, _ = crawl(shape_name, 1, [math.pi * (c % 2) for _, c in cells], cycles=3)
+    synchronized, _ = crawl(shape_name, 1, [0.0] * len(cells), cycles=3)
+    assert coordinated >= 0.5 and coordinated > 2 * max(synchronized, 0.0), (coordinated, synchronized)
+
+
+def test_ties_between_modules_are_connectors_and_corners_are_stiff():
+    client = connect()
+    try:
+        w = World(client, resolve_shape("pair-along"), P)
+        limits = sorted(pb.getConstraintInfo(cid, physicsClientId=client)[10]
+                        for cid in (pb.getConstraintUniqueId(k, physicsClientId=client)
+                                    for k in range(pb.getNumConstraints(physicsClientId=client))))
+        # 6 nodes, 7 links: 14 link ends, 6 of them carry their node, 8 are tied to it; the
+        # shared edge's 2 ends tie module 1's horizontal links to nodes carried by module 0's.
+        assert len(limits) == 8
+        assert limits.count(P.inter_module_force) == 2 and limits.count(P.corner_force) == 6
+    finally:
+        disconnect(client)
+
+
 def test_shared_edge_is_one_link_with_doubled_mass():
     client = connect()
     try:
