@@ -18,6 +18,15 @@ from pathlib import Path
 
 import zenoh
 
+# zenoh's async tasks (receive, transmit, accept, the application's) on one worker thread
+# per process instead of several: a message then wakes fewer threads on its way. On this
+# 2-core machine a fleet of 36 modules at 20 Hz took 0.74 of the CPU instead of 0.83
+# (docs/benchmarks.md). Read by zenoh when it first needs its runtime; a ZENOH_RUNTIME
+# already in the environment wins.
+RUNTIME = "(rx: (handover: app), tx: (handover: app), acc: (handover: app), net: (handover: app), " \
+          "app: (worker_threads: 1))"
+os.environ.setdefault("ZENOH_RUNTIME", RUNTIME)
+
 MODES = ("client", "peer", "router")
 _ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream)/(?P<addr>.+)$")
 _HOSTPORT = re.compile(r"^(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.-]+):(?P<port>\d{1,5})$")
