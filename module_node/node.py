@@ -404,8 +404,7 @@ class ModuleNode:
             self.link.flush(now)
             if cfg.clocked:
                 self._clocked_step(now)
-                continue
-            if self.state is None:
+            elif self.state is None:
                 if self.reading is not None and self.faces is not None:
                     self._start()
                     self._last_step = now
@@ -421,7 +420,10 @@ class ModuleNode:
                 else:  # not every neighbour heard yet: look again shortly
                     self._next_async = now + min(cfg.period, 0.01)
             if self.state is not None and time.monotonic() - self._last_publish >= cfg.republish:
-                self._publish()  # a neighbour that lost it, or restarted, hears it again
+                # A neighbour that lost it, or restarted, hears it again. Clocked modules too:
+                # a restarted one that heard nobody would start at round 0 and wait for its
+                # neighbours' round 0 while they, at the barrier, wait for its current round.
+                self._publish()
 
     def _clocked_step(self, now: float) -> None:
         """On a control step of the sim clock: a round if one is due (sync: once the barrier
