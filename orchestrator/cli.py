@@ -477,6 +477,17 @@ def _progress():
                     TimeElapsedColumn(), console=err, transient=False)
 
 
+def _experiment(out: Path, compute, plot, picture: str) -> dict:
+    """Make OUT, run ``compute(progress)`` under a progress bar, and write OUT/results.json
+    and the plot OUT/``picture``; returns the results."""
+    _out_dir(out)
+    with _progress() as progress:
+        results = compute(_tracked(progress))
+    write_json_out(out / "results.json", results)
+    plot(results, out / picture)
+    return results
+
+
 def _tracked(progress):
     tasks = {}
 
@@ -502,19 +513,17 @@ def direction_scaling(
 
     With --engine processes, finished trials in OUT/trials are reused when repeated."""
     from orchestrator.experiments import direction_scaling as ds
-    from orchestrator.experiments.common import line_label, write_json
+    from orchestrator.experiments.common import line_label
 
     try:
         params = DirectionParams(outlier_margin=outlier_margin)
     except ValueError as exc:
         raise bad_input(f"--outlier-margin: {exc}") from None
-    _out_dir(out)
     top = max_modules or (40 if engine is Engine.processes else ds.SIZES[1])
-    with _progress() as progress:
-        results = ds.run(trials, seed, params, progress=_tracked(progress), engine=engine.value,
-                         sizes=(2, top), out=out, period=period)
-    write_json(out / "results.json", results)
-    ds.plot(results, out / "direction_scaling.png")
+    results = _experiment(out, lambda progress: ds.run(trials, seed, params, progress=progress,
+                                                       engine=engine.value, sizes=(2, top), out=out,
+                                                       period=period),
+                          ds.plot, "direction_scaling.png")
     if engine is Engine.processes:
         bf = results["batch_fits"]["async"]
         say.print(f"batch async on the same trials: n = {line_label(bf['slope'], bf['intercept'], 'd')}")
@@ -537,14 +546,11 @@ def phase_scaling(
 ):
     """Fig. 11: phase-coordination iterations t_min against the number of modules."""
     from orchestrator.experiments import phase_scaling as ps
-    from orchestrator.experiments.common import line_label, write_json
+    from orchestrator.experiments.common import line_label
 
-    _out_dir(out)
-    with _progress() as progress:
-        results = ps.run(inits, seed, tuple(range(4, max_modules + 1, 4)), mode.value,
-                         progress=_tracked(progress))
-    write_json(out / "results.json", results)
-    ps.plot(results, out / "phase_scaling.png")
+    results = _experiment(out, lambda progress: ps.run(inits, seed, tuple(range(4, max_modules + 1, 4)),
+                                                       mode.value, progress=progress),
+                          ps.plot, "phase_scaling.png")
     for conn, c in results["connectivities"].items():
         f = c["fit_means"]
         say.print(f"{conn:>7}: t_min = {line_label(f['slope'], f['intercept'], 'N')}, "
@@ -588,11 +594,9 @@ def phase_schemes_cmd(
     from orchestrator.experiments import locomotion as lo
 
     names = _shape_list(shapes)
-    _out_dir(out)
-    with _progress() as progress:
-        res = lo.phase_schemes(names, cycles, seeds, out, friction=friction, progress=_tracked(progress))
-    write_json_out(out / "results.json", res)
-    lo.plot_phase_schemes(res, out / "phase_schemes.png")
+    res = _experiment(out, lambda progress: lo.phase_schemes(names, cycles, seeds, out, friction=friction,
+                                                             progress=progress),
+                      lo.plot_phase_schemes, "phase_schemes.png")
     for name, row in res["shapes"].items():
         say.print(f"{name:>12}: coordinated {row['coordinated']['mean']:6.2f} ± {row['coordinated']['std']:.2f}, "
                   f"synchronized {row['synchronized']['mean']:6.2f}, random {row['random']['mean']:6.2f} % body/cycle")
@@ -605,11 +609,9 @@ def shapes_cmd(out: OutOpt, cycles: CyclesOpt = 10, seeds: SeedsOpt = 3,
     """Fig. 8B: shapes and travel directions with the mass at the front or at the back."""
     from orchestrator.experiments import locomotion as lo
 
-    _out_dir(out)
-    with _progress() as progress:
-        res = lo.shapes_experiment(cycles, seeds, out, friction=friction, progress=_tracked(progress))
-    write_json_out(out / "results.json", res)
-    lo.plot_shapes(res, out / "shapes.png")
+    res = _experiment(out, lambda progress: lo.shapes_experiment(cycles, seeds, out, friction=friction,
+                                                                 progress=progress),
+                      lo.plot_shapes, "shapes.png")
     for r in res["cases"]:
         say.print(f"{r['shape']:>6} travelling {r['direction']:<5} (mass {r['mass']:<5}): {r['mean']:6.2f} ± {r['std']:.2f}")
     say.print(f"wrote {out / 'results.json'} and {out / 'shapes.png'}")
@@ -622,11 +624,8 @@ def aggregation_cmd(out: OutOpt, frictions: Annotated[str, typer.Option(help="Gr
     from orchestrator.experiments import locomotion as lo
 
     mus = _floats(frictions, "--frictions")
-    _out_dir(out)
-    with _progress() as progress:
-        res = lo.aggregation(mus, cycles, seeds, out, progress=_tracked(progress))
-    write_json_out(out / "results.json", res)
-    lo.plot_aggregation(res, out / "aggregation.png")
+    res = _experiment(out, lambda progress: lo.aggregation(mus, cycles, seeds, out, progress=progress),
+                      lo.plot_aggregation, "aggregation.png")
     for mu, rows in res["by_friction"].items():
         say.print(f"μ = {mu}: " + ", ".join(f"{k} {r['mean']:.1f} ({r['ratio_to_one']:.2f}×)" for k, r in rows.items()))
     say.print(f"wrote {out / 'results.json'} and {out / 'aggregation.png'}")
@@ -643,11 +642,8 @@ def reliability_cmd(out: OutOpt, quick: Annotated[bool, typer.Option(help="squar
         s = _shape(shape)
         if not s.name.startswith("square-"):
             raise bad_input(f"--shape {shape}: the scenarios pick modules of a square (square-N)")
-    _out_dir(out)
-    with _progress() as progress:
-        res = rel.run(shape, quick, out, seed, progress=_tracked(progress))
-    write_json_out(out / "results.json", res)
-    rel.plot(res, out / "reliability.png")
+    res = _experiment(out, lambda progress: rel.run(shape, quick, out, seed, progress=progress),
+                      rel.plot, "reliability.png")
     for name, r in res["scenarios"].items():
         det = f", detected in ≤ {r['detect_max_s'] * 1000:.0f} ms" if r["detect_max_s"] is not None else ""
         say.print(f"{name:>22}: {'pass' if r['pass'] else 'FAIL'} — {r['status']}, components "
