@@ -68,7 +68,7 @@ class ProcessOptions:
     sense_interval: float = 0.5
     live: bool = False
     until: str = "phase"  # "phase": agreed and ε < 5 %; "direction": agreed
-    link: LinkFaults = field(default_factory=LinkFaults)  # injected on every module's sends
+    link: LinkFaults = field(default_factory=LinkFaults)  # injected where every module receives
     secure: bool = False  # per-run credentials and access control (orchestrator/secure.py)
 
 
@@ -459,10 +459,7 @@ def run_processes(config: ConsensusConfig, opts: ProcessOptions, out: Path,
             now = time.monotonic()
             while pending and now - t0 >= pending[0].at:
                 f = pending.pop(0)
-                fault_log.append({"spec": f.spec(), "at": f.at, "done_at": round(time.monotonic() - t0, 4),
-                                  "epoch": time.time()})  # taken before: a detection may beat the return
-                host.apply(f, restart_cmd)
-                judge.rearm(obs)
+                carry_out(f, host, judge, restart_cmd, fault_log, round(time.monotonic() - t0, 4))
                 host.sync = config.mode == "sync"  # rounds matter again
                 done_at, status = None, f"after {f.spec()}"
                 settle = (f, time.monotonic() + SETTLE_AFTER[f.kind], obs.latest.get(f.module))
@@ -520,6 +517,15 @@ def restarter(launch: ModuleLaunch, config: ConsensusConfig):
         return replace(launch, seed=config.seed + 7919 * restarts[m]).command(config.shape, m, config.sensor_faults)
 
     return command
+
+
+def carry_out(fault, host: "Host", judge: Judge, restart_cmd, fault_log: list[dict], done_at: float) -> None:
+    """Log a process fault (``done_at``: on the run's own clock), carry it out, and have the
+    judge count afresh from here."""
+    fault_log.append({"spec": fault.spec(), "at": fault.at, "done_at": done_at,
+                      "epoch": time.time()})  # taken before: a detection may beat the return
+    host.apply(fault, restart_cmd)
+    judge.rearm(host.obs)
 
 
 def fault_report(host: "Host", config: ConsensusConfig, judge: Judge, fault_log: list[dict]) -> dict:

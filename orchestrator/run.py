@@ -24,7 +24,9 @@ from module_node.wire.messages import SimControlMsg, SimStatusMsg, WireError
 from orchestrator.config import ConsensusConfig
 from orchestrator.experiments.common import write_json
 from orchestrator.launch import ModuleLaunch
-from orchestrator.processes import Host, Judge, ProcessOptions, RunFailed, _summary, fault_report, restarter
+from orchestrator.processes import (
+    Host, Judge, ProcessOptions, RunFailed, _summary, carry_out, fault_report, restarter,
+)
 from orchestrator.secure import BRIDGE_USER
 from sim_bridge.params import BodyParams
 
@@ -124,7 +126,7 @@ def run_robot(cfg: RunConfig, opts: ProcessOptions, out: Path, on_progress=None)
         host.session.put(host.keys.sim_control(), SimControlMsg(ticks).to_wire())
         t0 = time.monotonic()
         last = None
-        pending = sorted(cc.process_faults, key=lambda f: f.at)
+        pending = list(cc.process_faults)  # in the order they fall due
         restart_cmd = restarter(launch, cc)
         fault_log: list[dict] = []
         while True:
@@ -139,11 +141,8 @@ def run_robot(cfg: RunConfig, opts: ProcessOptions, out: Path, on_progress=None)
             except WireError:
                 pass
             while pending and last is not None and last.time >= pending[0].at and not last.done:
-                f = pending.pop(0)  # process faults fall due on the sim clock
-                fault_log.append({"spec": f.spec(), "at": f.at, "done_at": round(last.time, 4),
-                                  "epoch": time.time()})
-                host.apply(f, restart_cmd)
-                judge.rearm(host.obs)
+                # process faults fall due on the sim clock
+                carry_out(pending.pop(0), host, judge, restart_cmd, fault_log, round(last.time, 4))
             host.check_children()
             if on_progress and last is not None:
                 on_progress(last, host.obs, judge)
