@@ -111,7 +111,7 @@ def judge(sc: Scenario, summary: dict, shape: Shape, leftover: list[int]) -> dic
     }
     checks = [res["status"] == "converged", res["direction_ok"], res["finite"], not leftover]
     if sc.group == "F1":
-        faulty = int(sc.faults[0].split(":")[1])
+        faulty = parse_fault(sc.faults[0]).module
         checks.append(res["largest_on_highest"] and mods[faulty]["final"]["direction"] in best)
     if sc.group in ("R1", "R2", "R3", "R4", "R5"):
         checks.append(res["phase_ok"])
@@ -120,7 +120,7 @@ def judge(sc: Scenario, summary: dict, shape: Shape, leftover: list[int]) -> dic
     if sc.group == "R2":
         checks.append(res["detect_max_s"] is not None and res["detect_max_s"] < DETECT_HANG_S)
     if sc.group == "R3":
-        checks.append(res["rejoined"] > 0 and int(sc.faults[0].split(":")[1].split("@")[0]) in alive)
+        checks.append(res["rejoined"] > 0 and parse_fault(sc.faults[0]).module in alive)
     res["pass"] = all(checks)
     return res
 
