@@ -53,7 +53,7 @@ MESSAGES = [
     StateMsg(3, 0, 0, 0.0, 0.0, None, 0.0),
     SenseMsg(1, (0.1, 0.2, 0.3, 0.4)),
     FacesMsg(1, (2, -1, -1, 5)),
-    ClockMsg(100, 0.4166),
+    ClockMsg(100, 0.4166, 4, 0.05),
     ActMsg(2, 9, (0.0, 0.01, 0.0, 0.0, 0.03, 0.0, 0.0, 0.0), 3, 1.5),
     FaultMsg(2, "sensor:2:stuck:1.0"),
 ]

@@ -158,8 +158,8 @@ class ClockMsg(Message):
     TYPE: ClassVar[str] = "clock"
     tick: int
     time: float
-    ticks: int = 1
-    dt: float = 0.05
+    ticks: int
+    dt: float
 
     @classmethod
     def _check(cls, d):
