@@ -78,12 +78,11 @@ def run_in_process(cfg: RunConfig, settle: float = 0.5) -> dict:
                     new.append(direction_update(states[i], Reading(reading.direction[[i]], reading.confidence[[i]]),
                                                 sub, cc.params, rngs[i]))
                 states = new
-                if cfg.phases == "coordinated":
-                    d = np.array([s.direction[0] for s in states])
-                    phase = phase_update(phase, phase[j], desired_offsets(d), present, cc.effective_alpha)
+            d = np.array([s.direction[0] for s in states])
+            if k >= 1 and cfg.phases == "coordinated":
+                phase = phase_update(phase, phase[j], desired_offsets(d), present, cc.effective_alpha)
             n_k = min(P.control_ticks, cfg.ticks - k)
             t_k = round(world.t - t0, 9)
-            d = np.array([s.direction[0] for s in states])
             sp = np.stack([step_setpoints(t_k, P.tick, n_k, phase[i], d[i], P.cycle_seconds, P.max_extension)
                            for i in range(n)])
             for i in range(n_k):

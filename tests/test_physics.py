@@ -65,7 +65,7 @@ def test_synchronized_phases_stall_where_modules_are_joined_by_connectors(shape_
 def test_ties_between_modules_are_connectors_and_corners_are_stiff():
     client = connect()
     try:
-        w = World(client, resolve_shape("pair-along"), P)
+        World(client, resolve_shape("pair-along"), P)  # its bodies live in the client
         limits = sorted(pb.getConstraintInfo(cid, physicsClientId=client)[10]
                         for cid in (pb.getConstraintUniqueId(k, physicsClientId=client)
                                     for k in range(pb.getNumConstraints(physicsClientId=client))))
