@@ -88,54 +88,80 @@ def t_min(errors, ratio: float = TARGET_RATIO) -> int | None:
     return int(hit[0]) if hit.size else None
 
 
-# ---- accelerated rule: heavy-ball momentum with a flooded diameter estimate ---------------
+# ---- accelerated rule: momentum with a flooded diameter estimate -------------------------
 
-#: β(D̂) = (1 − MOMENTUM_GAIN/(D̂ + 1))², clipped to [0, MOMENTUM_CAP].
-MOMENTUM_GAIN = 2.0
-#: β never exceeds β(DIAMETER_CAP): whatever the estimate says, a little damping is left.
+#: β(D̂) = (1 − MOMENTUM_GAIN/(D̂ + 1))² = (D̂/(D̂+1))² at gain 1.
+MOMENTUM_GAIN = 1.0
+#: Weight of each neighbour's step in the smoothed step u = v + s·Σ(v_j − v): 1/8 keeps
+#: I − s·L positive semi-definite on any 4-face shape (λ_max(L) ≤ 8), so momentum cannot
+#: feed the high-frequency (checkerboard) modes.
+STEP_SMOOTHING = 0.125
+#: A held neighbour value is moved along its reported step by at most this many updates.
+LAG_CAP = 2.0
+#: D̂ is read as at most this: β ≤ (255/256)², whatever a (faulty) estimate says.
 DIAMETER_CAP = 255
-#: A module drops its leader after this many own updates without a new heartbeat.
+#: A module drops its leader after this many own updates, plus its hop count, without a
+#: newer heartbeat.
 LEADER_TIMEOUT = 12
+#: A module forgets the leader it timed out after this many of its timeouts.
+DEAD_MEMORY = 4
 #: Hop counts at or above this are not believed (no robot is that long).
 HOP_LIMIT = 1 << 16
 
 
 def momentum(diameter, gain: float = MOMENTUM_GAIN) -> np.ndarray:
-    """β from a diameter estimate: (1 − gain/(D̂+1))², 0 for D̂ < gain − 1, and never above
-    β(DIAMETER_CAP) (negative or non-finite estimates count as 0)."""
+    """β from a diameter estimate D̂: (max(0, 1 − gain/(D̂+1)))², with D̂ read in
+    [0, DIAMETER_CAP] (a non-finite estimate counts as 0)."""
     d = np.asarray(diameter, float)
     d = np.where(np.isfinite(d), np.clip(d, 0, DIAMETER_CAP), 0.0)
     return np.maximum(0.0, 1.0 - gain / (d + 1.0)) ** 2
 
 
 def accelerated_update(phi, neighbour_phi, offsets, present, alpha, phi_prev, diameter, *,
-                       gain: float = MOMENTUM_GAIN, restart: bool = True,
-                       clamp: bool = True, beta_scale=1.0, shift=0.0, neighbour_step=None,
-                       smooth: float = 0.125) -> np.ndarray:
-    """Alg. 1's step plus heavy-ball momentum, for a batch (shapes as :func:`phase_update`):
+                       neighbour_step=None, lag=None, gain: float = MOMENTUM_GAIN,
+                       smoothing: float = STEP_SMOOTHING, clamp: bool = True,
+                       step_clip: bool = False) -> np.ndarray:
+    """Alg. 1's step plus momentum, for a batch (shapes as :func:`phase_update`):
 
-        g_i = α Σ_{j present} (φ_j − φ_i − φ*_ij)            (Alg. 1, line 11)
-        m_i = β(D̂_i) (φ_i − φ_i^prev)                        (the module's own last change)
-        m_i = 0 if m_i·g_i < 0 (restart) or no neighbour is present
-        φ_i ← clip(φ_i + g_i + m_i, lo_i, hi_i)
+        v_i = φ_i − φ_i^prev                                 own last step
+        a_ij = φ_j + clip(lag_ij, ±LAG_CAP)·v_j − φ*_ij      neighbour, moved to my time
+        g_i = α Σ_{j present} (a_ij − φ_i)                   Alg. 1's step
+        u_i = v_i + s Σ_{j present} (v_j − v_i)              smoothed step
+        φ_i ← clip(φ_i + g_i + β(D̂_i)·u_i,  lo_i, hi_i)
 
-    with lo_i/hi_i the least/greatest of φ_i and the targets φ_j − φ*_ij of the present
-    neighbours (clamp). ``phi_prev`` is the module's phase before its previous update
-    (= ``phi`` after a restart: no momentum); ``diameter`` its estimate D̂ (B,).
+    lo_i/hi_i: the least/greatest of φ_i and the *held* targets φ_j − φ*_ij (no shift), so
+    each new phase lies among values that were really published.
+
+    ``phi_prev`` (B,): the phase before the module's previous update (= ``phi`` for a
+    module that has just started: no momentum). ``diameter`` (B,): its estimate D̂.
+    ``neighbour_step`` (B, K): each neighbour's own last step v_j as it reported it (None:
+    all 0). ``lag`` (B, K): by how many update periods the held value of j is older than
+    the module's own φ_i (negative if newer; None: 0, as in a lossless sync round).
+    ``step_clip``: believe a neighbour's step only up to |v_i| + |Alg. 1's step| (halves
+    what a neighbour reporting wild steps stirs up, costs 20–25 % of speed under loss).
+
+    With no momentum (``phi_prev`` = ``phi`` and every neighbour step 0) this is exactly
+    :func:`phase_update`: the clamp never binds on Alg. 1's step, a convex combination.
     """
     phi = np.asarray(phi, float)
-    prev = np.asarray(phi_prev, float)
-    present = np.asarray(present, bool)
-    target = np.asarray(neighbour_phi, float) - offsets
-    g = alpha * np.where(present, target + shift - phi[:, None], 0.0).sum(axis=1)
-    v = phi - prev
-    if neighbour_step is not None:
-        v = v + smooth * np.where(present, np.asarray(neighbour_step, float) - v[:, None], 0.0).sum(axis=1)
-    m = momentum(diameter, gain) * beta_scale * v
-    if restart:
-        m = np.where(m * g < 0, 0.0, m)
-    m = np.where(present.any(axis=1), m, 0.0)
-    new = phi + g + m
+    nphi = np.asarray(neighbour_phi, float)
+    step = np.zeros(nphi.shape) if neighbour_step is None else np.asarray(neighbour_step, float)
+    # A neighbour whose phase or step is not a finite number is not heard.
+    present = np.asarray(present, bool) & np.isfinite(nphi) & np.isfinite(step)
+    target = np.where(present, nphi, 0.0) - offsets
+    step = np.where(present, step, 0.0)
+    v = phi - np.asarray(phi_prev, float)
+    if step_clip:
+        g0 = alpha * np.where(present, target - phi[:, None], 0.0).sum(axis=1)
+        bound = (np.abs(v) + np.abs(g0))[:, None]
+        step = np.clip(step, -bound, bound)
+    aligned = target
+    if lag is not None:
+        lag = np.nan_to_num(np.asarray(lag, float), nan=0.0)
+        aligned = target + np.clip(lag, -LAG_CAP, LAG_CAP) * step
+    g = alpha * np.where(present, aligned - phi[:, None], 0.0).sum(axis=1)
+    u = v + smoothing * np.where(present, step - v[:, None], 0.0).sum(axis=1)
+    new = phi + g + momentum(diameter, gain) * u
     if clamp:
         lo = np.minimum(phi, np.where(present, target, np.inf).min(axis=1))
         hi = np.maximum(phi, np.where(present, target, -np.inf).max(axis=1))
@@ -144,35 +170,45 @@ def accelerated_update(phi, neighbour_phi, offsets, present, alpha, phi_prev, di
 
 
 #: The fields of the estimate a state message carries, beside the phase.
-ESTIMATE_FIELDS = ("lead", "hop", "beat", "far")
+ESTIMATE_FIELDS = ("lead", "hop", "beat", "quiet", "far", "dhat")
 
 
 @dataclass
 class DiameterEstimate:
     """Per-module state of the diameter estimate, one row per module (arrays (B,), int64).
 
-    Carried in the state message: ``lead`` (the smallest live id heard: the leader), ``hop``
-    (hops to it), ``beat`` (the leader's heartbeat as last heard), ``far`` (the largest hop
-    count flooded within this leader's tree: the estimate D̂). Kept locally: ``quiet``
-    (own updates since the beat last rose), ``dead``/``dead_beat`` (the leader this module
-    last timed out, and its beat then: offers of it no newer than that are ignored).
+    Carried in the state message (:data:`ESTIMATE_FIELDS`): ``lead`` the smallest id heard
+    that is still alive (the leader); ``hop`` hops to it; ``beat`` the leader's heartbeat
+    as last heard; ``quiet`` own updates since a newer beat last came; ``far`` the greatest
+    hop in the module's subtree of the leader's hop tree; ``dhat`` the leader's ``far``
+    passed down the tree (its eccentricity). Kept locally: ``dead``/``dead_beat``, the
+    leader this module last timed out and the beat it had of it then, and ``dead_age``,
+    own updates since (the record is forgotten after :data:`DEAD_MEMORY` timeouts).
     """
 
     lead: np.ndarray
     hop: np.ndarray
     beat: np.ndarray
-    far: np.ndarray
     quiet: np.ndarray
+    far: np.ndarray
+    dhat: np.ndarray
     dead: np.ndarray
     dead_beat: np.ndarray
+    dead_age: np.ndarray
 
     @staticmethod
     def fresh(ids) -> "DiameterEstimate":
         """A module that knows only itself: its own leader, D̂ = 0."""
         ids = np.atleast_1d(np.asarray(ids, np.int64))
         z = np.zeros_like(ids)
-        return DiameterEstimate(ids.copy(), z.copy(), z.copy(), z.copy(), z.copy(),
-                                np.full_like(ids, -1), z.copy())
+        return DiameterEstimate(ids.copy(), z.copy(), z.copy(), z.copy(), z.copy(), z.copy(),
+                                np.full_like(ids, -1), z.copy(), z.copy())
+
+    @property
+    def diameter(self) -> np.ndarray:
+        """D̂ for the momentum: the leader's eccentricity once known; before that, the
+        greatest hop the module knows of in its subtree (a lower bound of it)."""
+        return np.maximum(self.dhat, self.far)
 
     def take(self, idx) -> "DiameterEstimate":
         return DiameterEstimate(*(getattr(self, f.name)[idx].copy() for f in fields(self)))
@@ -182,44 +218,90 @@ class DiameterEstimate:
             getattr(self, f.name)[idx] = getattr(sub, f.name)
 
 
-def estimate_update(state: DiameterEstimate, ids, present, lead, hop, beat, far,
-                    timeout: int = LEADER_TIMEOUT) -> DiameterEstimate:
-    """One update of the diameter estimate for a batch: ``state`` and ``ids`` (B,), the
-    neighbours' carried fields ``lead``, ``hop``, ``beat``, ``far`` and ``present`` (B, K).
+def timeout_of(hop, timeout: int = LEADER_TIMEOUT):
+    """Quiet updates after which a module ``hop`` hops from its leader drops it."""
+    return timeout + np.asarray(hop, np.int64)
 
-    Leader: the smallest of the module's id and the leaders its neighbours offer (offers of
-    a leader it timed out, no newer than the beat it timed out at, are ignored). A leader
-    counts its own updates as its heartbeat; the others take the newest heartbeat offered
-    and hop = 1 + the fewest hops offered for their leader. ``far`` = the greatest of the
-    module's hop and the ``far`` offered for its leader, kept while the leader stays (reset
-    when it changes): on the leader's tree it is the leader's eccentricity, D/2 ≤ D̂ ≤ D.
-    A module that hears no newer heartbeat for ``timeout`` of its updates drops its leader.
+
+def estimate_update(state: DiameterEstimate, ids, present, lead, hop, beat, quiet, far, dhat,
+                    timeout: int = LEADER_TIMEOUT, now=None) -> DiameterEstimate:
+    """One update of the diameter estimate for a batch: ``state`` and ``ids`` (B,); the
+    fields of the neighbours' last messages, ``lead`` … ``dhat``, and ``present`` (B, K).
+    Every rule reads only the module's own state and those messages.
+
+    * Leader: the smallest of the module's own id, its current leader (if some neighbour
+      still offers it) and the leaders offered by *lively* neighbours — those whose quiet
+      is at most half their timeout. A leader that has gone, or a phantom one (an id that no
+      module claims any more, kept up by its followers), has only quiet followers, so it
+      cannot spread, and its followers time out. Offers of the leader a module last timed
+      out are ignored unless their beat is newer than it had then (a leader that is stuck,
+      publishing but not beating, is not taken again and again); the record is forgotten
+      after :data:`DEAD_MEMORY` timeouts, so a wrong one does not last.
+    * The leader's heartbeat ``beat``: one more than before at each update (and past any
+      newer beat offered for its own id), or the driver's clock ``now`` (B,) if that is
+      larger — a clock that keeps running across restarts lets a restarted leader be
+      believed at once.
+    * The others, when an offer of their leader brings a newer beat than the one they hold
+      (or when they take a new leader), take the newest beat offered and hop = 1 + the
+      fewest hops offered for their leader; otherwise they keep hop and beat (so hops
+      cannot count upwards) and count the update in ``quiet``. A module taking a new
+      leader starts from the quiet of the offer it took it from, plus one. After more than
+      :func:`timeout_of` (12 + hop) quiet updates a module is its own leader again.
+    * ``far`` = the greatest of the module's hop and the ``far`` of its children (neighbours
+      of its leader one hop further): the deepest hop below it. ``dhat`` = the leader's own
+      ``far``, passed down from parent (one hop nearer) to child; kept when no parent is heard.
+
+    Everything follows the hops, so a wrong value (a faulty sender, a shape that changed)
+    washes out. In synchronous lossless rounds from fresh states every module holds
+    dhat = ecc(leader) after at most 3·ecc(leader) rounds, and D/2 ≤ ecc(leader) ≤ D.
     """
     ids = np.atleast_1d(np.asarray(ids, np.int64))
     present = np.asarray(present, bool)
-    lead, hop, beat, far = (np.asarray(a, np.int64) for a in (lead, hop, beat, far))
-    ok = present & (lead >= 0) & (hop >= 0) & (hop < HOP_LIMIT) & (beat >= 0) & (far >= 0)
+    lead, hop, beat, quiet, far, dhat = (np.asarray(a, np.int64)
+                                         for a in (lead, hop, beat, quiet, far, dhat))
+    sane = lambda a: (a >= 0) & (a < HOP_LIMIT)  # noqa: E731
+    ok = present & (lead >= 0) & (beat >= 0) & sane(hop) & sane(quiet) & sane(far) & sane(dhat)
     ok &= ~((lead == state.dead[:, None]) & (beat <= state.dead_beat[:, None]))
+    lively = ok & (2 * quiet <= timeout_of(hop, timeout))
     big = np.iinfo(np.int64).max
-    new_lead = np.minimum(ids, np.where(ok, lead, big).min(axis=1))
+    kept = ok & (lead == state.lead[:, None])
+    cand = np.where(lively, lead, big).min(axis=1)
+    cand = np.minimum(cand, np.where(kept.any(axis=1), state.lead, big))
+    new_lead = np.minimum(ids, cand)
     mine = ok & (lead == new_lead[:, None])
     leader = new_lead == ids
     same = new_lead == state.lead
-    new_hop = np.where(leader, 0, np.where(mine, hop, big - 1).min(axis=1) + 1)
     heard = np.where(mine, beat, -1).max(axis=1)
-    new_beat = np.where(leader, np.where(same, state.beat + 1, 1),
-                        np.where(same, np.maximum(state.beat, heard), heard))
-    rose = leader | ~same | (heard > state.beat)
-    quiet = np.where(rose, 0, state.quiet + 1)
-    offered = np.where(mine, far, 0).max(axis=1)
-    new_far = np.maximum(np.maximum(new_hop, offered), np.where(same, state.far, 0))
-    out = DiameterEstimate(new_lead, new_hop, new_beat, new_far, quiet,
-                           state.dead.copy(), state.dead_beat.copy())
-    drop = quiet > timeout
+    news = ~leader & (~same | (heard > state.beat))
+    fewest = np.where(mine, hop, HOP_LIMIT - 1).min(axis=1) + 1
+    new_hop = np.where(leader, 0, np.where(news, fewest, state.hop))
+    # A leader that hears its own id with a newer beat than its own (left from before a
+    # restart, or a corrupted state) jumps past it, so its beat is again the newest.
+    own = np.maximum(np.where(same, state.beat, 0), heard) + 1
+    if now is not None:
+        own = np.maximum(own, np.asarray(now, np.int64))
+    new_beat = np.where(leader, own, np.where(news, heard, state.beat))
+    # Taking a new leader, a module inherits the staleness of the freshest offer (+1): a
+    # phantom passed back and forth does not look fresh for being newly taken.
+    inherited = np.where(mine & (beat == heard[:, None]), quiet, HOP_LIMIT - 1).min(axis=1) + 1
+    new_quiet = np.where(leader, 0, np.where(news, np.where(same, 0, inherited), state.quiet + 1))
+    child = mine & (hop == new_hop[:, None] + 1)
+    new_far = np.maximum(new_hop, np.where(child, far, 0).max(axis=1))
+    parent = mine & (hop == new_hop[:, None] - 1)
+    from_parent = np.where(parent, dhat, -1).max(axis=1)
+    new_dhat = np.where(leader, new_far,
+                        np.where(from_parent >= 0, from_parent, np.where(same, state.dhat, 0)))
+    age = state.dead_age + 1
+    forget = age > DEAD_MEMORY * timeout_of(new_hop, timeout)
+    out = DiameterEstimate(new_lead, new_hop, new_beat, new_quiet, new_far, new_dhat,
+                           np.where(forget, -1, state.dead), np.where(forget, 0, state.dead_beat),
+                           np.where(forget, 0, age))
+    drop = new_quiet > timeout_of(new_hop, timeout)
     if drop.any():
         out.dead = np.where(drop, new_lead, out.dead)
         out.dead_beat = np.where(drop, new_beat, out.dead_beat)
+        out.dead_age = np.where(drop, 0, out.dead_age)
         out.lead = np.where(drop, ids, out.lead)
-        for f in ("hop", "beat", "far", "quiet"):
+        for f in ("hop", "beat", "quiet", "far", "dhat"):
             setattr(out, f, np.where(drop, 0, getattr(out, f)))
     return out
