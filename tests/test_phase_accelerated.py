@@ -401,3 +401,24 @@ def test_estimate_when_the_leader_corner_restarts(loss):
         if t == 250:
             assert (s.lead == 0).all() and (s.diameter == shape.diameter).all()
     assert max(seen) <= shape.diameter + (3 if loss else 0)
+
+
+def test_a_stuck_leader_is_not_followed_again_and_again():
+    """The leader (id 0) freezes: it keeps publishing a fresh state (leader of itself, no
+    beat) and never updates. Its followers time out and remember it, so they spend little
+    time on it (measured 7.5 % of module-rounds; 79 % without the dead record)."""
+    shape = rows_filled(100)
+    nb = shape.neighbours
+    j = np.where(nb >= 0, nb, 0)
+    ids = np.arange(shape.n)
+    s = DiameterEstimate.fresh(ids)
+    on = []
+    for t in range(1, 801):
+        if t == 61:
+            s.put(np.array([0]), DiameterEstimate.fresh([0]))
+        rows = ids[1:] if t > 60 else ids
+        s.put(rows, estimate_update(s.take(rows), ids[rows], (nb >= 0)[rows],
+                                    *(getattr(s, f)[j[rows]] for f in ESTIMATE_FIELDS)))
+        if t > 200:
+            on.append((s.lead[1:] == 0).mean())
+    assert np.mean(on) < 0.25
