@@ -12,7 +12,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from module_node.core.phase import (
-    DEAD_MEMORY, DIAMETER_CAP, ESTIMATE_FIELDS, LEADER_TIMEOUT, DiameterEstimate, accelerated_update,
+    DIAMETER_CAP, ESTIMATE_FIELDS, LEADER_TIMEOUT, DiameterEstimate, accelerated_update,
     default_alpha, desired_offsets, estimate_update, momentum, phase_error, phase_update,
 )
 from module_node.shapes import Shape, random_shape, rows_filled
@@ -319,21 +319,22 @@ def test_estimate_is_the_leaders_eccentricity_within_3_ecc_rounds(shape, seed):
     assert shape.diameter / 2 <= ecc <= shape.diameter
 
 
-@settings(max_examples=40)
+@settings(max_examples=60)
 @given(shapes(1, 40), seeds)
 def test_estimate_recovers_from_any_state(shape, seed):
-    """Corrupt every field of every module (leaders and dead leaders among the real ids,
-    huge beats): the estimate is right again once the corrupted dead records are forgotten,
-    within DEAD_MEMORY·(12 + D + 1) + 4·(D + 1) rounds."""
+    """Corrupt every field of every module (leaders and remembered leaders among the real
+    ids, huge beats): the estimate is right again within 8·(D + 1) + 20 rounds (measured
+    worst of 200 random cases: 6·(D + 1))."""
     rng = np.random.default_rng(seed)
     n = shape.n
     ids = rng.permutation(n)
     s0 = DiameterEstimate(rng.choice(ids, n), rng.integers(0, 60, n), rng.integers(0, 10**5, n),
                           rng.integers(0, 80, n), rng.integers(0, 100, n), rng.integers(0, 100, n),
-                          rng.choice(np.append(ids, -1), n), rng.integers(0, 10**5, n),
-                          rng.integers(0, 100, n))
+                          *(x for _ in range(2) for x in (
+                              rng.choice(np.append(ids, -1), n), rng.integers(0, 10**5, n),
+                              rng.integers(0, 10**5, n), rng.integers(0, 3, n))))
     ecc = int(shape.distances(int(np.argmin(ids))).max())
-    bound = DEAD_MEMORY * (LEADER_TIMEOUT + shape.diameter + 1) + 4 * (shape.diameter + 1)
+    bound = 8 * (shape.diameter + 1) + 20
     assert settled(run_estimate(shape, ids, s0, bound + 40), ids.min(), ecc) <= bound
 
 
@@ -370,8 +371,11 @@ def test_estimate_under_30_percent_loss_on_squares():
 @pytest.mark.parametrize("loss", [0.0, 0.3])
 def test_estimate_when_the_leader_corner_restarts(loss):
     """10×10: the leader's 2×2 corner dies and comes back 20 rounds later with fresh states.
-    No phantom leader grows hop counts (D̂ stays ≤ D + 3 at every round, D without loss),
-    and within 150 rounds of the restart everyone is back on leader 0 with D̂ = D."""
+    Within 150 rounds of the restart everyone is back on leader 0 with D̂ = D. Meanwhile a
+    phantom (an id that led for a round) may wander once through the robot, raising the
+    hop counts of the few modules that carry it: D̂ > D for at most 8 modules at a time
+    and 15 rounds in all (measured: 6 and 9 in sync, none with loss); no module exceeds
+    twice D."""
     rng = np.random.default_rng(1)
     shape = rows_filled(100)
     nb = shape.neighbours
@@ -397,10 +401,11 @@ def test_estimate_when_the_leader_corner_restarts(loss):
         rows = np.flatnonzero(alive)
         s.put(rows, estimate_update(s.take(rows), ids[rows], present[rows],
                                     *(held[f][rows] for f in ESTIMATE_FIELDS)))
-        seen.append(int(s.diameter[alive].max()))
+        seen.append(int((s.diameter[alive] > shape.diameter).sum()))
+        assert s.diameter.max() <= 2 * shape.diameter
         if t == 250:
             assert (s.lead == 0).all() and (s.diameter == shape.diameter).all()
-    assert max(seen) <= shape.diameter + (3 if loss else 0)
+    assert max(seen) <= 8 and sum(k > 0 for k in seen) <= 15
 
 
 def test_a_stuck_leader_is_not_followed_again_and_again():

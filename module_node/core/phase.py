@@ -103,8 +103,9 @@ DIAMETER_CAP = 255
 #: A module drops its leader after this many own updates, plus its hop count, without a
 #: newer heartbeat.
 LEADER_TIMEOUT = 12
-#: A module forgets the leader it timed out after this many of its timeouts.
-DEAD_MEMORY = 4
+#: A module forgets a leader it gave up once the beat offered for it has risen this often
+#: (it is alive after all: restarted, or the record was wrong).
+RISES_TO_FORGET = 3
 #: Hop counts at or above this are not believed (no robot is that long).
 HOP_LIMIT = 1 << 16
 
@@ -181,9 +182,11 @@ class DiameterEstimate:
     that is still alive (the leader); ``hop`` hops to it; ``beat`` the leader's heartbeat
     as last heard; ``quiet`` own updates since a newer beat last came; ``far`` the greatest
     hop in the module's subtree of the leader's hop tree; ``dhat`` the leader's ``far``
-    passed down the tree (its eccentricity). Kept locally: ``dead``/``dead_beat``, the
-    leader this module last timed out and the beat it had of it then, and ``dead_age``,
-    own updates since (the record is forgotten after :data:`DEAD_MEMORY` timeouts).
+    passed down the tree (its eccentricity). Kept locally, two records of a leader given
+    up: ``dead`` (the leader it last timed out) and ``gone`` (the last leader that vanished
+    from around it), each with ``*_beat`` (the beat it had of it then), ``*_seen`` (the
+    last beat offered for it since) and ``*_rises`` (how often that rose); a record is
+    forgotten once the beat offered for it has risen :data:`RISES_TO_FORGET` times.
     """
 
     lead: np.ndarray
@@ -194,15 +197,22 @@ class DiameterEstimate:
     dhat: np.ndarray
     dead: np.ndarray
     dead_beat: np.ndarray
-    dead_age: np.ndarray
+    dead_seen: np.ndarray
+    dead_rises: np.ndarray
+    gone: np.ndarray
+    gone_beat: np.ndarray
+    gone_seen: np.ndarray
+    gone_rises: np.ndarray
 
     @staticmethod
     def fresh(ids) -> "DiameterEstimate":
         """A module that knows only itself: its own leader, D̂ = 0."""
         ids = np.atleast_1d(np.asarray(ids, np.int64))
         z = np.zeros_like(ids)
-        return DiameterEstimate(ids.copy(), z.copy(), z.copy(), z.copy(), z.copy(), z.copy(),
-                                np.full_like(ids, -1), z.copy(), z.copy())
+        none = np.full_like(ids, -1)
+        return DiameterEstimate(ids.copy(), *(z.copy() for _ in range(5)),
+                                none.copy(), z.copy(), z.copy(), z.copy(),
+                                none.copy(), z.copy(), z.copy(), z.copy())
 
     @property
     def diameter(self) -> np.ndarray:
@@ -235,8 +245,11 @@ def estimate_update(state: DiameterEstimate, ids, present, lead, hop, beat, quie
       module claims any more, kept up by its followers), has only quiet followers, so it
       cannot spread, and its followers time out. Offers of the leader a module last timed
       out are ignored unless their beat is newer than it had then (a leader that is stuck,
-      publishing but not beating, is not taken again and again); the record is forgotten
-      after :data:`DEAD_MEMORY` timeouts, so a wrong one does not last.
+      publishing but not beating, is not taken again and again). A leader that no
+      neighbour offers any more (a phantom: an id its owner gave up, passed around by
+      followers) is remembered the same way. A record is forgotten once the beat offered
+      for its leader has risen :data:`RISES_TO_FORGET` times (the leader is alive:
+      restarted, or the record was wrong); a stuck leader or a phantom never rises.
     * The leader's heartbeat ``beat``: one more than before at each update (and past any
       newer beat offered for its own id), or the driver's clock ``now`` (B,) if that is
       larger — a clock that keeps running across restarts lets a restarted leader be
@@ -244,8 +257,7 @@ def estimate_update(state: DiameterEstimate, ids, present, lead, hop, beat, quie
     * The others, when an offer of their leader brings a newer beat than the one they hold
       (or when they take a new leader), take the newest beat offered and hop = 1 + the
       fewest hops offered for their leader; otherwise they keep hop and beat (so hops
-      cannot count upwards) and count the update in ``quiet``. A module taking a new
-      leader starts from the quiet of the offer it took it from, plus one. After more than
+      cannot count upwards) and count the update in ``quiet``. After more than
       :func:`timeout_of` (12 + hop) quiet updates a module is its own leader again.
     * ``far`` = the greatest of the module's hop and the ``far`` of its children (neighbours
       of its leader one hop further): the deepest hop below it. ``dhat`` = the leader's own
@@ -261,7 +273,8 @@ def estimate_update(state: DiameterEstimate, ids, present, lead, hop, beat, quie
                                          for a in (lead, hop, beat, quiet, far, dhat))
     sane = lambda a: (a >= 0) & (a < HOP_LIMIT)  # noqa: E731
     ok = present & (lead >= 0) & (beat >= 0) & sane(hop) & sane(quiet) & sane(far) & sane(dhat)
-    ok &= ~((lead == state.dead[:, None]) & (beat <= state.dead_beat[:, None]))
+    for who, when in ((state.dead, state.dead_beat), (state.gone, state.gone_beat)):
+        ok &= ~((lead == who[:, None]) & (beat <= when[:, None]))
     lively = ok & (2 * quiet <= timeout_of(hop, timeout))
     big = np.iinfo(np.int64).max
     kept = ok & (lead == state.lead[:, None])
@@ -281,26 +294,37 @@ def estimate_update(state: DiameterEstimate, ids, present, lead, hop, beat, quie
     if now is not None:
         own = np.maximum(own, np.asarray(now, np.int64))
     new_beat = np.where(leader, own, np.where(news, heard, state.beat))
-    # Taking a new leader, a module inherits the staleness of the freshest offer (+1): a
-    # phantom passed back and forth does not look fresh for being newly taken.
-    inherited = np.where(mine & (beat == heard[:, None]), quiet, HOP_LIMIT - 1).min(axis=1) + 1
-    new_quiet = np.where(leader, 0, np.where(news, np.where(same, 0, inherited), state.quiet + 1))
+    new_quiet = np.where(leader | news, 0, state.quiet + 1)
     child = mine & (hop == new_hop[:, None] + 1)
     new_far = np.maximum(new_hop, np.where(child, far, 0).max(axis=1))
     parent = mine & (hop == new_hop[:, None] - 1)
     from_parent = np.where(parent, dhat, -1).max(axis=1)
     new_dhat = np.where(leader, new_far,
                         np.where(from_parent >= 0, from_parent, np.where(same, state.dhat, 0)))
-    age = state.dead_age + 1
-    forget = age > DEAD_MEMORY * timeout_of(new_hop, timeout)
-    out = DiameterEstimate(new_lead, new_hop, new_beat, new_quiet, new_far, new_dhat,
-                           np.where(forget, -1, state.dead), np.where(forget, 0, state.dead_beat),
-                           np.where(forget, 0, age))
+
+    def record(who, when, seen, rises, now_who, now_when, event):
+        """A record of a leader given up: set on ``event``; forgotten once the beat offered
+        for it has risen RISES_TO_FORGET times."""
+        offered = np.where(present & (lead == who[:, None]) & (who[:, None] >= 0), beat, -1).max(axis=1)
+        rose = (offered > seen) & (seen >= 0)
+        rises = rises + rose
+        seen = np.where(offered >= 0, offered, seen)
+        alive = rises >= RISES_TO_FORGET
+        return (np.where(event, now_who, np.where(alive, -1, who)),
+                np.where(event, now_when, np.where(alive, 0, when)),
+                np.where(event, now_when, np.where(alive, 0, seen)),
+                np.where(event | alive, 0, rises))
+
     drop = new_quiet > timeout_of(new_hop, timeout)
+    # A leader nobody around offers any more (the id rises without a timeout): a phantom,
+    # remembered so that it cannot be passed back and forth.
+    lost = new_lead > state.lead
+    out = DiameterEstimate(new_lead, new_hop, new_beat, new_quiet, new_far, new_dhat,
+                           *record(state.dead, state.dead_beat, state.dead_seen, state.dead_rises,
+                                   new_lead, new_beat, drop),
+                           *record(state.gone, state.gone_beat, state.gone_seen, state.gone_rises,
+                                   state.lead, state.beat, lost))
     if drop.any():
-        out.dead = np.where(drop, new_lead, out.dead)
-        out.dead_beat = np.where(drop, new_beat, out.dead_beat)
-        out.dead_age = np.where(drop, 0, out.dead_age)
         out.lead = np.where(drop, ids, out.lead)
         for f in ("hop", "beat", "quiet", "far", "dhat"):
             setattr(out, f, np.where(drop, 0, getattr(out, f)))
