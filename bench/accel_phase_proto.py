@@ -42,7 +42,7 @@ from orchestrator.engines.batch import Fleet
 
 RULES = ("paper", "accelerated")
 MODES = ("sync", "async", "loss30", "async30", "stale")
-EST = ("lead", "hop", "beat", "quiet", "far", "dhat")
+EST = ("lead", "hop", "beat", "far", "dhat")
 FIELDS = ("phi", "step", "at") + EST
 TICKS = {"sync": 1, "async": 1, "loss30": 1, "stale": 4, "async30": 1}
 LOSS = {"sync": 0.0, "async": 0.0, "loss30": 0.3, "stale": 0.3, "async30": 0.3}
@@ -358,7 +358,6 @@ def faulty_scenario(shape, rule, mode, inits, seed, kind, module, rounds=300, am
             out = {"phi": p + c_all + fr.uniform(-amp, amp, world.M),
                    "step": fr.uniform(-amp, amp, world.M), "lead": np.zeros(world.M, np.int64),
                    "hop": np.zeros(world.M, np.int64), "beat": fr.integers(0, 10**6, world.M),
-                   "quiet": np.zeros(world.M, np.int64),
                    "far": fr.integers(0, 10**6, world.M), "dhat": fr.integers(0, 10**6, world.M)}
         cache.update(tick=world.tick, out=out)
         return out

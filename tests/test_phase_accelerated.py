@@ -220,7 +220,7 @@ def test_a_faulty_neighbour_cannot_push_anyone_beyond_what_it_published(shape, d
         if robot.t not in draws:
             draws[robot.t] = {"phi": p[bad] + c + rng.uniform(-amp, amp),
                               "step": rng.uniform(-amp, amp), "lead": 0, "hop": 0,
-                              "beat": int(rng.integers(0, 10**6)), "quiet": 0,
+                              "beat": int(rng.integers(0, 10**6)),
                               "far": int(rng.integers(0, 10**6)), "dhat": int(rng.integers(0, 10**6))}
         return draws[robot.t]
 
@@ -319,12 +319,12 @@ def test_estimate_is_the_leaders_eccentricity_within_3_ecc_rounds(shape, seed):
     assert shape.diameter / 2 <= ecc <= shape.diameter
 
 
-@settings(max_examples=60)
+@settings(max_examples=80)
 @given(shapes(1, 40), seeds)
 def test_estimate_recovers_from_any_state(shape, seed):
     """Corrupt every field of every module (leaders and remembered leaders among the real
-    ids, huge beats): the estimate is right again within 8·(D + 1) + 20 rounds (measured
-    worst of 200 random cases: 6·(D + 1))."""
+    ids, huge beats): the estimate is right again within 4·(D + 1) + 160 rounds (measured
+    worst in 1000 hypothesis examples: 4·(D + 1) + 111)."""
     rng = np.random.default_rng(seed)
     n = shape.n
     ids = rng.permutation(n)
@@ -334,7 +334,7 @@ def test_estimate_recovers_from_any_state(shape, seed):
                               rng.choice(np.append(ids, -1), n), rng.integers(0, 10**5, n),
                               rng.integers(0, 10**5, n), rng.integers(0, 3, n))))
     ecc = int(shape.distances(int(np.argmin(ids))).max())
-    bound = 8 * (shape.diameter + 1) + 20
+    bound = 4 * (shape.diameter + 1) + 160
     assert settled(run_estimate(shape, ids, s0, bound + 40), ids.min(), ecc) <= bound
 
 

@@ -171,7 +171,7 @@ def accelerated_update(phi, neighbour_phi, offsets, present, alpha, phi_prev, di
 
 
 #: The fields of the estimate a state message carries, beside the phase.
-ESTIMATE_FIELDS = ("lead", "hop", "beat", "quiet", "far", "dhat")
+ESTIMATE_FIELDS = ("lead", "hop", "beat", "far", "dhat")
 
 
 @dataclass
@@ -180,13 +180,12 @@ class DiameterEstimate:
 
     Carried in the state message (:data:`ESTIMATE_FIELDS`): ``lead`` the smallest id heard
     that is still alive (the leader); ``hop`` hops to it; ``beat`` the leader's heartbeat
-    as last heard; ``quiet`` own updates since a newer beat last came; ``far`` the greatest
-    hop in the module's subtree of the leader's hop tree; ``dhat`` the leader's ``far``
-    passed down the tree (its eccentricity). Kept locally, two records of a leader given
-    up: ``dead`` (the leader it last timed out) and ``gone`` (the last leader that vanished
-    from around it), each with ``*_beat`` (the beat it had of it then), ``*_seen`` (the
-    last beat offered for it since) and ``*_rises`` (how often that rose); a record is
-    forgotten once the beat offered for it has risen :data:`RISES_TO_FORGET` times.
+    as last heard; ``far`` the greatest hop in the module's subtree of the leader's hop
+    tree; ``dhat`` the leader's ``far`` passed down the tree (its eccentricity). Kept
+    locally: ``quiet``, own updates since a newer beat last came, and two records of a
+    leader given up: ``dead`` (the leader it last timed out) and ``gone`` (the last leader
+    that vanished from around it), each with ``*_beat`` (the beat it had of it then),
+    ``*_seen`` (the last beat offered for it since) and ``*_rises`` (how often that rose).
     """
 
     lead: np.ndarray
@@ -233,27 +232,21 @@ def timeout_of(hop, timeout: int = LEADER_TIMEOUT):
     return timeout + np.asarray(hop, np.int64)
 
 
-def estimate_update(state: DiameterEstimate, ids, present, lead, hop, beat, quiet, far, dhat,
-                    timeout: int = LEADER_TIMEOUT, now=None) -> DiameterEstimate:
+def estimate_update(state: DiameterEstimate, ids, present, lead, hop, beat, far, dhat,
+                    timeout: int = LEADER_TIMEOUT) -> DiameterEstimate:
     """One update of the diameter estimate for a batch: ``state`` and ``ids`` (B,); the
     fields of the neighbours' last messages, ``lead`` … ``dhat``, and ``present`` (B, K).
     Every rule reads only the module's own state and those messages.
 
-    * Leader: the smallest of the module's own id, its current leader (if some neighbour
-      still offers it) and the leaders offered by *lively* neighbours — those whose quiet
-      is at most half their timeout. A leader that has gone, or a phantom one (an id that no
-      module claims any more, kept up by its followers), has only quiet followers, so it
-      cannot spread, and its followers time out. Offers of the leader a module last timed
-      out are ignored unless their beat is newer than it had then (a leader that is stuck,
-      publishing but not beating, is not taken again and again). A leader that no
-      neighbour offers any more (a phantom: an id its owner gave up, passed around by
-      followers) is remembered the same way. A record is forgotten once the beat offered
-      for its leader has risen :data:`RISES_TO_FORGET` times (the leader is alive:
-      restarted, or the record was wrong); a stuck leader or a phantom never rises.
-    * The leader's heartbeat ``beat``: one more than before at each update (and past any
-      newer beat offered for its own id), or the driver's clock ``now`` (B,) if that is
-      larger — a clock that keeps running across restarts lets a restarted leader be
-      believed at once.
+    * Leader: the smallest of the module's own id and the leaders offered, except two it
+      remembers: the leader it last timed out and the last one that vanished from around
+      it (no neighbour offers it any more: a phantom, an id its owner gave up and its
+      followers pass around). Their offers are ignored unless they bring a newer beat than
+      the module had when it gave them up, so a leader that has gone, a stuck one
+      (publishing, not beating) or a phantom is not taken again and again. A record is
+      forgotten once the beat offered for its leader has risen :data:`RISES_TO_FORGET`
+      times (it is alive: restarted, or the record was wrong).
+    * The leader counts its own updates as its heartbeat ``beat``, with hop 0.
     * The others, when an offer of their leader brings a newer beat than the one they hold
       (or when they take a new leader), take the newest beat offered and hop = 1 + the
       fewest hops offered for their leader; otherwise they keep hop and beat (so hops
@@ -269,18 +262,13 @@ def estimate_update(state: DiameterEstimate, ids, present, lead, hop, beat, quie
     """
     ids = np.atleast_1d(np.asarray(ids, np.int64))
     present = np.asarray(present, bool)
-    lead, hop, beat, quiet, far, dhat = (np.asarray(a, np.int64)
-                                         for a in (lead, hop, beat, quiet, far, dhat))
+    lead, hop, beat, far, dhat = (np.asarray(a, np.int64) for a in (lead, hop, beat, far, dhat))
     sane = lambda a: (a >= 0) & (a < HOP_LIMIT)  # noqa: E731
-    ok = present & (lead >= 0) & (beat >= 0) & sane(hop) & sane(quiet) & sane(far) & sane(dhat)
+    ok = present & (lead >= 0) & (beat >= 0) & sane(hop) & sane(far) & sane(dhat)
     for who, when in ((state.dead, state.dead_beat), (state.gone, state.gone_beat)):
         ok &= ~((lead == who[:, None]) & (beat <= when[:, None]))
-    lively = ok & (2 * quiet <= timeout_of(hop, timeout))
     big = np.iinfo(np.int64).max
-    kept = ok & (lead == state.lead[:, None])
-    cand = np.where(lively, lead, big).min(axis=1)
-    cand = np.minimum(cand, np.where(kept.any(axis=1), state.lead, big))
-    new_lead = np.minimum(ids, cand)
+    new_lead = np.minimum(ids, np.where(ok, lead, big).min(axis=1))
     mine = ok & (lead == new_lead[:, None])
     leader = new_lead == ids
     same = new_lead == state.lead
@@ -288,12 +276,8 @@ def estimate_update(state: DiameterEstimate, ids, present, lead, hop, beat, quie
     news = ~leader & (~same | (heard > state.beat))
     fewest = np.where(mine, hop, HOP_LIMIT - 1).min(axis=1) + 1
     new_hop = np.where(leader, 0, np.where(news, fewest, state.hop))
-    # A leader that hears its own id with a newer beat than its own (left from before a
-    # restart, or a corrupted state) jumps past it, so its beat is again the newest.
-    own = np.maximum(np.where(same, state.beat, 0), heard) + 1
-    if now is not None:
-        own = np.maximum(own, np.asarray(now, np.int64))
-    new_beat = np.where(leader, own, np.where(news, heard, state.beat))
+    new_beat = np.where(leader, np.where(same, state.beat, 0) + 1,
+                        np.where(news, heard, state.beat))
     new_quiet = np.where(leader | news, 0, state.quiet + 1)
     child = mine & (hop == new_hop[:, None] + 1)
     new_far = np.maximum(new_hop, np.where(child, far, 0).max(axis=1))
