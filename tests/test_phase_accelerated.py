@@ -410,8 +410,9 @@ def test_estimate_when_the_leader_corner_restarts(loss):
 
 def test_a_stuck_leader_is_not_followed_again_and_again():
     """The leader (id 0) freezes: it keeps publishing a fresh state (leader of itself, no
-    beat) and never updates. Its followers time out and remember it, so they spend little
-    time on it (measured 7.5 % of module-rounds; 79 % without the dead record)."""
+    beat) and never updates. Its followers time out and remember it, and its beat never
+    rises, so they never take it again (measured 0 % of module-rounds after round 200;
+    96 % without the records)."""
     shape = rows_filled(100)
     nb = shape.neighbours
     j = np.where(nb >= 0, nb, 0)
@@ -426,4 +427,4 @@ def test_a_stuck_leader_is_not_followed_again_and_again():
                                     *(getattr(s, f)[j[rows]] for f in ESTIMATE_FIELDS)))
         if t > 200:
             on.append((s.lead[1:] == 0).mean())
-    assert np.mean(on) < 0.25
+    assert np.mean(on) < 0.05

@@ -3,6 +3,10 @@
 Phases are unwrapped real numbers; they are wrapped only inside the gait's f. Wrapping the
 differences would break the convergence proof (Appendix) and can trap grids in vortices.
 Neighbour slots are faces: slot k holds the neighbour on face k+1 (1 east … 4 south).
+
+Besides Alg. 1 (:func:`phase_update`), a prototype of a faster rule: Alg. 1's step plus
+momentum (:func:`accelerated_update`), whose β each module learns from a diameter estimate
+flooded by its neighbours (:func:`estimate_update`). See docs/phase_accelerated.md.
 """
 from __future__ import annotations
 
