@@ -15,7 +15,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from module_node.core import DirectionParams
+from module_node.core import PHASE_RULES, DirectionParams
 from module_node.core.direction import DEFAULT_OUTLIER_MARGIN
 from module_node.faults import FaultSpecError, SensorFault, parse_fault
 from module_node.link import LinkFaults
@@ -72,6 +72,8 @@ def build_parser() -> argparse.ArgumentParser:
     for name in ADAPTIVE_OPTIONS:
         ap.add_argument(f"--{name.replace('_', '-')}", type=type(getattr(a, name)), default=getattr(a, name),
                         help=f"adaptive rule: {name} (module_node/core/adaptive.py)")
+    ap.add_argument("--phase-rule", default=d.phase_rule, choices=PHASE_RULES,
+                    help="the phase rule: Alg. 1 (paper), or Alg. 1 with learned momentum (accelerated)")
     ap.add_argument("--phases", default=d.phases, choices=PHASE_SCHEMES)
     ap.add_argument("--initial-phase", type=float)
     ap.add_argument("--fault", action="append", default=[], help="sensor fault spec at start (repeatable)")
@@ -103,6 +105,7 @@ def config_from_args(args) -> NodeConfig:
                                 **{name: getattr(args, name) for name in ADAPTIVE_OPTIONS})
     proto = ProtocolConfig(module=args.id, mode=args.mode, period=args.period, jitter=args.jitter,
                            seed=args.seed, alpha=args.alpha, direction=args.direction, params=params,
+                           phase_rule=args.phase_rule,
                            phases=args.phases, initial_phase=args.initial_phase, faults=tuple(faults),
                            clocked=args.clocked, round_steps=args.round_steps, gait_L=args.gait_l,
                            cycle_seconds=args.cycle_seconds, arrive_at=args.arrive_at)
@@ -121,7 +124,7 @@ def node_args(config: NodeConfig) -> list[str]:
     args = ["--robot", config.robot, "--id", str(p.module), "--mode", p.mode,
             "--period", repr(p.period), "--jitter", repr(p.jitter), "--seed", str(p.seed),
             "--alpha", repr(p.alpha), "--outlier-margin", repr(p.params.outlier_margin),
-            "--direction", p.direction,
+            "--direction", p.direction, "--phase-rule", p.phase_rule,
             "--phases", p.phases, "--lease-ms", str(z.lease_ms), "--zenoh-mode", z.mode,
             "--round-steps", str(p.round_steps), "--gait-l", repr(p.gait_L),
             "--cycle-seconds", repr(p.cycle_seconds)]

@@ -35,7 +35,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from module_node.core import (
-    DirectionParams, Reading, default_alpha, desired_offsets, phase_update, step_setpoints,
+    ESTIMATE_FIELDS, PHASE_RULES, DiameterEstimate, DirectionParams, Reading, default_alpha,
+    desired_offsets, phase_step, step_setpoints,
 )
 from module_node.core.rules import DIRECTION_RULES, RULES
 from module_node.core.gait import CYCLE_SECONDS, MAX_EXTENSION
@@ -86,6 +87,7 @@ class ProtocolConfig:
     seed: int = 0
     alpha: float = field(default_factory=lambda: default_alpha(4))
     direction: str = "paper"
+    phase_rule: str = "paper"  # Alg. 1, or the accelerated rule (module_node.core.phase)
     params: DirectionParams = field(default_factory=DirectionParams)  # AdaptiveParams for "adaptive"
     phases: str = "coordinated"
     initial_phase: float | None = None
@@ -110,6 +112,8 @@ class ProtocolConfig:
             raise ValueError(f"phases must be one of {PHASE_SCHEMES}, got {self.phases!r}")
         if self.direction not in DIRECTION_RULES:
             raise ValueError(f"direction must be one of {DIRECTION_RULES}, got {self.direction!r}")
+        if self.phase_rule not in PHASE_RULES:
+            raise ValueError(f"phase_rule must be one of {PHASE_RULES}, got {self.phase_rule!r}")
         object.__setattr__(self, "params", RULES[self.direction].params(self.params))
         if not (self.period > 0 and math.isfinite(self.period)):
             raise ValueError(f"period must be > 0 seconds, got {self.period!r}")
@@ -174,12 +178,13 @@ INPUTS = ("state", "sense", "faces", "fault", "clock")
 class _Neighbour:
     """What a module holds of one neighbour."""
 
-    __slots__ = ("id", "alive", "latest", "by_round")
+    __slots__ = ("id", "alive", "latest", "latest_at", "by_round")
 
     def __init__(self, nid: int):
         self.id = nid
         self.alive: bool | None = None  # None: not seen yet
         self.latest: StateMsg | None = None
+        self.latest_at = 0.0  # when ``latest`` first arrived (the driver's time)
         self.by_round: dict[int, StateMsg] = {}
 
 
@@ -208,6 +213,10 @@ class ModuleProtocol:
         self._face = 0  # the brightest face it saw (before any fault): face hysteresis keeps it
         self.state = None  # DirectionState, batch of one; None until started
         self.phase = 0.0
+        self.phase_prev = 0.0  # the phase before the last update (momentum of the accelerated rule)
+        self.estimate: DiameterEstimate | None = None  # the accelerated rule's diameter estimate
+        self._updated_at: float | None = None  # when the phase was last set
+        self._interval: float | None = None  # mean time between own updates (async lags)
         self.seq = 0
         self.started_at = now
         self.latest_state: bytes | None = None  # the state message last published
@@ -225,7 +234,7 @@ class ModuleProtocol:
         it came on). Anything invalid is dropped and counted, never raised."""
         try:
             if topic == "state":
-                self._on_state(StateMsg.from_wire(payload), sender)
+                self._on_state(StateMsg.from_wire(payload), sender, now)
             elif topic == "sense":
                 msg = SenseMsg.from_wire(payload)
                 self._mine(msg.module, "sense")
@@ -255,13 +264,15 @@ class ModuleProtocol:
         if module != self.me:
             raise WireError(f"{what} for module {module} on module {self.me}'s key")
 
-    def _on_state(self, msg: StateMsg, sender: int | None) -> None:
+    def _on_state(self, msg: StateMsg, sender: int | None, now: float) -> None:
         nb = self.neighbours.get(sender)
         if nb is None or msg.module != sender:
             raise WireError(f"state from {msg.module} on {sender}'s key")
         if nb.latest is None or msg.seq >= nb.latest.seq:
             if nb.latest is not None and msg.seq > nb.latest.seq + 1:
                 self.missed += msg.seq - nb.latest.seq - 1
+            if nb.latest is None or msg.seq > nb.latest.seq:  # a repeat keeps the first arrival
+                nb.latest_at = now
             nb.latest = msg
         nb.by_round[msg.seq] = msg
         if nb.alive is None:
@@ -372,6 +383,10 @@ class ModuleProtocol:
             self.phase = 0.0
         else:
             self.phase = float(self.rng.uniform(0.0, 2.0 * math.pi))
+        self.phase_prev = self.phase  # no momentum at the start
+        if self.cfg.phase_rule == "accelerated":
+            self.estimate = DiameterEstimate.fresh([self.me])
+        self._updated_at = now
         heard = [nb.latest.seq for nb in self.neighbours.values() if nb.latest is not None]
         self.seq = max(heard, default=0)  # a module joining a running robot takes its round
         self.state = dataclasses.replace(self.state, seq=np.array([self.seq]))
@@ -379,9 +394,12 @@ class ModuleProtocol:
 
     def _offers(self, msgs: dict[int, StateMsg]):
         """Core inputs from one message per neighbour slot (absent faces stay empty): each
-        field of the rule's offers is the message field of that name."""
+        field of the rule's offers is the message field of that name; and each neighbour's
+        phase (with, for the accelerated rule, its step and estimate fields), (1, 4) each."""
         o = self.rule.offers.empty(1)
-        nb_phi = np.zeros((1, 4))
+        carried = ("phase",) if self.estimate is None else ("phase", "step") + ESTIMATE_FIELDS
+        nb = {f: np.full((1, 4), -1 if f == "lead" else 0, dtype=float if f in ("phase", "step") else np.int64)
+              for f in carried}
         for slot, nid in enumerate(self.faces):
             m = msgs.get(nid)
             if m is None:
@@ -390,22 +408,46 @@ class ModuleProtocol:
             for f in self.rule.carried:
                 value = getattr(m, f)
                 getattr(o, f)[0, slot] = np.nan if value is None else value
-            nb_phi[0, slot] = m.phase
-        return o, nb_phi
+            for f in carried:
+                nb[f][0, slot] = getattr(m, f)
+        return o, nb
 
     @property
     def walking(self) -> int:
         """The direction this module walks in (the adaptive rule settles it: ``heading``)."""
         return int(getattr(self.state, self.rule.walks)[0])
 
-    def _update(self, msgs: dict[int, StateMsg]) -> None:
-        offers, nb_phi = self._offers(msgs)
+    def _update(self, msgs: dict[int, StateMsg], now: float, lags: dict[int, float] | None = None) -> None:
+        """One round from ``msgs`` (one per present neighbour). ``lags``: by how many of this
+        module's update periods each message's value is older than its own phase (negative:
+        newer); None: measured from arrival times (async)."""
+        offers, nb = self._offers(msgs)
         self.state = self.rule.update(self.state, self._perceive(), offers, self.cfg.params, self.rng)
         if self.cfg.phases == "coordinated":
-            offsets = desired_offsets(self.walking)
-            self.phase = float(phase_update(np.array([self.phase]), nb_phi, offsets,
-                                            offers.present, self.cfg.alpha)[0])
+            lag = None
+            if self.estimate is not None:
+                lags = self._arrival_lags(msgs) if lags is None else lags
+                lag = np.array([[lags.get(nid, 0.0) if nid in msgs else 0.0 for nid in self.faces]])
+            new, self.estimate = phase_step(
+                self.cfg.phase_rule, np.array([self.phase]), nb["phase"], desired_offsets(self.walking),
+                offers.present, self.cfg.alpha, phi_prev=np.array([self.phase_prev]),
+                estimate=self.estimate, ids=np.array([self.me]),
+                neighbour_estimate=[nb.get(f) for f in ESTIMATE_FIELDS],
+                neighbour_step=nb.get("step"), lag=lag)
+            self.phase_prev, self.phase = self.phase, float(new[0])
+        if self._updated_at is not None:
+            gap = now - self._updated_at
+            self._interval = gap if self._interval is None else 0.75 * self._interval + 0.25 * gap
+        self._updated_at = now
         self.seq += 1
+
+    def _arrival_lags(self, msgs: dict[int, StateMsg]) -> dict[int, float]:
+        """Async: how much older each neighbour's value is than this module's phase, in its
+        own mean update periods, from when the value arrived (0 until a period is known)."""
+        if not self._interval:
+            return {}
+        return {nid: (self._updated_at - self.neighbours[nid].latest_at) / self._interval
+                for nid in msgs}
 
     def _try_sync_step(self, now: float) -> bool:
         present = self._present(now)
@@ -413,6 +455,7 @@ class ModuleProtocol:
         newest = max((nb.latest.seq for nb in present if nb.latest is not None), default=r)
         if newest > r + 1:  # we fell behind (restarted, or were hung): take the round
             self.seq = newest
+            self.phase_prev = self.phase  # no momentum across the rounds it skipped
             self._publish(now)
             return True
         msgs = {}
@@ -424,7 +467,8 @@ class ModuleProtocol:
                     return False  # barrier: still waiting for this neighbour's round r
                 m = nb.by_round[min(later)]
             msgs[nb.id] = m
-        self._update(msgs)
+        # A later round's message is newer than this module's phase by the rounds between.
+        self._update(msgs, now, {nid: float(r - m.seq) for nid, m in msgs.items()})
         for nb in self.neighbours.values():
             nb.by_round = {s: m for s, m in nb.by_round.items() if s >= self.seq - 1}
         self._publish(now)
@@ -437,7 +481,7 @@ class ModuleProtocol:
         present = self._present(now)
         if any(nb.latest is None for nb in present):
             return False
-        self._update({nb.id: nb.latest for nb in present})
+        self._update({nb.id: nb.latest for nb in present}, now)
         for nb in self.neighbours.values():
             nb.by_round.clear()
         self._publish(now)
@@ -484,6 +528,9 @@ class ModuleProtocol:
         s = self.state
         ok = self.reading.valid()[0]
         source = {f: int(getattr(s, f)[0]) for f in SOURCE_FIELDS if hasattr(s, f)}
+        if self.estimate is not None:
+            source.update({f: int(getattr(self.estimate, f)[0]) for f in ESTIMATE_FIELDS},
+                          step=float(self.phase - self.phase_prev))
         msg = StateMsg(self.me, int(self.seq), int(s.direction[0]), float(s.confidence[0]),
                        float(s.tie[0]), float(self.reading.confidence[0]) if ok else None,
                        float(self.phase), heading=self.walking, **source)

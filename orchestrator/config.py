@@ -10,7 +10,7 @@ import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from module_node.core import AlphaError, DirectionParams, check_alpha, default_alpha
+from module_node.core import PHASE_RULES, AlphaError, DirectionParams, check_alpha, default_alpha
 from module_node.core.direction import DEFAULT_OUTLIER_MARGIN
 from module_node.faults import FaultSpecError, ProcessFault, SensorFault, parse_fault
 from module_node.link import LinkFaults
@@ -90,10 +90,13 @@ class ConsensusConfig:
     seed: int = 0
     params: DirectionParams = field(default_factory=DirectionParams)
     direction: str = "paper"  # the direction rule (module_node.protocol.DIRECTION_RULES)
+    phase_rule: str = "paper"  # the phase rule (module_node.core.phase.PHASE_RULES)
 
     def __post_init__(self):
         if self.direction not in DIRECTION_RULES:
             raise ValueError(f"direction must be one of {DIRECTION_RULES}, got {self.direction!r}")
+        if self.phase_rule not in PHASE_RULES:
+            raise ValueError(f"phase_rule must be one of {PHASE_RULES}, got {self.phase_rule!r}")
         object.__setattr__(self, "params", RULES[self.direction].params(self.params))
         if self.mode not in ("sync", "async"):
             raise ValueError(f"mode must be sync or async, got {self.mode!r}")
@@ -131,7 +134,7 @@ class ConsensusConfig:
         """What every module of this run is told (module id and faults set per module)."""
         return ProtocolConfig(module=0, mode=self.mode, period=period, seed=self.seed,
                               alpha=self.effective_alpha, direction=self.direction, params=self.params,
-                              phases=phases, **clocked)
+                              phase_rule=self.phase_rule, phases=phases, **clocked)
 
 
 @dataclass(frozen=True)
@@ -213,7 +216,8 @@ def shape_of(spec: str) -> Shape:
 
 def consensus_config(shape: str | Shape, mode: str = "sync", light: str = "east",
                      faults=(), alpha: float | None = None, seed: int = 0,
-                     outlier_margin: float = DEFAULT_OUTLIER_MARGIN, direction: str = "paper") -> ConsensusConfig:
+                     outlier_margin: float = DEFAULT_OUTLIER_MARGIN, direction: str = "paper",
+                     phase_rule: str = "paper") -> ConsensusConfig:
     """A :class:`ConsensusConfig` from text: a shape name or file (or a Shape), a light
     ``X,Y`` or compass name, fault specs. Raises :class:`ConfigError`."""
     s = shape if isinstance(shape, Shape) else shape_of(shape)
@@ -233,11 +237,13 @@ def consensus_config(shape: str | Shape, mode: str = "sync", light: str = "east"
         raise ConfigError(f"--mode: expected sync or async, got {mode!r}")
     if direction not in DIRECTION_RULES:
         raise ConfigError(f"--direction: expected one of {', '.join(DIRECTION_RULES)}, got {direction!r}")
+    if phase_rule not in PHASE_RULES:
+        raise ConfigError(f"--phase-rule: expected one of {', '.join(PHASE_RULES)}, got {phase_rule!r}")
     if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**63:
         raise ConfigError(f"--seed: expected a whole number 0 ≤ seed < 2^63, got {seed!r}")
     try:
         return ConsensusConfig(shape=s, mode=mode, light=lt, faults=fs, alpha=alpha, seed=seed,
-                               params=params, direction=direction)
+                               params=params, direction=direction, phase_rule=phase_rule)
     except AlphaError as exc:
         raise ConfigError(f"--alpha: {exc}") from None
 

@@ -136,7 +136,7 @@ class Summary:
     faults at the start, process faults when carried out); ``direction_iterations`` the
     updates until every module (of every live component) held one direction;
     ``phase_t_min`` until ε(t)/ε(0) < 5 % (§V-E), None if never; ``phase_error_ratio``
-    ε/ε(0) of the final phases."""
+    ε/ε(0) of the final phases; ``phase_rule`` the phase rule the modules ran."""
 
     engine: str
     mode: str
@@ -152,6 +152,7 @@ class Summary:
     direction_iterations: int | None
     phase_t_min: int | None
     phase_error_ratio: float | None
+    phase_rule: str = "paper"
     processes: ProcessReport | None = None
     crawl: CrawlReport | None = None
 
@@ -169,7 +170,7 @@ class Summary:
     @classmethod
     def from_dict(cls, d: dict) -> "Summary":
         own = {f.name for f in fields(cls)} - set(_PARTS)
-        kw = {k: d[k] for k in own}
+        kw = {k: d[k] for k in own if k in d or k != "phase_rule"}  # older files have no rule
         kw["faults"] = [FaultRecord(**f) for f in d["faults"]]
         kw["modules"] = [ModuleRecord.from_dict(m) for m in d["modules"]]
         for name, part in _PARTS.items():
@@ -239,7 +240,7 @@ def observed_summary(config, obs, judge, engine: str, processes: ProcessReport |
         agreed=agreed, agreed_direction=next(iter(dirs)) if agreed else None,
         direction_iterations=int(round(judge.agree_iter)) if agreed else None,
         phase_t_min=int(round(judge.phase_iter)) if judge.phase_iter is not None else None,
-        phase_error_ratio=judge.current_ratio(obs), processes=processes)
+        phase_error_ratio=judge.current_ratio(obs), phase_rule=config.phase_rule, processes=processes)
 
 
 def crawl_metrics(centroids, direction: int | None, cycles: int, warmup: int, body) -> dict:

@@ -32,6 +32,28 @@ def test_phase_scaling_small(tmp_path):
     assert sq["unconverged"] == 0 and rd["unconverged"] == 0
     assert sq["fit_means"]["slope"] > 0 and sq["fit_means"]["r2"] >= 0.9
     assert res["square_mean_over_random_mean"] < 1.0
+    assert res["rule"] == "paper" and "baseline" not in res
+    assert (tmp_path / "phase_scaling.png").stat().st_size > 10_000
+
+
+@pytest.mark.parametrize("mode,loss", [("sync", "0"), ("async", "0.3")])
+def test_phase_scaling_accelerated_beside_alg1(tmp_path, mode, loss):
+    """--phase-rule accelerated: both rules on the same initialisations, the accelerated one
+    faster at every size from 16 on and its advantage growing from 16 to 144 modules."""
+    r = runner.invoke(app, ["experiment", "phase-scaling", "--inits", "4", "--max-modules", "144",
+                            "--phase-rule", "accelerated", "--mode", mode, "--loss", loss,
+                            "--out", str(tmp_path)])
+    assert r.exit_code == 0, r.output
+    res = json.loads((tmp_path / "results.json").read_text())
+    assert res["rule"] == "accelerated" and res["baseline"]["rule"] == "paper"
+    assert res["loss"] == float(loss) and {row["rule"] for row in res["rows"]} == {"paper", "accelerated"}
+    for conn in ("square", "random"):
+        assert res["connectivities"][conn]["unconverged"] == 0
+        assert res["baseline"]["connectivities"][conn]["unconverged"] == 0
+        ratio = res["ratio"][conn]
+        assert all(v < 1 for n, v in ratio.items() if int(n) >= 16)
+    sq = res["ratio"]["square"]
+    assert sq["144"] < sq["16"] and sq["100"] <= 0.5
     assert (tmp_path / "phase_scaling.png").stat().st_size > 10_000
 
 

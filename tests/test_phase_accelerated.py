@@ -1,9 +1,9 @@
 """The accelerated phase rule (momentum on Alg. 1) and the diameter estimate it learns from.
 
-A small driver here runs the pure cores over one shape: sync (every module from the previous
-round's values), async (a fresh random order each round, latest values), and either with
-message loss (a module keeps the last value it received). It passes the rule what a module
-would hold: each neighbour's last phase, step and update time.
+The rule runs in the batch engine's message model (:class:`PhaseRun`): sync (every module
+from the previous round's values), async (a fresh random order each round, latest values),
+and either with message loss (a module keeps the last value it received). It passes the
+rule what a module would hold: each neighbour's last phase, step and update time.
 """
 import math
 
@@ -13,12 +13,10 @@ from hypothesis import given, settings, strategies as st
 
 from module_node.core.phase import (
     DIAMETER_CAP, ESTIMATE_FIELDS, LEADER_TIMEOUT, DiameterEstimate, accelerated_update,
-    default_alpha, desired_offsets, estimate_update, momentum, phase_error, phase_update,
+    default_alpha, desired_offsets, estimate_update, momentum, phase_update,
 )
 from module_node.shapes import Shape, random_shape, rows_filled
-
-MSG = ("phi", "step", "at") + ESTIMATE_FIELDS
-
+from orchestrator.engines.batch import Fleet, PhaseRun
 
 def potential(shape: Shape, d: int) -> np.ndarray:
     """p with p_j − p_i = φ*_ij on every link (travel direction d): Alg. 1's fixed points
@@ -27,76 +25,10 @@ def potential(shape: Shape, d: int) -> np.ndarray:
     return math.pi * {1: x, 2: -x, 3: y, 4: -y}[d]
 
 
-class Robot:
-    """One shape's modules, each with phase, previous phase, estimate, update time, and
-    what it last received on each face."""
-
-    def __init__(self, shape, d, rng, ids=None, rule="accelerated"):
-        self.shape, self.rng, self.rule = shape, rng, rule
-        self.nb = shape.neighbours
-        self.j = np.where(self.nb >= 0, self.nb, 0)
-        self.ids = np.arange(shape.n) if ids is None else np.asarray(ids)
-        self.offsets = desired_offsets(np.full(shape.n, d))
-        self.alpha = default_alpha(shape.max_degree)
-        self.phi = rng.uniform(0, 2 * math.pi, shape.n)
-        self.prev = self.phi.copy()
-        self.est = DiameterEstimate.fresh(self.ids)
-        self.at = np.zeros(shape.n)
-        self.alive = np.ones(shape.n, bool)
-        self.lie = None  # (module, fn(robot) -> {field: value}) for a faulty module
-        self.held = {k: self.sent(k)[self.j] for k in MSG}
-
-    def sent(self, k):
-        v = {"phi": self.phi, "step": self.phi - self.prev, "at": self.at}.get(k)
-        v = (getattr(self.est, k) if v is None else v).copy()
-        if self.lie is not None:
-            m, fn = self.lie
-            out = fn(self)
-            if k in out:
-                v[m] = out[k]
-        return v
-
-    def receive(self, rows, loss):
-        ok = (self.nb[rows] >= 0) & self.alive[self.j[rows]]
-        if loss:
-            ok &= self.rng.random(ok.shape) >= loss
-        for k in MSG:
-            self.held[k][rows] = np.where(ok, self.sent(k)[self.j[rows]], self.held[k][rows])
-
-    def update(self, rows, now):
-        rows = rows[self.alive[rows]]
-        if self.lie is not None:
-            rows = rows[rows != self.lie[0]]
-        present = (self.nb[rows] >= 0) & self.alive[self.j[rows]]
-        h = {k: self.held[k][rows] for k in MSG}
-        if self.rule == "paper":
-            new = phase_update(self.phi[rows], h["phi"], self.offsets[rows], present, self.alpha)
-        else:
-            sub = estimate_update(self.est.take(rows), self.ids[rows], present,
-                                  *(h[k] for k in ESTIMATE_FIELDS))
-            self.est.put(rows, sub)
-            new = accelerated_update(self.phi[rows], h["phi"], self.offsets[rows], present,
-                                     self.alpha, self.prev[rows], sub.diameter,
-                                     neighbour_step=h["step"], lag=self.at[rows, None] - h["at"])
-        self.prev[rows], self.phi[rows], self.at[rows] = self.phi[rows], new, now
-
-    def round(self, t, mode, loss=0.0):
-        n = self.shape.n
-        if mode == "sync":
-            rows = np.arange(n)
-            self.receive(rows, loss)
-            self.update(rows, float(t))
-        else:
-            for k, m in enumerate(self.rng.permutation(n)):
-                rows = np.array([m])
-                self.receive(rows, loss)
-                self.update(rows, t - 1 + (k + 1) / n)
-
-    def eps(self):
-        live = self.alive & (np.arange(self.shape.n) != (self.lie[0] if self.lie else -1))
-        nb = np.where(live[self.j] & (self.nb >= 0), self.nb, -1)
-        return float(phase_error(np.where(live, self.phi, 0.0), np.where(live[:, None], nb, -1),
-                                 self.offsets))
+def robot(shape, d, rng, mode, loss=0.0, rule="accelerated") -> PhaseRun:
+    """One shape's modules from random phases, in the batch engine's message model."""
+    return PhaseRun(Fleet.of([shape]), rng.uniform(0, 2 * math.pi, shape.n), np.full(shape.n, d),
+                    default_alpha(shape.max_degree), mode, rng, rule, loss)
 
 
 @st.composite
@@ -170,13 +102,13 @@ def test_converges_to_alg1s_offsets(shape, d, seed, how):
     """From random phases, on a random shape, every link ends at its offset: ε/ε(0) below
     1e-6 within 60·(D+1) rounds, sync or async, lossless or with 30 % loss."""
     mode, loss = how
-    r = Robot(shape, d, np.random.default_rng(seed))
-    e0 = r.eps()
-    for t in range(1, 60 * (shape.diameter + 1) + 1):
-        r.round(t, mode, loss)
-        if r.eps() <= 1e-6 * e0:
+    r = robot(shape, d, np.random.default_rng(seed), mode, loss)
+    e0 = r.errors()[0]
+    for _ in range(60 * (shape.diameter + 1)):
+        r.iterate()
+        if r.errors()[0] <= 1e-6 * e0:
             break
-    assert r.eps() <= 1e-6 * e0
+    assert r.errors()[0] <= 1e-6 * e0
     y = r.phi - potential(shape, d)
     assert np.ptp(y) <= 1e-5 * max(1.0, e0)
 
@@ -189,11 +121,11 @@ def test_faster_than_alg1_on_a_square(mode, loss):
     for rule in ("paper", "accelerated"):
         ts = []
         for seed in range(4):
-            r = Robot(shape, 1 + seed % 4, np.random.default_rng(seed), rule=rule)
-            e0 = r.eps()
+            r = robot(shape, 1 + seed % 4, np.random.default_rng(seed), mode, loss, rule)
+            e0 = r.errors()[0]
             for k in range(1, 2000):
-                r.round(k, mode, loss)
-                if r.eps() < 0.05 * e0:
+                r.iterate()
+                if r.errors()[0] < 0.05 * e0:
                     break
             ts.append(k)
         t[rule] = np.mean(ts)
@@ -210,32 +142,32 @@ def test_a_faulty_neighbour_cannot_push_anyone_beyond_what_it_published(shape, d
     range of the initial y and of every y it published (a maximum principle: its values
     are never amplified)."""
     rng = np.random.default_rng(seed)
-    r = Robot(shape, d, rng)
+    r = robot(shape, d, rng, mode, 0.3 if loss else 0.0)
     p = potential(shape, d)
     bad = int(rng.integers(shape.n))
     c = r.phi[bad] - p[bad]
     draws = {}
 
-    def lie(robot):
-        if robot.t not in draws:
-            draws[robot.t] = {"phi": p[bad] + c + rng.uniform(-amp, amp),
-                              "step": rng.uniform(-amp, amp), "lead": 0, "hop": 0,
-                              "beat": int(rng.integers(0, 10**6)),
-                              "far": int(rng.integers(0, 10**6)), "dhat": int(rng.integers(0, 10**6))}
-        return draws[robot.t]
+    def lie(run):
+        if run.iteration not in draws:
+            draws[run.iteration] = {"phase": p[bad] + c + rng.uniform(-amp, amp),
+                                    "step": rng.uniform(-amp, amp), "lead": 0, "hop": 0,
+                                    "beat": int(rng.integers(0, 10**6)),
+                                    "far": int(rng.integers(0, 10**6)),
+                                    "dhat": int(rng.integers(0, 10**6))}
+        return draws[run.iteration]
 
-    r.t = 0
-    r.lie = (bad, lie)
+    r.frozen[bad] = True
+    r.lie = lie
     y = r.phi - p
     lo, hi = y.min(), y.max()
     healthy = np.arange(shape.n) != bad
     for t in range(1, 150):
-        r.t = t
-        r.round(t, mode, 0.3 if loss else 0.0)
-        lo, hi = min(lo, draws[t]["phi"] - p[bad]), max(hi, draws[t]["phi"] - p[bad])
+        r.iterate()
+        lo, hi = min(lo, draws[t]["phase"] - p[bad]), max(hi, draws[t]["phase"] - p[bad])
         y = (r.phi - p)[healthy]
         assert y.min() >= lo - 1e-9 and y.max() <= hi + 1e-9
-    assert np.all(momentum(r.est.diameter) <= momentum(DIAMETER_CAP))
+    assert np.all(momentum(r.estimate.diameter) <= momentum(DIAMETER_CAP))
 
 
 @settings(max_examples=20)
@@ -246,14 +178,15 @@ def test_everyone_falls_in_step_with_a_stuck_neighbour(shape, d, seed, mode):
     slowest case seen, a thin shape stuck in the middle, shrinks the error ×0.987 a round,
     Alg. 1 ×0.998)."""
     rng = np.random.default_rng(seed)
-    r = Robot(shape, d, rng)
+    r = robot(shape, d, rng, mode)
     stuck = int(rng.integers(shape.n))
     value = float(r.phi[stuck])
-    r.lie = (stuck, lambda robot: {"phi": value, "step": 0.0})
+    r.frozen[stuck] = True
+    r.lie = lambda run: {"phase": value, "step": 0.0}
     p = potential(shape, d)
     err = np.inf
     for t in range(1, 150 * (shape.diameter + 1)):
-        r.round(t, mode)
+        r.iterate()
         if t % 25 == 0:
             err = np.abs((r.phi - p) - (value - p[stuck])).max()
             if err < 1e-4:
@@ -428,3 +361,39 @@ def test_a_stuck_leader_is_not_followed_again_and_again():
         if t > 200:
             on.append((s.lead[1:] == 0).mean())
     assert np.mean(on) < 0.05
+
+
+# ---- the module protocol runs the same rule ----------------------------------------------
+
+@pytest.mark.parametrize("rule", ["paper", "accelerated"])
+def test_module_protocols_in_sync_rounds_are_the_batch_engines_iterations(rule):
+    """fig4's 14 module protocols on the in-memory bus, sync rounds, everyone reading east:
+    after every round each phase is the batch engine's (sync, lossless) to 1e-9, so the
+    protocol passes the rule exactly what the engine does (neighbour phases, steps,
+    estimate fields, lag 0)."""
+    from module_node.protocol import ModuleProtocol, ProtocolConfig
+    from module_node.shapes import resolve_shape
+    from module_node.wire.messages import FacesMsg, SenseMsg
+    from orchestrator.engines.bus import Bus
+
+    shape = resolve_shape("fig4")
+    phase0 = np.random.default_rng(7).uniform(0, 2 * math.pi, shape.n)
+    alpha = default_alpha(shape.max_degree)
+    protos = {i: ModuleProtocol(ProtocolConfig(module=i, period=1.0, alpha=alpha, phase_rule=rule,
+                                               initial_phase=float(phase0[i])), 0.0)
+              for i in range(shape.n)}
+    bus = Bus(protos)
+    bus.broadcast("faces", [FacesMsg(i, tuple(int(f) for f in shape.neighbours[i])).to_wire()
+                            for i in range(shape.n)], 0.0)
+    bus.broadcast("sense", [SenseMsg(i, (0.8, 0.2, 0.5, 0.5)).to_wire() for i in range(shape.n)], 0.0)
+    engine = PhaseRun(Fleet.of([shape]), phase0, np.full(shape.n, 1), alpha, "sync",
+                      np.random.default_rng(0), rule)
+    for t in range(1, 61):
+        bus.tick(float(t))
+        engine.iterate()
+        assert [p.seq for p in protos.values()] == [t] * shape.n
+        got = np.array([protos[i].phase for i in range(shape.n)])
+        np.testing.assert_allclose(got, engine.phi, rtol=0, atol=1e-9)
+    if rule == "accelerated":
+        assert [int(protos[i].estimate.diameter[0]) for i in range(shape.n)] == \
+            engine.estimate.diameter.tolist()

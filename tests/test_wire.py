@@ -53,6 +53,7 @@ def test_foreign_keys_are_refused(key):
 MESSAGES = [
     StateMsg(3, 7, 2, 0.55, -0.0004, 0.5, 12.25),
     StateMsg(3, 0, 0, 0.0, 0.0, None, 0.0),
+    StateMsg(3, 9, 1, 0.5, 0.0, 0.5, -3.5, step=0.125, lead=0, hop=4, beat=81, far=9, dhat=18),
     SenseMsg(1, (0.1, 0.2, 0.3, 0.4)),
     FacesMsg(1, (2, -1, -1, 5)),
     ClockMsg(100, 0.4166, 4, 0.05),
@@ -112,6 +113,8 @@ GOOD = {"v": SCHEMA, "t": "state", "module": 1, "seq": 2, "direction": 1, "confi
     (pack({**GOOD, "direction": 7}), "outside"),
     (pack({**GOOD, "seq": 1.5}), "whole number"),
     (pack({**GOOD, "module": True}), "expected a number"),
+    (pack({**GOOD, "hop": 1 << 16}), "outside"), (pack({**GOOD, "lead": -2}), "outside"),
+    (pack({**GOOD, "dhat": 2.0}), "whole number"), (pack({**GOOD, "step": math.nan}), "not finite"),
     (pack({k: v for k, v in GOOD.items() if k != "tie"}), "missing"),
     (b"\x00" * (MAX_BYTES + 1), "exceeds"),
 ])
@@ -161,6 +164,7 @@ def test_state_of_a_paper_module_may_leave_out_the_adaptive_fields():
             "confidence": 0.5, "tie": 0.1, "sensed": None, "phase": 1.0}
     m = StateMsg.from_wire(msgpack.packb(body))
     assert (m.heading, m.src, m.stamp, m.stale, m.age, m.gone_src, m.gone_stamp) == (2, -1, 0, 0, 0, -1, -1)
+    assert (m.step, m.lead) == (0.0, -1)  # no step, and no estimate: the accelerated rule does not hear one
     del body["phase"]  # the paper's fields stay required
     with pytest.raises(WireError, match="missing"):
         StateMsg.from_wire(msgpack.packb(body))

@@ -14,7 +14,8 @@ from module_node.core.direction import (
 )
 from module_node.core.phase import (
     AlphaError, check_alpha, default_alpha, desired_offsets, module_errors, phase_update,
-    phase_error, t_min,
+    phase_error, t_min, PHASE_RULES, ESTIMATE_FIELDS, DiameterEstimate, accelerated_update,
+    estimate_update, phase_step,
 )
 
 __all__ = [
@@ -24,5 +25,6 @@ __all__ = [
     "DirectionParams", "DirectionState", "NeighbourOffers", "Reading", "initial_direction_state",
     "direction_update", "own_outlier",
     "AlphaError", "check_alpha", "default_alpha", "desired_offsets", "module_errors", "phase_update",
-    "phase_error", "t_min",
+    "phase_error", "t_min", "PHASE_RULES", "ESTIMATE_FIELDS", "DiameterEstimate",
+    "accelerated_update", "estimate_update", "phase_step",
 ]

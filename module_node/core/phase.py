@@ -317,3 +317,34 @@ def estimate_update(state: DiameterEstimate, ids, present, lead, hop, beat, far,
         for f in ("hop", "beat", "quiet", "far", "dhat"):
             setattr(out, f, np.where(drop, 0, getattr(out, f)))
     return out
+
+
+# ---- one phase update, whichever rule ----------------------------------------------------
+
+#: ``paper``: Alg. 1 (:func:`phase_update`); ``accelerated``: :func:`accelerated_update`
+#: with the diameter estimate of :func:`estimate_update`.
+PHASE_RULES = ("paper", "accelerated")
+
+
+def phase_step(rule: str, phi, neighbour_phi, offsets, present, alpha, *, phi_prev=None,
+               estimate: DiameterEstimate | None = None, ids=None, neighbour_estimate=None,
+               neighbour_step=None, lag=None):
+    """One phase update of a batch of modules under ``rule``; returns (new φ, new estimate).
+
+    The module process and the batch engine both call this, so a rule is chosen in one
+    place. ``paper`` uses only φ, its neighbours' φ, the offsets and α (the estimate is
+    returned as it came). ``accelerated`` also needs ``phi_prev`` (B,), the module's
+    ``estimate`` and ``ids`` (B,), and what it holds of each neighbour:
+    ``neighbour_estimate``, the :data:`ESTIMATE_FIELDS` as (B, K) arrays in that order (a
+    ``lead`` of −1 marks a neighbour that sent none, a module on Alg. 1: the estimate does
+    not hear it), ``neighbour_step`` and ``lag`` (see :func:`accelerated_update`). The
+    estimate is updated first, so the momentum uses this update's D̂.
+    """
+    if rule == "paper":
+        return phase_update(phi, neighbour_phi, offsets, present, alpha), estimate
+    if rule != "accelerated":
+        raise ValueError(f"phase rule must be one of {PHASE_RULES}, got {rule!r}")
+    estimate = estimate_update(estimate, ids, present, *neighbour_estimate)
+    new = accelerated_update(phi, neighbour_phi, offsets, present, alpha, phi_prev,
+                             estimate.diameter, neighbour_step=neighbour_step, lag=lag)
+    return new, estimate

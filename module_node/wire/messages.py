@@ -75,6 +75,7 @@ def _items(v, name, strings=False):
 _ID = dict(lo=0, hi=1_000_000, integer=True)
 _SEQ = dict(lo=0, hi=2**62, integer=True)
 _PHASE = dict(lo=-1e9, hi=1e9)
+_HOPS = dict(lo=0, hi=(1 << 16) - 1, integer=True)  # below core.phase.HOP_LIMIT
 
 
 @dataclass(frozen=True)
@@ -141,7 +142,10 @@ class StateMsg(Message):
     ``stamp`` (that module's update count when it did), ``stale`` (updates since the stamp
     last advanced here), ``age`` (hops and updates since sensed) and a tombstone
     (``gone_src``, ``gone_stamp``: a source given up, −1 none); see
-    :mod:`module_node.core.adaptive`."""
+    :mod:`module_node.core.adaptive`. The accelerated phase rule also carries the module's
+    last phase ``step`` (φ − φ before its last update) and its diameter estimate: ``lead``
+    (−1: none, as Alg. 1 keeps none), ``hop``, ``beat``, ``far``, ``dhat``; see
+    :func:`module_node.core.phase.estimate_update`."""
 
     TYPE: ClassVar[str] = "state"
     module: int
@@ -158,6 +162,12 @@ class StateMsg(Message):
     age: int = 0
     gone_src: int = -1
     gone_stamp: int = -1
+    step: float = 0.0
+    lead: int = -1
+    hop: int = 0
+    beat: int = 0
+    far: int = 0
+    dhat: int = 0
 
     @classmethod
     def _fill(cls, d):
@@ -180,7 +190,11 @@ class StateMsg(Message):
                     stamp=_num(d["stamp"], "stamp", **_SEQ),
                     stale=_num(d["stale"], "stale", **_SEQ), age=_num(d["age"], "age", **_SEQ),
                     gone_src=_num(d["gone_src"], "gone_src", lo=-1, hi=_ID["hi"], integer=True),
-                    gone_stamp=_num(d["gone_stamp"], "gone_stamp", lo=-1, hi=_SEQ["hi"], integer=True))
+                    gone_stamp=_num(d["gone_stamp"], "gone_stamp", lo=-1, hi=_SEQ["hi"], integer=True),
+                    step=_num(d["step"], "step", **_PHASE),
+                    lead=_num(d["lead"], "lead", lo=-1, hi=_ID["hi"], integer=True),
+                    hop=_num(d["hop"], "hop", **_HOPS), beat=_num(d["beat"], "beat", **_SEQ),
+                    far=_num(d["far"], "far", **_HOPS), dhat=_num(d["dhat"], "dhat", **_HOPS))
 
 
 @dataclass(frozen=True)
@@ -375,10 +389,11 @@ class RunMsg(Message):
     faults: tuple[str, ...]
     lease_ms: int
     direction: str = "paper"  # the direction rule (optional on the wire)
+    phase_rule: str = "paper"  # the phase rule (optional on the wire)
 
     @classmethod
     def _check(cls, d):
-        for k in ("shape", "shape_name", "mode", "phases", "direction"):
+        for k in ("shape", "shape_name", "mode", "phases", "direction", "phase_rule"):
             if not isinstance(d[k], str):
                 raise WireError(f"{k}: expected a string")
         _items(d["faults"], "faults", strings=True)
@@ -389,7 +404,7 @@ class RunMsg(Message):
                     outlier_margin=_num(d["outlier_margin"], "outlier_margin", lo=1e-12, hi=1e6),
                     phases=d["phases"], faults=tuple(d["faults"]),
                     lease_ms=_num(d["lease_ms"], "lease_ms", lo=1, hi=10**7, integer=True),
-                    direction=d["direction"])
+                    direction=d["direction"], phase_rule=d["phase_rule"])
 
 
 def decode(cls: type[Message], payload) -> Message:

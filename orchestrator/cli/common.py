@@ -36,6 +36,16 @@ DIRECTION_HELP = ("The direction rule. paper: §IV-B's max-consensus, right whil
                   "(docs/phototaxis.md).")
 
 
+class PhaseRule(str, Enum):
+    paper = "paper"
+    accelerated = "accelerated"
+
+
+PHASE_RULE_HELP = ("The phase rule. paper: Alg. 1, about 1.2·N updates on squares (the paper's "
+                   "figures); accelerated: Alg. 1 plus momentum whose size each module learns from "
+                   "a diameter estimate flooded over the robot, about √N (docs/phase_accelerated.md).")
+
+
 class Engine(str, Enum):
     batch = "batch"
     processes = "processes"

@@ -9,7 +9,7 @@ from typing import Annotated, Optional
 import typer
 
 from orchestrator.cli.common import (
-    DIRECTION_HELP, Direction, Engine, MarginOpt, Mode, OutOpt, QuickOpt, SeedOpt, bad_input, config_errors, out_dir,
+    DIRECTION_HELP, PHASE_RULE_HELP, Direction, Engine, PhaseRule, MarginOpt, Mode, OutOpt, QuickOpt, SeedOpt, bad_input, config_errors, out_dir,
     progress_bar, say, tracked,
 )
 from orchestrator.config import shape_of
@@ -85,11 +85,13 @@ def phase_scaling(
     out: OutOpt,
     inits: Annotated[int, typer.Option(min=1, max=100_000, help="Initialisations per size and connectivity.")] = PhaseScaling.inits,
     seed: SeedOpt = PhaseScaling.seed,
-    mode: Annotated[Mode, typer.Option(help="Update mode of Alg. 1.")] = Mode.sync,
-    max_modules: Annotated[int, typer.Option(min=4, max=400, help="Largest N (sizes 4, 8, … up to it).")] = PhaseScaling.max_modules,
+    mode: Annotated[Mode, typer.Option(help="Update mode.")] = Mode.sync,
+    max_modules: Annotated[int, typer.Option(min=4, max=2500, help="Largest N: sizes 4, 8, … up to 100, then the squares 121, 144, … up to it.")] = PhaseScaling.max_modules,
+    phase_rule: Annotated[PhaseRule, typer.Option(help=PHASE_RULE_HELP + " accelerated also runs Alg. 1 on the same initialisations and reports the ratio.")] = PhaseRule.paper,
+    loss: Annotated[float, typer.Option(min=0.0, max=0.9, help="Each message is lost with this probability (a module keeps what it held).")] = PhaseScaling.loss,
 ):
     """Fig. 11: phase-coordination iterations t_min against the number of modules."""
-    _run(PhaseScaling(inits, seed, mode.value, max_modules), out)
+    _run(PhaseScaling(inits, seed, mode.value, max_modules, phase_rule.value, loss), out)
 
 
 @experiment_app.command("phase-schemes")

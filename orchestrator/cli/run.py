@@ -10,7 +10,7 @@ import typer
 
 from orchestrator.config import DEFAULT_ARRIVE_AT, RUN_TIMEOUT_S
 from orchestrator.cli.common import (
-    DEFAULT_MARGIN, DIRECTION_HELP, AlphaOpt, Direction, EndpointsOpt, FaultOpt, LightOpt, MarginOpt, Mode, OutOpt, RobotOpt,
+    DEFAULT_MARGIN, DIRECTION_HELP, PHASE_RULE_HELP, AlphaOpt, Direction, EndpointsOpt, FaultOpt, LightOpt, MarginOpt, Mode, OutOpt, PhaseRule, RobotOpt,
     SecureOpt, SeedOpt, ShapeOpt, bad_input, check_robot_id, config_errors, endpoints, out_dir,
     progress_bar, run_errors, say,
 )
@@ -43,6 +43,7 @@ def run(
     seed: SeedOpt = 0,
     outlier_margin: MarginOpt = DEFAULT_MARGIN,
     direction: Annotated[Direction, typer.Option(help=DIRECTION_HELP)] = Direction.adaptive,
+    phase_rule: Annotated[PhaseRule, typer.Option(help=PHASE_RULE_HELP)] = PhaseRule.paper,
     params: Annotated[Optional[Path], typer.Option(help="JSON file overriding body parameters (see sim_bridge/params.py).")] = None,
     engine: Annotated[RunEngine, typer.Option(help="processes: the physics process and one process per module over zenoh; inprocess: the same module protocols and physics in this process (sync, no process faults; the same path with the same seed).")] = RunEngine.processes,
     gui: Annotated[bool, typer.Option(help="Open PyBullet's window (needs a display).")] = False,
@@ -59,7 +60,7 @@ def run(
 
     with config_errors():
         cc = api.consensus_config(shape, mode.value, light, fault or (), alpha, seed, outlier_margin,
-                                  direction.value)
+                                  direction.value, phase_rule.value)
         rc = api.run_config(cc, cycles, warmup, phases.value, friction, params, gui, light_path,
                             None if arrive_at == 0 else arrive_at)
     if gui and not os.environ.get("DISPLAY"):

@@ -17,7 +17,8 @@ from typing import Callable, Iterator, Sequence
 import numpy as np
 
 from module_node.core import (
-    DirectionParams, DirectionState, Reading, desired_offsets, module_errors, phase_update,
+    ESTIMATE_FIELDS, PHASE_RULES, DiameterEstimate, DirectionParams, DirectionState, Reading,
+    desired_offsets, phase_step,
 )
 from module_node.core.rules import RULES, DirectionRule
 from module_node.core.phase import TARGET_RATIO
@@ -185,44 +186,164 @@ class PhaseResult:
     eps: np.ndarray  # (T,) ε at the returned phases
 
 
+class PhaseRun:
+    """Phase coordination on a fleet through a message model, one iteration at a time.
+
+    Every module holds, for each face, the last message it received from that neighbour:
+    its phase and, under the accelerated rule, its last step, when it set that phase, and
+    its diameter-estimate fields. An iteration updates every module once:
+
+    * ``sync`` — every module from the previous iteration's values;
+    * ``async`` — a fresh random order per robot, each module from the latest values.
+
+    With ``loss`` > 0 each message is lost on its own with that probability and the module
+    keeps what it held (a lost message is not a gone neighbour). Module ids are their index
+    in their robot, so module 0 leads the estimate as in a run. Modules can be killed,
+    restarted and made faulty (``frozen`` plus ``lie``), for the fault experiments.
+    """
+
+    def __init__(self, fleet: Fleet, phase0, direction, alpha, mode: str,
+                 rng: np.random.Generator, rule: str = "paper", loss: float = 0.0):
+        if mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+        if rule not in PHASE_RULES:
+            raise ValueError(f"phase rule must be one of {PHASE_RULES}, got {rule!r}")
+        if not 0 <= loss < 1:
+            raise ValueError(f"loss must be in [0, 1), got {loss!r}")
+        self.fleet, self.mode, self.rng, self.rule, self.loss = fleet, mode, rng, rule, loss
+        self.nb = fleet.neighbours
+        self.j = np.where(self.nb >= 0, self.nb, 0)
+        self.offsets = desired_offsets(direction)
+        self.alpha = np.broadcast_to(np.asarray(alpha, float), (fleet.modules,)).copy()
+        self.ids = np.arange(fleet.modules) - fleet.starts[fleet.robot]
+        self.phi = np.array(phase0, dtype=float)
+        self.prev = self.phi.copy()  # φ(−1) = φ(0): no momentum at the start
+        accelerated = rule == "accelerated"
+        self.estimate = DiameterEstimate.fresh(self.ids) if accelerated else None
+        self.fields = ("phase", "step", "at") + ESTIMATE_FIELDS if accelerated else ("phase",)
+        self.updated_at = np.zeros(fleet.modules)  # when (iterations) each phase was set
+        self.now = 0.0
+        self.iteration = 0
+        self.alive = np.ones(fleet.modules, bool)
+        self.frozen = np.zeros(fleet.modules, bool)  # never updates itself (a faulty module)
+        self.lie = None  # fn(run) -> {field: value}: what the frozen modules publish instead
+        self.held = {k: self.published(k)[self.j] for k in self.fields}
+        self.valid = self.nb >= 0  # something is held of that face
+
+    def published(self, k: str) -> np.ndarray:
+        """What every module last sent of field ``k``."""
+        if k == "phase":
+            out = self.phi
+        elif k == "step":
+            out = self.phi - self.prev
+        elif k == "at":
+            out = self.updated_at
+        else:
+            out = getattr(self.estimate, k)
+        if self.lie is not None and k in (lies := self.lie(self)):
+            out = np.where(self.frozen, lies[k], out)
+        return out
+
+    def _deliver(self, rows: np.ndarray) -> None:
+        src = self.j[rows]
+        ok = (self.nb[rows] >= 0) & self.alive[src]
+        if self.loss:
+            ok &= self.rng.random(ok.shape) >= self.loss
+        for k in self.fields:
+            self.held[k][rows] = np.where(ok, self.published(k)[src], self.held[k][rows])
+        self.valid[rows] |= ok
+
+    def _update(self, rows: np.ndarray) -> None:
+        rows = rows[self.alive[rows] & ~self.frozen[rows]]
+        if rows.size == 0:
+            return
+        present = self.valid[rows] & self.alive[self.j[rows]]
+        held = {k: self.held[k][rows] for k in self.fields}
+        new, sub = phase_step(
+            self.rule, self.phi[rows], held["phase"], self.offsets[rows], present, self.alpha[rows],
+            phi_prev=self.prev[rows], ids=self.ids[rows],
+            estimate=None if self.estimate is None else self.estimate.take(rows),
+            neighbour_estimate=[held.get(k) for k in ESTIMATE_FIELDS],
+            neighbour_step=held.get("step"),
+            lag=None if self.estimate is None else self.updated_at[rows, None] - held["at"])
+        if sub is not None:
+            self.estimate.put(rows, sub)
+        self.prev[rows] = self.phi[rows]
+        self.phi[rows] = new
+        self.updated_at[rows] = self.now
+
+    def iterate(self, live: np.ndarray | None = None) -> None:
+        """One iteration of the modules where ``live`` (M,) is True (all if None)."""
+        self.iteration += 1
+        it = self.iteration
+        if self.mode == "sync":
+            rows = np.arange(self.fleet.modules) if live is None else np.flatnonzero(live)
+            self.now = float(it)
+            self._deliver(rows)
+            self._update(rows)
+            return
+        steps = self.fleet.orders(self.rng)
+        for k, rows in enumerate(steps):
+            if live is not None:
+                rows = rows[live[rows]]
+            self.now = it - 1 + (k + 1) / len(steps)
+            self._deliver(rows)
+            self._update(rows)
+
+    def kill(self, modules) -> None:
+        """``modules`` (global indices) die: no updates, no messages; their neighbours see
+        them gone and forget what they held of them."""
+        g = np.asarray(modules)
+        self.alive[g] = False
+        self.valid[np.isin(self.nb, g)] = False
+
+    def restart(self, modules, phase) -> None:
+        """``modules`` come back with phase ``phase``, no past value (no momentum), a fresh
+        estimate, holding nothing of their neighbours."""
+        g = np.asarray(modules)
+        self.alive[g] = True
+        self.phi[g] = phase
+        self.prev[g] = self.phi[g]
+        self.updated_at[g] = self.now
+        if self.estimate is not None:
+            self.estimate.put(g, DiameterEstimate.fresh(self.ids[g]))
+        self.valid[g] = False
+
+    def errors(self, without: np.ndarray | None = None) -> np.ndarray:
+        """ε per robot over the links between live modules, with the phases they publish
+        (``without``: a mask (M,) of modules whose links are left out)."""
+        phi = self.published("phase")
+        on = (self.nb >= 0) & self.alive[:, None] & self.alive[self.j]
+        if without is not None:
+            on &= ~without[:, None] & ~without[self.j]
+        diff = phi[self.j] - phi[:, None] - self.offsets
+        return self.fleet.per_robot_sum(np.abs(np.where(on, diff, 0.0)).sum(axis=1))
+
+
 def run_phase(fleet: Fleet, phase0: np.ndarray, direction: np.ndarray, alpha: np.ndarray,
               mode: str, rng: np.random.Generator, max_iterations: int,
-              progress: Progress | None = None) -> PhaseResult:
-    """Alg. 1 from ``phase0`` with each module's own travel direction, until every robot's
-    ε(t)/ε(0) < 5 % or ``max_iterations``. ``alpha`` is per module (M,).
+              progress: Progress | None = None, rule: str = "paper",
+              loss: float = 0.0) -> PhaseResult:
+    """Phase coordination under ``rule`` (Alg. 1: ``paper``) from ``phase0`` with each
+    module's own travel direction, until every robot's ε(t)/ε(0) < 5 % or
+    ``max_iterations``. ``alpha`` is per module (M,); ``loss`` as in :class:`PhaseRun`.
 
     A robot's phases are frozen once it reaches t_min, so each returns its state at t_min.
     """
-    if mode not in MODES:
-        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
-    nb = fleet.neighbours
-    present = nb >= 0
-    j = np.where(present, nb, 0)
-    offsets = desired_offsets(direction)
-    phi = np.array(phase0, dtype=float)
-    eps0 = fleet.per_robot_sum(module_errors(phi, nb, offsets))
+    run = PhaseRun(fleet, phase0, direction, alpha, mode, rng, rule, loss)
+    eps0 = run.errors()
     done = eps0 <= 0
     tmin = np.where(done, 0, -1)
     for it in range(1, max_iterations + 1):
         if done.all():
             break
-        live = ~done[fleet.robot]
-        if mode == "sync":
-            new = phase_update(phi, phi[j], offsets, present, alpha)
-            phi = np.where(live, new, phi)
-        else:
-            for idx in fleet.orders(rng):
-                idx = idx[live[idx]]
-                phi[idx] = phase_update(phi[idx], phi[j[idx]], offsets[idx], present[idx],
-                                        alpha[idx])
-        eps = fleet.per_robot_sum(module_errors(phi, nb, offsets))
-        hit = ~done & (eps < TARGET_RATIO * eps0)
+        run.iterate(~done[fleet.robot])
+        hit = ~done & (run.errors() < TARGET_RATIO * eps0)
         tmin = np.where(hit, it, tmin)
         done |= hit
         if progress:
             progress(it)
-    eps = fleet.per_robot_sum(module_errors(phi, nb, offsets))
-    return PhaseResult(phi, tmin, eps0, eps)
+    return PhaseResult(run.phi.copy(), tmin, eps0, run.errors())
 
 
 # ---- one robot, as `amorph consensus --engine batch` runs it ----------------------------
@@ -249,7 +370,7 @@ def run_batch(config) -> Summary:
                          config.max_direction_iterations, rule=rule)
     phase0 = rng_phase.uniform(0.0, 2.0 * np.pi, shape.n)
     pres = run_phase(fleet, phase0, getattr(dres.state, rule.walks), np.full(shape.n, config.effective_alpha),
-                     config.mode, rng_phase, config.max_phase_iterations)
+                     config.mode, rng_phase, config.max_phase_iterations, rule=config.phase_rule)
     agreed = bool(dres.agreed[0])
     valid = reading.valid()
     initial = [Snapshot(int(reading.direction[i]) if valid[i] else None,
@@ -267,4 +388,5 @@ def run_batch(config) -> Summary:
         agreed_direction=int(dres.state.direction[0]) if agreed else None,
         direction_iterations=int(dres.iterations[0]) if agreed else None,
         phase_t_min=int(pres.t_min[0]) if pres.t_min[0] >= 0 else None,
-        phase_error_ratio=float(pres.eps[0] / pres.eps0[0]) if pres.eps0[0] > 0 else 0.0)
+        phase_error_ratio=float(pres.eps[0] / pres.eps0[0]) if pres.eps0[0] > 0 else 0.0,
+        phase_rule=config.phase_rule)

@@ -41,6 +41,14 @@ class Bus:
             self._queue.append((m, topic, payloads if isinstance(payloads, bytes) else payloads[m], None))
         self.settle(now)
 
+    def tick(self, now: float) -> None:
+        """Time is ``now`` for every module (in id order), then deliver what follows: how
+        unclocked protocols are driven."""
+        for m in sorted(self.protocols):
+            self.protocols[m].advance(now)
+            self._route(m, now)
+        self.settle(now)
+
     def settle(self, now: float) -> None:
         """Deliver until nothing is left in flight (first in, first out)."""
         while self._queue:

@@ -40,7 +40,7 @@ def run_processes(config: ConsensusConfig, opts: ProcessOptions, out: Path,
                       RunMsg(shape.to_text(), shape.name, config.mode, opts.period, config.seed,
                              config.effective_alpha, config.params.outlier_margin, "coordinated",
                              tuple(f.spec() for f in config.sensor_faults), DEFAULT_LEASE_MS,
-                             config.direction))
+                             config.direction, config.phase_rule))
         launch = ModuleLaunch(robot=host.robot, connect=host.connect_for_children,
                               template=config.module_template(opts.period), prefix=opts.prefix,
                               link=opts.link, credentials=host.credentials)

@@ -91,16 +91,25 @@ class PhaseScaling(Experiment):
     seed: int = 0
     mode: str = "sync"
     max_modules: int = 100
+    phase_rule: str = "paper"  # "accelerated": also Alg. 1 on the same initialisations
+    loss: float = 0.0
 
     def run(self, out: Path, progress: Progress | None = None) -> dict:
-        return self.impl().run(self.inits, self.seed, tuple(range(4, self.max_modules + 1, 4)),
-                               self.mode, progress=progress)
+        ps = self.impl()
+        return ps.run(self.inits, self.seed, ps.sizes_up_to(self.max_modules), self.mode,
+                      progress=progress, rule=self.phase_rule, loss=self.loss)
 
     def report(self, results: dict) -> list[str]:
         lines = []
+        rule = results.get("rule", "paper")
         for conn, c in results["connectivities"].items():
-            f = c["fit_means"]
-            lines.append(f"{conn:>7}: t_min = {line_label(f['slope'], f['intercept'], 'N')}, R² = {f['r2']:.3f}")
+            f, g = c["fit_means"], c["fit_sqrt_means"]
+            lines.append(f"{conn:>7} ({rule}): t_min = {line_label(f['slope'], f['intercept'], 'N')}, "
+                         f"R² = {f['r2']:.3f}; = {line_label(g['slope'], g['intercept'], '√N')}, R² = {g['r2']:.3f}")
+        for conn, ratios in results.get("ratio", {}).items():
+            shown = ", ".join(f"{n}: {r:.2f}" for n, r in ratios.items()
+                              if int(n) in (16, 36, 100, 400, 900) or int(n) == results["sizes"][-1])
+            lines.append(f"{conn:>7}: t_min {rule} ÷ paper at N = {shown}")
         lines.append(f"square below random at {results['square_below_random_fraction']:.0%} of sizes")
         return lines
 

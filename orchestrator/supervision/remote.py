@@ -13,7 +13,7 @@ from pathlib import Path
 
 import zenoh
 
-from module_node.core import DirectionParams
+from module_node.core import PHASE_RULES, DirectionParams
 from module_node.faults import parse_fault
 from module_node.protocol import ProtocolConfig
 from module_node.shapes import ShapeError, parse_shape
@@ -79,8 +79,11 @@ def launch_remote(robot: str, endpoints: tuple[str, ...], ids: str, logs: Path, 
         if run.direction not in DIRECTION_RULES:
             raise LaunchFailed(f"the orchestrator's direction rule {run.direction!r} is not one of "
                                f"{', '.join(DIRECTION_RULES)}")
+        if run.phase_rule not in PHASE_RULES:
+            raise LaunchFailed(f"the orchestrator's phase rule {run.phase_rule!r} is not one of "
+                               f"{', '.join(PHASE_RULES)}")
         template = ProtocolConfig(module=0, mode=run.mode, period=run.period, seed=run.seed,
-                                  alpha=run.alpha, direction=run.direction,
+                                  alpha=run.alpha, direction=run.direction, phase_rule=run.phase_rule,
                                   params=DirectionParams(outlier_margin=run.outlier_margin),
                                   phases=run.phases)
         launch = ModuleLaunch(robot=robot, connect=endpoints, template=template, lease_ms=run.lease_ms)
