@@ -97,10 +97,12 @@ class ModuleNode:
         return callback
 
     def _subscribe(self, key: str, topic: str, nid: int | None = None):
-        inbox = self.inbox
+        inbox, clock = self.inbox, self.clock
 
         def on_sample(sample):
-            inbox.put((topic, nid, (key, sample.payload.to_bytes()), time.time()))
+            # Stamped on arrival with the protocol's clock: the loop may take it later (the
+            # accelerated phase rule times neighbours' values by when they arrived).
+            inbox.put((topic, nid, (key, sample.payload.to_bytes()), clock()))
 
         return self.session.declare_subscriber(key, on_sample)
 
@@ -132,14 +134,15 @@ class ModuleNode:
         elif kind == "query-info":
             payload.reply(self.keys.info(self.me), self.info().to_wire())
         elif kind == "state":  # neighbours' messages come over the (possibly faulty) link
-            self.link.put(item, self.clock())
+            self.link.put(item, item[3])
         else:
             self._deliver(item)
 
     def _deliver(self, item) -> None:
-        kind, nid, (key, payload), _ = item
+        kind, nid, (key, payload), arrived = item
         self.received[key] = self.received.get(key, 0) + 1
-        self.proto.receive(kind, payload, self.clock(), sender=nid)
+        # A faulty link's delay counts as travel time; a message it reordered keeps its own.
+        self.proto.receive(kind, payload, arrived + self.link.f.delay, sender=nid)
 
     def _perform(self) -> None:
         for out in self.proto.take():

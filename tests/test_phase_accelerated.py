@@ -397,3 +397,43 @@ def test_module_protocols_in_sync_rounds_are_the_batch_engines_iterations(rule):
     if rule == "accelerated":
         assert [int(protos[i].estimate.diameter[0]) for i in range(shape.n)] == \
             engine.estimate.diameter.tolist()
+
+
+@pytest.mark.parametrize("mode,loss", [("sync", 0.0), ("async", 0.0), ("sync", 0.3)])
+@pytest.mark.parametrize("victims", [[45], [0, 1, 10, 11]], ids=["middle", "leader-corner"])
+def test_back_in_step_after_modules_die_and_restart(mode, loss, victims):
+    """Three 10×10 robots in step; ``victims`` die, and 20 rounds later restart with fresh
+    phases, no momentum and fresh estimates (the leader's corner: the estimate must elect
+    again). Both rules fall back in step (ε below 5 % of ε just after the restart), the
+    accelerated one in fewer rounds than Alg. 1 in every robot, and every module ends with
+    the same D̂ = D."""
+    shape = rows_filled(100)
+    fleet = Fleet.of([shape] * 3)
+    dead = (fleet.starts[:, None] + np.array(victims)[None]).ravel()
+    rounds = {}
+    for rule in ("paper", "accelerated"):
+        rng = np.random.default_rng(5)
+        r = PhaseRun(fleet, rng.uniform(0, 2 * math.pi, fleet.modules),
+                     np.repeat([1, 3, 4], shape.n), default_alpha(shape.max_degree), mode, rng, rule, loss)
+        e0 = r.errors()
+        while (r.errors() >= 0.05 * e0).any():
+            r.iterate()
+        for _ in range(20):
+            r.iterate()
+        r.kill(dead)
+        for _ in range(20):
+            r.iterate()
+        r.restart(dead, rng.uniform(0, 2 * math.pi, dead.size))
+        e1 = r.errors()
+        t = np.full(3, -1)
+        for k in range(1, 2000):
+            r.iterate()
+            t = np.where((t < 0) & (r.errors() < 0.05 * e1), k, t)
+            if (t > 0).all():
+                break
+        rounds[rule] = t
+        if rule == "accelerated":
+            for _ in range(150):
+                r.iterate()
+            assert (r.estimate.diameter == shape.diameter).all()
+    assert (rounds["accelerated"] > 0).all() and (rounds["accelerated"] < rounds["paper"]).all(), rounds

@@ -57,6 +57,23 @@ def test_processes_agree_with_batch(tmp_path, shape, mode):
     assert module_processes(robot) == []
 
 
+@pytest.mark.parametrize("mode, loss", [("sync", 0.0), ("async", 0.3)])
+def test_accelerated_phase_rule_over_processes(tmp_path, mode, loss):
+    """fig4 as module processes, from the same initial phases under both rules (each module
+    draws its own from the seed): the accelerated rule falls into step in fewer rounds than
+    Alg. 1, sync, and async with 30 % of the neighbour states lost."""
+    t = {}
+    for rule in ("paper", "accelerated"):
+        robot = robot_id()
+        s = consensus(tmp_path / rule, "--engine", "processes", "--robot", robot, "--shape", "fig4",
+                      "--mode", mode, "--loss", loss, "--seed", 2, "--period", 0.02, "--timeout", 120,
+                      "--phase-rule", rule)
+        assert s["status"] == "converged" and s["phase_rule"] == rule
+        assert s["phase_error_ratio"] < 0.05 and module_processes(robot) == []
+        t[rule] = s["phase_t_min"]
+    assert 0 < t["accelerated"] < t["paper"], t
+
+
 def _held_robot(tmp_path, *args):
     """Start `amorph consensus --engine processes --hold` and wait for its run.json."""
     out = tmp_path / "held"
