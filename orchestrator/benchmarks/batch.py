@@ -100,7 +100,10 @@ def large_robot(shape: str = "square-100", phase_rounds: int = 300, repeats: int
     """Module-updates per second of the batch engine on one large robot, both stages,
     against the numpy floor measured in the same run (median of ``repeats``). The light
     stands inside the robot's span (0.3 of its width east, 0.2 south), so every direction
-    is someone's brightest and consensus takes about the robot's diameter."""
+    is someone's brightest and consensus takes about the robot's diameter. Phase stages:
+    Alg. 1 (``phase``) and the accelerated rule (``phase_accelerated``), each for at most
+    ``phase_rounds`` rounds (fewer if it reaches t_min first), against the same floor, which
+    is one gather-and-reduce per round whatever the rule."""
     from module_node.shapes import resolve_shape
     from orchestrator.config import consensus_config
     from orchestrator.engines.batch import run_phase, run_direction, sensor_readings
@@ -113,8 +116,10 @@ def large_robot(shape: str = "square-100", phase_rounds: int = 300, repeats: int
     fleet = Fleet.of([sh])
     rng = np.random.default_rng(0)
     reading = sensor_readings(cc, rng)
-    times = {"direction": [], "direction_floor": [], "phase": [], "phase_floor": []}
+    times = {"direction": [], "direction_floor": [], "phase": [], "phase_floor": [],
+             "phase_accelerated": []}
     iterations = 0
+    rounds = {"phase": phase_rounds, "phase_accelerated": phase_rounds}
     for _ in range(repeats):
         t0 = time.perf_counter()
         d = run_direction(fleet, reading, "sync", cc.params, np.random.default_rng(1),
@@ -126,19 +131,23 @@ def large_robot(shape: str = "square-100", phase_rounds: int = 300, repeats: int
         times["direction_floor"].append(time.perf_counter() - t0)
         phase0 = np.random.default_rng(2).uniform(0, 2 * np.pi, sh.n)
         dirs = d.state.direction
-        t0 = time.perf_counter()
-        run_phase(fleet, phase0, dirs, np.full(sh.n, cc.effective_alpha), "sync", np.random.default_rng(3),
-                  phase_rounds)
-        times["phase"].append(time.perf_counter() - t0)
+        for stage, rule in (("phase", "paper"), ("phase_accelerated", "accelerated")):
+            t0 = time.perf_counter()
+            res = run_phase(fleet, phase0, dirs, np.full(sh.n, cc.effective_alpha), "sync",
+                            np.random.default_rng(3), phase_rounds, rule=rule)
+            times[stage].append(time.perf_counter() - t0)
+            rounds[stage] = int(res.t_min[0]) if res.t_min[0] > 0 else phase_rounds
         t0 = time.perf_counter()
         numpy_floor_phase(sh.neighbours, phase0, desired_offsets(dirs), cc.effective_alpha, phase_rounds)
         times["phase_floor"].append(time.perf_counter() - t0)
     med = {k: statistics.median(v) for k, v in times.items()}
-    rate = {"direction": sh.n * iterations, "phase": sh.n * phase_rounds}
+    med["phase_accelerated_floor"] = med["phase_floor"] / phase_rounds * rounds["phase_accelerated"]
+    rate = {"direction": sh.n * iterations, "phase": sh.n * rounds["phase"],
+            "phase_accelerated": sh.n * rounds["phase_accelerated"]}
     out = {"shape": shape, "modules": sh.n, "light": cc.light.describe(), "repeats": repeats,
            "direction_iterations": iterations,
-           "phase_rounds": phase_rounds}
-    for stage in ("direction", "phase"):
+           "phase_rounds": rounds["phase"], "phase_accelerated_rounds": rounds["phase_accelerated"]}
+    for stage in ("direction", "phase", "phase_accelerated"):
         ups, floor = rate[stage] / med[stage], rate[stage] / med[stage + "_floor"]
         out[stage] = {"module_updates_per_second": round(ups), "floor_module_updates_per_second": round(floor),
                       "ratio_to_floor": round(ups / floor, 3), "seconds_median": round(med[stage], 3),
