@@ -216,8 +216,9 @@ def test_run_bad_input_exits_2(tmp_path, args, what):
 
 
 @pytest.mark.e2e
-@pytest.mark.parametrize("direction", ["paper", "adaptive"])
-def test_in_process_engine_matches_the_processes(tmp_path, direction):
+@pytest.mark.parametrize("direction, phase_rule", [("paper", "paper"), ("adaptive", "paper"),
+                                                   ("adaptive", "accelerated")])
+def test_in_process_engine_matches_the_processes(tmp_path, direction, phase_rule):
     """Same seed, sync, lockstep: the one-process engine and the real processes walk the
     same path (they run the same module protocol and physics step, tick for tick)."""
     from module_node.faults import parse_fault
@@ -226,11 +227,13 @@ def test_in_process_engine_matches_the_processes(tmp_path, direction):
     from orchestrator.engines.inprocess import run_in_process
 
     cc = ConsensusConfig(shape=resolve_shape("L"), mode="sync", light=parse_light("9,-1"), seed=3,
-                         faults=(parse_fault("sensor:4:stuck:1.0:south"),), direction=direction)
+                         faults=(parse_fault("sensor:4:stuck:1.0:south"),), direction=direction,
+                         phase_rule=phase_rule)
     mine = run_in_process(RunConfig(consensus=cc, cycles=1, warmup=0), tmp_path / "mine").to_dict()
     theirs = amorph_run(tmp_path / "theirs", "--shape", "L", "--light", "9,-1", "--seed", 3, "--cycles", 1,
                         "--warmup", 0, "--fault", "sensor:4:stuck:1.0:south", "--no-pictures",
-                        "--direction", direction)
+                        "--direction", direction, "--phase-rule", phase_rule)
+    assert mine["phase_rule"] == theirs["phase_rule"] == phase_rule
     assert mine["agreed_direction"] == theirs["agreed_direction"] == 1
     for key in ("displacement_m", "lateral_drift_m", "phase_error_ratio"):
         assert mine[key] == pytest.approx(theirs[key], abs=1e-6), key
