@@ -149,8 +149,10 @@ class Bridge:
         wait_s = 0.0
         while task.tick < ticks and not stop.is_set():
             k = task.tick
-            self.publish_world(faces=k == 0)
-            self.pub_clock.put(task.clock(ticks))
+            now_clock, ahead = task.asks(ticks)
+            if now_clock is not None:
+                self.publish_world(faces=k == 0)
+                self.pub_clock.put(now_clock)
             deadline = time.monotonic() + self.cfg.deadline
             t_wait = time.monotonic()
             while True:  # lockstep: every live module's setpoints for this step
@@ -161,7 +163,11 @@ class Bridge:
                     break  # the task counts the step late and keeps the last setpoints
                 self._drain(min(0.01, max(0.0, deadline - time.monotonic())))
             wait_s += time.monotonic() - t_wait
-            task.step(self.acts, {m for m in self.alive if m < self.n}, ticks)
+            acts = dict(self.acts)  # this step's; the modules answer the next one meanwhile
+            if ahead is not None:
+                self.publish_world(faces=False)
+                self.pub_clock.put(ahead)
+            task.step(acts, {m for m in self.alive if m < self.n}, ticks)
             self._status(ticks, False)  # once per step: process faults fall due on this clock
         sim = task.write(self.cfg.out, wall_seconds=time.monotonic() - wall0, wait_seconds=wait_s,
                          dropped_messages=self.dropped)

@@ -26,6 +26,10 @@ back to back, at most 2.3 cm/s. In the simulation:
 * **Control** — the actuators take new setpoints every ``tick``; the modules sense, make a
   consensus round and send the setpoints for the next ``control_ticks`` ticks once per
   control step (``control_ticks × tick`` = 0.2 s by default, the modules' control rate).
+  With ``pipelined`` the modules answer one control step ahead: the sensors read at the
+  start of step k (and the clock of step k+1) go out before step k is simulated, so the
+  modules compute step k+1's setpoints while the physics runs step k. That adds one control
+  step (0.2 s) between sensing and acting, and lets physics and messaging overlap.
 
 Override any field from a JSON file with ``--params FILE`` (``{"ground_friction": 0.3}``).
 """
@@ -62,9 +66,14 @@ class BodyParams:
     tick: float = 0.05  # sim seconds between setpoint updates (the clock's tick)
     control_ticks: int = 4  # ticks per control step: sensors, a consensus round, one setpoint message
     gravity: float = 9.81
+    pipelined: bool = False  # modules answer one control step ahead (physics and messaging overlap)
 
     def __post_init__(self):
+        if not isinstance(self.pipelined, bool):
+            raise ValueError(f"body parameter pipelined must be true or false, got {self.pipelined!r}")
         for f in fields(self):
+            if f.name == "pipelined":
+                continue
             v = getattr(self, f.name)
             vals = v if isinstance(v, tuple) else (v,)
             if not all(isinstance(x, (int, float)) and math.isfinite(x) and x > 0 for x in vals):

@@ -77,6 +77,27 @@ class PhysicsTask:
         """The clock message that starts the control step at :attr:`tick`."""
         return ClockMsg(self.tick, round(self.time, 9), self.step_ticks(total), self.P.tick).to_wire()
 
+    def ahead(self, total: int) -> bytes | None:
+        """Pipelined: the clock message of the control step after the one at :attr:`tick`
+        (None if that one ends the run). Sent before this step is simulated, with the
+        sensors read now."""
+        k = self.tick + self.step_ticks(total)
+        if k >= total:
+            return None
+        n = min(self.P.control_ticks, total - k)
+        return ClockMsg(k, round(self.time + self.step_ticks(total) * self.P.tick, 9), n,
+                        self.P.tick).to_wire()
+
+    def asks(self, total: int) -> tuple[bytes | None, bytes | None]:
+        """The clock messages around the control step at :attr:`tick`, each sent with the
+        sensors read now: (one whose answers this step waits for, one sent once they are in
+        and before the step is simulated). Lockstep: (this step's, None). Pipelined: at tick
+        0 (this step's, the next one's); after that (None, the next one's), since the
+        modules answered this step during the last one."""
+        if not self.P.pipelined:
+            return self.clock(total), None
+        return (self.clock(total) if self.tick == 0 else None), self.ahead(total)
+
     # ---- the step ---------------------------------------------------------------------
     def step(self, acts: dict[int, ActMsg], live: set[int], total: int) -> None:
         """Simulate the control step at :attr:`tick` with the latest setpoint message of each

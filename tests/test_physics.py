@@ -11,6 +11,7 @@ import pytest
 from typer.testing import CliRunner
 
 from module_node.core import DIRECTIONS, FACE_VECTORS, setpoints
+from module_node.sensing import parse_light
 from module_node.shapes import resolve_shape
 from orchestrator.cli import app
 from orchestrator.config import RunConfig
@@ -222,7 +223,6 @@ def test_in_process_engine_matches_the_processes(tmp_path, direction, phase_rule
     """Same seed, sync, lockstep: the one-process engine and the real processes walk the
     same path (they run the same module protocol and physics step, tick for tick)."""
     from module_node.faults import parse_fault
-    from module_node.sensing import parse_light
     from orchestrator.config import ConsensusConfig
     from orchestrator.engines.inprocess import run_in_process
 
@@ -331,3 +331,64 @@ def test_a_light_west_of_the_origin_and_a_light_that_moves(tmp_path):
     f = np.load(tmp_path / "p" / "frames.npz")
     want = np.column_stack([np.interp(f["t"], [0, 5], [3, -3]), np.zeros(len(f["t"]))])
     np.testing.assert_allclose(f["light_xy"], want, atol=1e-9)
+
+
+def test_pipelined_control_steps_ask_one_step_ahead():
+    """Lockstep: each step's clock, answered before it is simulated. Pipelined: step 0's
+    clock and then the next step's before each step is simulated (sensors read now), so the
+    modules answer step k+1 while the physics runs step k; nothing after the last step."""
+    from dataclasses import replace
+
+    from module_node.wire.messages import ClockMsg
+    from sim_bridge.task import PhysicsTask
+
+    P = replace(BodyParams(), pipelined=True)
+    client = connect()
+    try:
+        task = PhysicsTask(World(client, resolve_shape("single"), P), parse_light("east"), P)
+        total = 10  # ticks: steps of 4, 4 and 2
+        seen = []
+        while task.tick < total:
+            now, ahead = task.asks(total)
+            seen.append(tuple(None if m is None else (ClockMsg.from_wire(m).tick, ClockMsg.from_wire(m).ticks)
+                              for m in (now, ahead)))
+            task.step({}, set(), total)
+        assert seen == [((0, 4), (4, 4)), (None, (8, 2)), (None, None)]
+        assert ClockMsg.from_wire(PhysicsTask(World(client, resolve_shape("single"), P), parse_light("east"),
+                                              P).ahead(total)).time == pytest.approx(4 * P.tick)
+        lock = PhysicsTask(World(client, resolve_shape("single"), BodyParams()), parse_light("east"), BodyParams())
+        assert lock.asks(total)[1] is None and ClockMsg.from_wire(lock.asks(total)[0]).tick == 0
+    finally:
+        disconnect(client)
+
+
+@pytest.mark.e2e
+def test_pipelined_in_process_engine_matches_the_processes(tmp_path):
+    """Pipelined control steps, a light that jumps behind the robot at 2 s: the one-process
+    engine and the real processes walk the same path (1e-6), and it is not lockstep's path
+    (the modules sense one control step earlier than they act)."""
+    from dataclasses import replace
+
+    from module_node.sensing import parse_light_path
+    from orchestrator.config import ConsensusConfig
+    from orchestrator.engines.inprocess import run_in_process
+
+    path = "6,-1@0;6,-1@2;-6,-1@2.1"
+    params = tmp_path / "pipe.json"
+    params.write_text('{"pipelined": true}')
+    cc = ConsensusConfig(shape=resolve_shape("L"), mode="sync", light=parse_light_path(path), seed=3,
+                         direction="adaptive")
+    for who, body in (("mine", replace(BodyParams(), pipelined=True)), ("lockstep", BodyParams())):
+        run_in_process(RunConfig(consensus=cc, cycles=1, warmup=0, body=body), tmp_path / who)
+    theirs = amorph_run(tmp_path / "theirs", "--shape", "L", "--light-path", path, "--seed", 3, "--cycles", 1,
+                        "--warmup", 0, "--no-pictures", "--params", params)
+    mine = read_json(tmp_path / "mine" / "summary.json")
+    assert mine["body"]["pipelined"] is True and theirs["body"]["pipelined"] is True
+    assert mine["direction_history"] == theirs["direction_history"]
+    assert {h["direction"] for h in mine["direction_history"]} >= {1, 2}  # it turned round
+    for key in ("displacement_m", "lateral_drift_m", "phase_error_ratio"):
+        assert mine[key] == pytest.approx(theirs[key], abs=1e-6), key
+    track = {who: np.loadtxt(tmp_path / who / "trajectory.csv", delimiter=",", skiprows=1)
+             for who in ("mine", "theirs", "lockstep")}
+    np.testing.assert_allclose(track["mine"], track["theirs"], atol=1e-6, rtol=0)
+    assert np.abs(track["mine"] - track["lockstep"]).max() > 1e-4

@@ -54,9 +54,15 @@ def run_in_process(cfg: RunConfig, out: Path | None = None, on_progress=None) ->
         ticks, live = cfg.ticks, set(range(n))
         while task.tick < ticks:
             now = task.time
-            bus.broadcast("sense", task.sense(), now)
-            bus.broadcast("clock", task.clock(ticks), now)
-            task.step(bus.acts, live, ticks)
+            now_clock, ahead = task.asks(ticks)
+            if now_clock is not None:
+                bus.broadcast("sense", task.sense(), now)
+                bus.broadcast("clock", now_clock, now)
+            acts = dict(bus.acts)  # this step's (pipelined: the modules answer the next one now)
+            if ahead is not None:
+                bus.broadcast("sense", task.sense(), now)
+                bus.broadcast("clock", ahead, now)
+            task.step(acts, live, ticks)
             judge.update(obs)
             if on_progress:
                 x, y = world.centroid(task.node_xy())
