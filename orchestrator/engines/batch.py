@@ -18,7 +18,7 @@ import numpy as np
 
 from module_node.core import (
     ESTIMATE_FIELDS, PHASE_RULES, DiameterEstimate, DirectionParams, DirectionState, Reading,
-    desired_offsets, phase_step,
+    desired_offsets, module_errors, phase_step,
 )
 from module_node.core.rules import RULES, DirectionRule
 from module_node.core.phase import TARGET_RATIO
@@ -229,6 +229,7 @@ class PhaseRun:
         self.lie = None  # fn(run) -> {field: value}: what the frozen modules publish instead
         self.held = {k: self.published(k)[self.j] for k in self.fields}
         self.valid = self.nb >= 0  # something is held of that face
+        self._was_direct = True
 
     def published(self, k: str) -> np.ndarray:
         """What every module last sent of field ``k``."""
@@ -244,6 +245,12 @@ class PhaseRun:
             out = np.where(self.frozen, lies[k], out)
         return out
 
+    @property
+    def _direct(self) -> bool:
+        """Nothing lost, nobody dead or faulty: every module holds what its neighbours
+        published last, so it is read from there (as fast as the plain Alg. 1 loop)."""
+        return not self.loss and self.lie is None and self.alive.all() and not self.frozen.any()
+
     def _deliver(self, rows: np.ndarray) -> None:
         src = self.j[rows]
         ok = (self.nb[rows] >= 0) & self.alive[src]
@@ -253,42 +260,53 @@ class PhaseRun:
             self.held[k][rows] = np.where(ok, self.published(k)[src], self.held[k][rows])
         self.valid[rows] |= ok
 
-    def _update(self, rows: np.ndarray) -> None:
-        rows = rows[self.alive[rows] & ~self.frozen[rows]]
-        if rows.size == 0:
-            return
-        present = self.valid[rows] & self.alive[self.j[rows]]
-        held = {k: self.held[k][rows] for k in self.fields}
+    def _update(self, rows: np.ndarray, direct: bool) -> None:
+        if direct:
+            present = self.nb[rows] >= 0
+            held = {k: self.published(k)[self.j[rows]] for k in self.fields}
+        else:
+            rows = rows[self.alive[rows] & ~self.frozen[rows]]
+            if rows.size == 0:
+                return
+            self._deliver(rows)
+            present = self.valid[rows] & self.alive[self.j[rows]]
+            held = {k: self.held[k][rows] for k in self.fields}
+        memory = self.estimate is not None  # Alg. 1 keeps no past values
         new, sub = phase_step(
             self.rule, self.phi[rows], held["phase"], self.offsets[rows], present, self.alpha[rows],
-            phi_prev=self.prev[rows], ids=self.ids[rows],
-            estimate=None if self.estimate is None else self.estimate.take(rows),
+            phi_prev=self.prev[rows] if memory else None, ids=self.ids[rows] if memory else None,
+            estimate=self.estimate.take(rows) if memory else None,
             neighbour_estimate=[held.get(k) for k in ESTIMATE_FIELDS],
             neighbour_step=held.get("step"),
-            lag=None if self.estimate is None else self.updated_at[rows, None] - held["at"])
-        if sub is not None:
+            lag=self.updated_at[rows, None] - held["at"] if memory else None)
+        if memory:
             self.estimate.put(rows, sub)
-        self.prev[rows] = self.phi[rows]
+            self.prev[rows] = self.phi[rows]
+            self.updated_at[rows] = self.now
         self.phi[rows] = new
-        self.updated_at[rows] = self.now
 
     def iterate(self, live: np.ndarray | None = None) -> None:
         """One iteration of the modules where ``live`` (M,) is True (all if None)."""
         self.iteration += 1
         it = self.iteration
+        direct = self._direct
+        if not direct and self._was_direct:  # what everyone held until now: the last published
+            self.held = {k: self.published(k)[self.j] for k in self.fields}
+        self._was_direct = direct
         if self.mode == "sync":
-            rows = np.arange(self.fleet.modules) if live is None else np.flatnonzero(live)
+            if live is None:  # everyone (a slice: no gathers of the module's own arrays)
+                rows = slice(None) if direct else np.arange(self.fleet.modules)
+            else:
+                rows = np.flatnonzero(live)
             self.now = float(it)
-            self._deliver(rows)
-            self._update(rows)
+            self._update(rows, direct)
             return
         steps = self.fleet.orders(self.rng)
         for k, rows in enumerate(steps):
             if live is not None:
                 rows = rows[live[rows]]
             self.now = it - 1 + (k + 1) / len(steps)
-            self._deliver(rows)
-            self._update(rows)
+            self._update(rows, direct)
 
     def kill(self, modules) -> None:
         """``modules`` (global indices) die: no updates, no messages; their neighbours see
@@ -313,6 +331,8 @@ class PhaseRun:
         """ε per robot over the links between live modules, with the phases they publish
         (``without``: a mask (M,) of modules whose links are left out)."""
         phi = self.published("phase")
+        if without is None and self.alive.all():
+            return self.fleet.per_robot_sum(module_errors(phi, self.nb, self.offsets))
         on = (self.nb >= 0) & self.alive[:, None] & self.alive[self.j]
         if without is not None:
             on &= ~without[:, None] & ~without[self.j]
@@ -337,7 +357,7 @@ def run_phase(fleet: Fleet, phase0: np.ndarray, direction: np.ndarray, alpha: np
     for it in range(1, max_iterations + 1):
         if done.all():
             break
-        run.iterate(~done[fleet.robot])
+        run.iterate(~done[fleet.robot] if done.any() else None)
         hit = ~done & (run.errors() < TARGET_RATIO * eps0)
         tmin = np.where(hit, it, tmin)
         done |= hit
