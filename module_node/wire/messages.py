@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import MISSING, dataclass, fields
+from functools import cache
 from typing import ClassVar
 
 import msgpack
@@ -84,9 +85,9 @@ class Message:
 
     def to_wire(self) -> bytes:
         body = {"v": SCHEMA, "t": self.TYPE}
-        for f in fields(self):
-            val = getattr(self, f.name)
-            body[f.name] = list(val) if isinstance(val, tuple) else val
+        for name in _order(type(self)):
+            val = getattr(self, name)
+            body[name] = list(val) if isinstance(val, tuple) else val
         return msgpack.packb(body, use_bin_type=True)
 
     @classmethod
@@ -99,7 +100,7 @@ class Message:
         if d.get("t") != cls.TYPE:
             raise WireError(f"expected a {cls.TYPE!r} message, got {d.get('t')!r}")
         d = cls._fill(d)
-        names = {f.name for f in fields(cls)}
+        names = _names(cls)
         missing = names - d.keys()
         if missing:
             raise WireError(f"{cls.TYPE}: missing {sorted(missing)}")
@@ -109,11 +110,24 @@ class Message:
     def _fill(cls, d: dict) -> dict:
         """Fields with a default may be left out on the wire (docs/protocol.md marks them
         optional); every other field is required."""
-        out = dict(d)
-        for f in fields(cls):
-            if f.name not in out and f.default is not MISSING:
-                out[f.name] = f.default
-        return out
+        return {**_defaults(cls), **d}
+
+
+@cache
+def _order(cls) -> tuple[str, ...]:
+    """The fields of ``cls`` in declaration order (the order they are packed in)."""
+    return tuple(f.name for f in fields(cls))
+
+
+@cache
+def _names(cls) -> frozenset[str]:
+    return frozenset(_order(cls))
+
+
+@cache
+def _defaults(cls) -> dict:
+    """The fields of ``cls`` that may be left out on the wire, with their defaults."""
+    return {f.name: f.default for f in fields(cls) if f.default is not MISSING}
 
 
 def _unpack(payload) -> dict:
