@@ -18,6 +18,7 @@ from module_node.core.rules import DIRECTION_RULES, RULES
 from module_node.protocol import PHASE_SCHEMES, ProtocolConfig
 from module_node.sensing import Light, LightPath, parse_light, parse_light_path
 from module_node.shapes import Shape, ShapeError, resolve_shape
+from sim_bridge.events import EventSpecError, TopologyEvent, check_events, parse_event
 from sim_bridge.params import BodyParams, load_params
 
 
@@ -151,8 +152,10 @@ class RunConfig:
     gui: bool = False
     deadline: float = 2.0  # seconds the bridge waits for a step's setpoints
     arrive_at: float | None = DEFAULT_ARRIVE_AT  # point lights: rest once the best reading is this
+    events: tuple[TopologyEvent, ...] = ()  # connectors that open at a sim time
 
     def __post_init__(self):
+        object.__setattr__(self, "events", check_events(self.events, self.consensus.shape))
         if self.phases not in PHASE_SCHEMES:
             raise ValueError(f"phases must be one of {PHASE_SCHEMES}, got {self.phases!r}")
         if self.cycles < 1 or self.warmup < 0:
@@ -251,7 +254,8 @@ def consensus_config(shape: str | Shape, mode: str = "sync", light: str = "east"
 def run_config(consensus: ConsensusConfig, cycles: int = 10, warmup: int = 1,
                phases: str = "coordinated", friction: float | None = None,
                params: Path | None = None, gui: bool = False,
-               light_path: str | None = None, arrive_at: float | None = DEFAULT_ARRIVE_AT) -> RunConfig:
+               light_path: str | None = None, arrive_at: float | None = DEFAULT_ARRIVE_AT,
+               events=()) -> RunConfig:
     """A :class:`RunConfig`; ``params`` a JSON file of body parameters; ``light_path``
     ``X,Y@T;…`` a light that moves on the sim clock (instead of the consensus config's
     fixed one). Raises ConfigError."""
@@ -273,5 +277,9 @@ def run_config(consensus: ConsensusConfig, cycles: int = 10, warmup: int = 1,
         raise ConfigError(f"--cycles/--warmup: need cycles ≥ 1 and warmup ≥ 0, got {cycles}, {warmup}")
     if arrive_at is not None and not (math.isfinite(arrive_at) and 0 < arrive_at <= 1):
         raise ConfigError(f"--arrive-at: expected a reading in (0, 1], got {arrive_at!r}")
+    try:
+        evs = check_events([parse_event(e, consensus.shape) for e in events], consensus.shape)
+    except EventSpecError as exc:
+        raise ConfigError(f"--event: {exc}") from None
     return RunConfig(consensus=consensus, cycles=cycles, warmup=warmup, phases=phases, body=body,
-                     params_file=params, gui=gui, arrive_at=arrive_at)
+                     params_file=params, gui=gui, arrive_at=arrive_at, events=evs)

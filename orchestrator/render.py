@@ -61,7 +61,12 @@ class _View:
             d.ellipse([x - 9, y - 9, x + 9, y + 9], fill=(255, 210, 0), outline=(200, 140, 0), width=2)
 
 
-def _frame(view: _View, outlines: np.ndarray, phases, dirs, trail, light_xy, label: str) -> Image.Image:
+#: A module's face k (slot order E, W, N, S) as the corners (SW, SE, NE, NW) it joins.
+FACE_CORNERS = ((1, 2), (0, 3), (3, 2), (0, 1))
+
+
+def _frame(view: _View, outlines: np.ndarray, phases, dirs, trail, light_xy, label: str,
+           faces: np.ndarray | None = None) -> Image.Image:
     img = Image.new("RGB", (SIZE, SIZE), (250, 250, 246))
     d = ImageDraw.Draw(img)
     view.draw_light(d, light_xy)
@@ -69,6 +74,13 @@ def _frame(view: _View, outlines: np.ndarray, phases, dirs, trail, light_xy, lab
         d.line(view.px(np.asarray(trail)), fill=(120, 120, 200), width=2)
     for quad, phi, di in zip(outlines, phases, dirs):
         d.polygon(view.px(quad), fill=phase_colour(phi, int(di)), outline=(40, 40, 40))
+    if faces is not None:  # a closed connector: a dark bar across the middle of the joint
+        for m, row in enumerate(faces):
+            for k, j in enumerate(row):
+                if j > m:
+                    a, b = (outlines[m][c] for c in FACE_CORNERS[k])
+                    mid, half = (a + b) / 2, (b - a) / 4
+                    d.line(view.px(np.array([mid - half, mid + half])), fill=(20, 20, 20), width=4)
     d.text((12, 10), label, fill=(20, 20, 20))
     return img
 
@@ -79,18 +91,18 @@ def render_run(frames_path: Path, light: Light | LightPath, gif_path: Path, png_
     import imageio.v2 as imageio
 
     f = np.load(frames_path)
-    node_xy, module_nodes = f["node_xy"], f["module_nodes"]
+    outlines = f["outlines"]  # (frames, N, 4, 2): each module's corners SW, SE, NE, NW
     t, phase, direction = f["t"], f["phase"], f["direction"]
     side = float(f["side"])
     track = light_track(f, light)
-    view = _View(node_xy, light, track, side)
-    outlines = node_xy[:, module_nodes]  # (frames, N, 4, 2)
+    view = _View(outlines, light, track, side)
     centroid = outlines.mean(axis=(1, 2))
     step = max(1, int(math.ceil(len(t) / max_frames)))
     images = []
     for k in list(range(0, len(t), step)) + ([len(t) - 1] if (len(t) - 1) % step else []):
         images.append(np.asarray(_frame(view, outlines[k], phase[k], direction[k], centroid[:k + 1],
-                                        track[k], f"{title}  t = {t[k]:6.1f} s")))
+                                        track[k], f"{title}  t = {t[k]:6.1f} s",
+                                        f["faces"][k] if "faces" in f else None)))
     tmp = gif_path.with_name(f".{gif_path.name}.tmp")
     imageio.mimsave(tmp, images, format="GIF", duration=0.08, loop=0)
     tmp.replace(gif_path)

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -125,6 +125,8 @@ class CrawlReport:
     arrived_s: float | None = None  # sim time every module first rested at the light
     light_distance_m: float | None = None  # nearest module centre to the light, at the end
     direction_history: list[dict] = field(default_factory=list)  # per control step, below
+    topology_events: list[dict] = field(default_factory=list)  # connectors opened: t, kind, modules
+    parts: list[dict] = field(default_factory=list)  # the robots at the end, see parts_report
 
 
 _PARTS = {"processes": ProcessReport, "crawl": CrawlReport}
@@ -301,6 +303,11 @@ def with_crawl(summary: Summary, cfg, sim: dict) -> Summary:
         direction = max(set(held), key=held.count) if held else None
     body = cfg.body
     history = direction_history(sim["steps"])
+    final_faces = sim.get("faces")
+    modules = summary.modules
+    if final_faces is not None:  # whom each module touches at the end
+        modules = [replace(m, faces={s + 1: (int(j) if j >= 0 else None) for s, j in enumerate(final_faces[m.id])})
+                   for m in modules]
     crawl = CrawlReport(
         cycles=cfg.cycles, warmup_cycles=cfg.warmup, phases=cfg.phases,
         friction=body.ground_friction, travel_direction=direction,
@@ -308,5 +315,41 @@ def with_crawl(summary: Summary, cfg, sim: dict) -> Summary:
         sim_seconds=sim["sim_seconds"],
         real_time_factor=sim["sim_seconds"] / sim["wall_seconds"] if sim["wall_seconds"] > 0 else None,
         late_ticks=sim["late_ticks"], body=body.to_dict(), arrived_s=arrived_at(history),
-        light_distance_m=sim["light_distance_m"], direction_history=history)
-    return Summary(**{f.name: getattr(summary, f.name) for f in fields(summary)} | {"crawl": crawl})
+        light_distance_m=sim["light_distance_m"], direction_history=history,
+        topology_events=sim.get("topology_events", []),
+        parts=parts_report(sim.get("parts", []), modules, cfg, body))
+    return Summary(**{f.name: getattr(summary, f.name) for f in fields(summary)} | {"crawl": crawl, "modules": modules})
+
+
+def parts_report(parts: list[dict], modules: list[ModuleRecord], cfg, body) -> list[dict]:
+    """Each robot at the end: its modules, the direction they all walk (None unless they
+    agree), its speed over the measured cycles along it (% of a body length per cycle, from
+    its centroid) and its phase error ε/ε(0) over its own joints (each module's offsets from
+    the direction it walks at the end)."""
+    from module_node.core import desired_offsets
+
+    out = []
+    for p in parts:
+        mine = p["modules"]
+        dirs = {modules[i].final.direction for i in mine}
+        d = next(iter(dirs)) if len(dirs) == 1 and None not in dirs else None
+        speed = None
+        if d is not None and len(p["centroids"]) > 1:
+            speed = crawl_metrics(p["centroids"], d, cfg.cycles, cfg.warmup, body)["speed_pct_body_per_cycle"]
+        e0 = e = 0.0
+        for i in mine:
+            for k, j in modules[i].faces.items():
+                if j is None:
+                    continue
+                off = float(desired_offsets(modules[i].final.direction or 0)[0, k - 1])
+                for acc, which in ((0, "initial"), (1, "final")):
+                    a, b = getattr(modules[i], which).phase, getattr(modules[j], which).phase
+                    if a is None or b is None:
+                        continue
+                    if acc == 0:
+                        e0 += abs(b - a - off)
+                    else:
+                        e += abs(b - a - off)
+        out.append({"modules": mine, "direction": d, "speed_pct_body_per_cycle": speed,
+                    "phase_error_ratio": (e / e0) if e0 > 0 else (0.0 if d is not None else None)})
+    return out

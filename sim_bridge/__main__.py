@@ -14,6 +14,7 @@ from module_node.shapes import ShapeError, resolve_shape
 from module_node.transport import EndpointError, ZenohOptions
 from module_node.wire.keys import WireKeyError, check_robot
 from sim_bridge.bridge import BridgeConfig, run_bridge
+from sim_bridge.events import check_events, parse_event
 from sim_bridge.params import load_params
 
 
@@ -33,6 +34,7 @@ def main(argv=None) -> int:
     ap.add_argument("--deadline", type=float, default=2.0, help="seconds to wait for a tick's setpoints")
     ap.add_argument("--record-every", type=int, default=10)
     ap.add_argument("--gui", action="store_true", help="open PyBullet's window (needs a display)")
+    ap.add_argument("--event", action="append", default=[], help="topology event detach:A-B@T (repeatable)")
     args = ap.parse_args(argv)
     try:
         check_robot(args.robot)
@@ -41,7 +43,9 @@ def main(argv=None) -> int:
             if not args.friction > 0:
                 raise ValueError(f"--friction must be > 0, got {args.friction}")
             params = params.with_friction(args.friction)
-        cfg = BridgeConfig(robot=args.robot, shape=resolve_shape(args.shape),
+        shape = resolve_shape(args.shape)
+        events = check_events([parse_event(e, shape) for e in args.event], shape)
+        cfg = BridgeConfig(robot=args.robot, shape=shape, events=events,
                            zenoh=ZenohOptions(mode="client", connect=tuple(args.connect),
                                               config_file=args.zenoh_config, user=args.user,
                                               password_file=args.password_file),

@@ -48,6 +48,7 @@ class BridgeConfig:
     record_every: int = 10  # ticks between recorded frames
     settle: float = 0.5  # seconds of physics before the first tick (the robot comes to rest)
     gui: bool = False
+    events: tuple = ()  # TopologyEvents (sim_bridge.events)
 
 
 def _rel(reliable=True):
@@ -59,7 +60,7 @@ class Bridge:
 
     def __init__(self, cfg: BridgeConfig, session: zenoh.Session, world: World):
         self.cfg, self.session = cfg, session
-        self.task = PhysicsTask(world, cfg.light, cfg.params, cfg.record_every)
+        self.task = PhysicsTask(world, cfg.light, cfg.params, cfg.record_every, cfg.events)
         self.keys = Keys(cfg.robot)
         self.n = cfg.shape.n
         self.inbox: queue.SimpleQueue = queue.SimpleQueue()
@@ -168,6 +169,7 @@ class Bridge:
                 self.publish_world(faces=False)
                 self.pub_clock.put(ahead)
             task.step(acts, {m for m in self.alive if m < self.n}, ticks)
+            self._faces_due |= task.changed()  # told with the next sensors
             self._status(ticks, False)  # once per step: process faults fall due on this clock
         sim = task.write(self.cfg.out, wall_seconds=time.monotonic() - wall0, wait_seconds=wait_s,
                          dropped_messages=self.dropped)

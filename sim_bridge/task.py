@@ -32,8 +32,12 @@ class PhysicsTask:
     fixed one, or a :class:`~module_node.sensing.LightPath` on the sim clock); records a
     frame and the trajectory's rows every ``record_every`` ticks."""
 
-    def __init__(self, world: World, light: Light | LightPath, params: BodyParams, record_every: int = 10):
+    def __init__(self, world: World, light: Light | LightPath, params: BodyParams, record_every: int = 10,
+                 events=()):
         self.world, self.light, self.P, self.record_every = world, light, params, record_every
+        self.pending = sorted(events, key=lambda e: e.at)  # topology events still to come
+        self.topology_events: list[dict] = []  # those carried out: t, kind, modules
+        self._changed: set[int] = set()  # modules whose faces changed since last asked
         self.n = world.shape.n
         self.t0 = world.t  # sim time of tick 0
         self.tick = 0  # the next tick to simulate
@@ -43,7 +47,7 @@ class PhysicsTask:
         self.direction = np.zeros(self.n, dtype=np.int64)
         self._xy: np.ndarray | None = None
         self.centroids = [(0.0, *world.centroid(self.node_xy()))]  # after every tick
-        self._frames: dict[str, list] = {"t": [], "node_xy": [], "phase": [], "direction": [],
+        self._frames: dict[str, list] = {"t": [], "outlines": [], "faces": [], "phase": [], "direction": [],
                                          "light_xy": []}
         self._rows: list[tuple] = []
         self.steps: list[tuple] = []  # per control step: (t, each module's (direction, resting), light distance)
@@ -61,7 +65,21 @@ class PhysicsTask:
 
     # ---- what the modules are told ----------------------------------------------------
     def faces(self, module: int) -> bytes:
-        return FacesMsg(module, tuple(int(f) for f in self.world.shape.neighbours[module])).to_wire()
+        """What module ``module`` touches now (a detached neighbour no longer)."""
+        return FacesMsg(module, tuple(int(f) for f in self.world.neighbours()[module])).to_wire()
+
+    def changed(self) -> set[int]:
+        """The modules whose faces changed since the last call (tell them again)."""
+        out, self._changed = self._changed, set()
+        return out
+
+    def _topology(self) -> None:
+        """Carry out the events that have fallen due (before the tick at :attr:`time`)."""
+        while self.pending and self.pending[0].at <= self.time + 1e-9:
+            e = self.pending.pop(0)
+            self.world.detach(*e.modules)
+            self.topology_events.append({"t": round(self.time, 6), "kind": e.kind, "modules": list(e.modules)})
+            self._changed.update(e.modules)
 
     def sense(self) -> list[bytes]:
         """Every module's per-face readings from its actual faces."""
@@ -116,6 +134,7 @@ class PhysicsTask:
         for i in range(n_k):
             if self.tick % self.record_every == 0:
                 self.record()
+            self._topology()
             for m, a in fresh.items():  # a late module's last setpoints stay in last_sp
                 if i < a.ticks:
                     self.last_sp[m] = a.at(i)
@@ -130,7 +149,8 @@ class PhysicsTask:
         xy, t = self.node_xy(), self.time
         light = self.light.at(t)
         light_xy = (np.nan, np.nan) if light.direction else (light.x, light.y)  # a far light has no place
-        for key, value in (("t", t), ("node_xy", xy), ("phase", self.phase.copy()),
+        for key, value in (("t", t), ("outlines", self.world.module_outlines(xy)),
+                           ("faces", self.world.neighbours()), ("phase", self.phase.copy()),
                            ("direction", self.direction.copy()), ("light_xy", light_xy)):
             self._frames[key].append(value)
         for m, (x, y, yaw) in enumerate(self.world.module_poses(xy)):
@@ -155,9 +175,41 @@ class PhysicsTask:
                 "late_ticks": self.late, "cycle_seconds": P.cycle_seconds,
                 "max_extension": P.max_extension, "side": P.side, "params": P.to_dict(),
                 "light_distance_m": self.light_distance(),
+                "topology_events": self.topology_events,
+                "faces": self.world.neighbours().tolist(),
+                "parts": self.part_tracks(),
                 "centroids": [[round(float(v), 7) for v in c] for c in self.centroids],
                 "steps": [[t, {str(m): [int(d), bool(r)] for m, (d, r) in acts.items()},
                            None if far is None else round(far, 6)] for t, acts, far in self.steps]}
+
+    def part_tracks(self) -> list[dict]:
+        """The robots at the end (modules joined by closed connectors), each with its
+        centroid (t, x, y) at every recorded frame."""
+        nb = self.world.neighbours()
+        seen, parts = set(), []
+        for start in range(self.n):
+            if start in seen:
+                continue
+            comp, todo = [], [start]
+            seen.add(start)
+            while todo:
+                m = todo.pop()
+                comp.append(m)
+                for j in nb[m]:
+                    if j >= 0 and j not in seen:
+                        seen.add(int(j))
+                        todo.append(int(j))
+            parts.append(sorted(comp))
+        rows: dict[float, list] = {}
+        for t, m, x, y, _ in self._rows:
+            rows.setdefault(t, []).append((m, x, y))
+        out = []
+        for comp in parts:
+            mine = set(comp)
+            track = [[t, float(np.mean([x for m, x, _ in r if m in mine])),
+                      float(np.mean([y for m, _, y in r if m in mine]))] for t, r in sorted(rows.items())]
+            out.append({"modules": comp, "centroids": [[round(v, 7) for v in c] for c in track]})
+        return out
 
     def write(self, out: Path, **extra) -> dict:
         """Record a last frame and write ``trajectory.csv``, ``frames.npz`` and ``sim.json``
@@ -172,10 +224,10 @@ class PhysicsTask:
         tmp.replace(out / "trajectory.csv")
         f = self._frames
         tmp = out / ".frames.tmp.npz"
-        np.savez_compressed(tmp, t=np.array(f["t"]), node_xy=np.array(f["node_xy"]),
+        np.savez_compressed(tmp, t=np.array(f["t"]), outlines=np.array(f["outlines"]), faces=np.array(f["faces"]),
                             phase=np.array(f["phase"]), direction=np.array(f["direction"]),
                             light_xy=np.array(f["light_xy"], float),
-                            module_nodes=self.world.module_nodes, side=self.P.side)
+                            side=self.P.side)
         tmp.replace(out / "frames.npz")
         sim = self.results(**extra)
         tmp = out / ".sim.json.tmp"

@@ -41,15 +41,90 @@ def end_of(toward: int) -> int:
     return 1 if toward in (1, 3) else 0
 
 
+def module_corners(row: int, col: int) -> tuple[tuple[int, int], ...]:
+    """The module's four nodes: SW, SE, NE, NW."""
+    return (col, -row), (col + 1, -row), (col + 1, -row + 1), (col, -row + 1)
+
+
 class World:
-    """A robot of ``shape`` on flat ground in PyBullet client ``client``."""
+    """A robot of ``shape`` on flat ground in PyBullet client ``client``.
+
+    Adjacent modules share the link body on their common edge and the nodes at its ends
+    (joined there by connectors). :meth:`detach` opens the connector between two adjacent
+    modules: their shared link becomes one link each (each of its own module's mass), and a
+    node they shared is split where no other attached module still joins them.
+    """
 
     def __init__(self, client: int, shape: Shape, params: BodyParams):
         self.c = client
         self.shape = shape
         self.p = params
         self.t = 0.0
+        self.cut: set[frozenset[int]] = set()  # pairs of adjacent modules detached
         self._build()
+
+    # ---- topology -----------------------------------------------------------------------
+    def attached(self, a: int, b: int) -> bool:
+        """Whether modules ``a`` and ``b`` share an edge whose connector is closed."""
+        return b in self.shape.neighbours[a] and frozenset((a, b)) not in self.cut
+
+    def neighbours(self) -> np.ndarray:
+        """(N, 4) the module attached on each face (slot order), −1 where none is."""
+        nb = np.array(self.shape.neighbours, dtype=np.int64)
+        for pair in self.cut:
+            a, b = sorted(pair)
+            nb[a][nb[a] == b] = -1
+            nb[b][nb[b] == a] = -1
+        return nb
+
+    def detach(self, a: int, b: int) -> None:
+        """Open the connector between adjacent modules ``a`` and ``b`` now: the world is
+        rebuilt with their shared link and nodes split, every body where it was and moving
+        as it was, every actuator where it was and commanded as before."""
+        if not self.attached(a, b):
+            raise ValueError(f"modules {a} and {b} are not attached")
+        saved = self._save()
+        targets = {key: self.targets[i] for i, key in enumerate(self.link_keys)}
+        self.cut.add(frozenset((a, b)))
+        self._build()
+        self._restore(saved)
+        for i, key in enumerate(self.link_keys):
+            self.targets[i] = targets[self._parent_key(key, targets)]
+        self._command()
+
+    def _body_keys(self, edge, owners):
+        """The bodies of one grid edge: one shared by its (one or two) modules, or one per
+        module once they are detached. Key: the edge's own key when it holds all of them."""
+        mods = [m for m, _ in owners]
+        if len(mods) == 2 and frozenset(mods) in self.cut:
+            return [(edge + (m,), [(m, k)]) for m, k in owners]
+        return [(edge, list(owners))]
+
+    def _node_groups(self, n, modules: list[int]) -> list[list[int]]:
+        """The modules at node ``n`` that share one node body: joined by an attached edge
+        through ``n``, or touching only at the corner (nothing there to detach)."""
+        group = {m: m for m in modules}
+
+        def root(m):
+            while group[m] != m:
+                m = group[m]
+            return m
+
+        for x in modules:
+            for y in modules:
+                if x < y:
+                    shares = y in self.shape.neighbours[x]
+                    if not shares or self.attached(x, y):
+                        group[root(y)] = root(x)
+        out: dict[int, list[int]] = {}
+        for m in modules:
+            out.setdefault(root(m), []).append(m)
+        return sorted(out.values())
+
+    @staticmethod
+    def _parent_key(key, among):
+        """The key in ``among`` this body came from: itself, or its edge's shared body."""
+        return key if key in among else key[:3]
 
     # ---- building -----------------------------------------------------------------------
     def _build(self) -> None:
@@ -64,20 +139,33 @@ class World:
         pb.changeDynamics(self.ground, -1, lateralFriction=P.ground_friction, physicsClientId=c)
         pb.setCollisionFilterGroupMask(self.ground, -1, GROUND_GROUP, ROBOT_GROUP, physicsClientId=c)
 
-        owners: dict[tuple, list[tuple[int, int]]] = {}  # link key -> [(module, link number)]
-        node_owners: dict[tuple[int, int], int] = {}
+        by_edge: dict[tuple, list[tuple[int, int]]] = {}  # grid edge -> [(module, link number)]
+        at_node: dict[tuple[int, int], list[int]] = {}  # grid point -> modules there
         for m, (r, col) in enumerate(self.shape.cells):
             for k, key in module_links(r, col).items():
-                owners.setdefault(key, []).append((m, k))
-            for n in ((col, -r), (col + 1, -r), (col, -r + 1), (col + 1, -r + 1)):
-                node_owners[n] = node_owners.get(n, 0) + 1
+                by_edge.setdefault(key, []).append((m, k))
+            for n in module_corners(r, col):
+                at_node.setdefault(n, []).append(m)
+        owners: dict[tuple, list[tuple[int, int]]] = {}  # link body key -> [(module, link number)]
+        for edge in sorted(by_edge):
+            owners.update(self._body_keys(edge, by_edge[edge]))
         self.link_keys = sorted(owners)
         self.owners = owners
-        ends: dict[tuple[int, int], list[tuple[tuple, int]]] = {}
+        self.edge_of = {key: key[:3] for key in self.link_keys}
+        group_of: dict[tuple[int, int], list[tuple[tuple, list[int]]]] = {}  # grid point -> node bodies
+        for n, mods in at_node.items():
+            groups = self._node_groups(n, mods)
+            group_of[n] = [(n if len(groups) == 1 else n + (g[0],), g) for g in groups]
+        node_owners = {key: len(g) for lst in group_of.values() for key, g in lst}
+        ends: dict[tuple, list[tuple[tuple, int]]] = {}  # node body key -> [(link key, end)]
         for key in self.link_keys:
-            for e, n in enumerate(link_nodes(key)):
-                ends.setdefault(n, []).append((key, e))
+            mods = {m for m, _ in owners[key]}
+            for e, n in enumerate(link_nodes(self.edge_of[key])):
+                for nkey, g in group_of[n]:
+                    if mods <= set(g):
+                        ends.setdefault(nkey, []).append((key, e))
         self.node_keys = sorted(ends)
+        self._node_of = {(m, n): nkey for n, lst in group_of.items() for nkey, g in lst for m in g}
         foot_of = {n: lst[0] for n, lst in ends.items()}  # the link end that carries the node
 
         node_shape = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=P.node_half, physicsClientId=c)
@@ -89,8 +177,10 @@ class World:
         for key in self.link_keys:
             kind = key[0]
             n_own = len(owners[key])
-            na, nb = link_nodes(key)
+            mods = {m for m, _ in owners[key]}
+            na, nb = link_nodes(self.edge_of[key])
             pa, pb_ = self._node_xy0(na), self._node_xy0(nb)
+            na, nb = (next(k for k, g in group_of[x] if mods <= set(g)) for x in (na, nb))
             orn = pb.getQuaternionFromEuler([0, 0, 0.0 if kind == "h" else math.pi / 2])
             masses, shapes, positions, parents, types, axes = [], [], [], [], [], []
             for e, n in ((0, na), (1, nb)):
@@ -163,18 +253,18 @@ class World:
     def _command_tables(self) -> None:
         """Which module setpoint (module, actuator index) drives which (link, end)."""
         index = {k: i for i, k in enumerate(self.link_keys)}
+        body_of = {(m, k): key for key, own in self.owners.items() for m, k in own}
         rows = []  # (link index, end, module, actuator index)
-        for m, (r, col) in enumerate(self.shape.cells):
-            links = module_links(r, col)
+        for m in range(self.shape.n):
             for a, (li, toward) in enumerate(ACTUATORS):
-                rows.append((index[links[li]], end_of(toward), m, a))
+                rows.append((index[body_of[(m, li)]], end_of(toward), m, a))
         self._rows = np.array(rows, dtype=np.int64)
         self._count = np.zeros((len(self.link_keys), 2))
         np.add.at(self._count, (self._rows[:, 0], self._rows[:, 1]), 1.0)
         # Module m's node indices in the order SW, SE, NE, NW (for its outline and faces).
         nidx = {n: i for i, n in enumerate(self.node_keys)}
-        self.module_nodes = np.array([[nidx[(col, -r)], nidx[(col + 1, -r)], nidx[(col + 1, -r + 1)],
-                                       nidx[(col, -r + 1)]] for r, col in self.shape.cells])
+        self.module_nodes = np.array([[nidx[self._node_of[(m, n)]] for n in module_corners(r, col)]
+                                      for m, (r, col) in enumerate(self.shape.cells)])
 
     # ---- driving ------------------------------------------------------------------------
     def set_setpoints(self, setpoints: np.ndarray, active: np.ndarray | None = None) -> None:
@@ -193,11 +283,35 @@ class World:
         np.add.at(acc, (rows[:, 0], rows[:, 1]), sp[rows[:, 2], rows[:, 3]] * weight)
         np.add.at(cnt, (rows[:, 0], rows[:, 1]), weight)
         self.targets = np.where(cnt > 0, acc / np.maximum(cnt, 1e-12), self.targets)
+        self._command()
+
+    def _command(self) -> None:
+        """Send every actuator its target."""
         for li, key in enumerate(self.link_keys):
             pb.setJointMotorControlArray(self.bodies[key], [0, 2], pb.POSITION_CONTROL,
                                          targetPositions=list(self.targets[li]),
                                          forces=[self.p.actuator_force] * 2,
                                          positionGains=[1.0, 1.0], physicsClientId=self.c)
+
+    def _save(self) -> dict:
+        """Every body's pose, velocity and joint states, by link key."""
+        out = {}
+        for key, body in self.bodies.items():
+            c = self.c
+            out[key] = (pb.getBasePositionAndOrientation(body, physicsClientId=c),
+                        pb.getBaseVelocity(body, physicsClientId=c),
+                        [s[:2] for s in pb.getJointStates(body, [0, 1, 2, 3], physicsClientId=c)])
+        return out
+
+    def _restore(self, saved: dict) -> None:
+        """Put every body where the body it came from was (a split link: where the shared one
+        was), moving as it moved."""
+        for key, body in self.bodies.items():
+            (pos, orn), (lin, ang), joints = saved[self._parent_key(key, saved)]
+            pb.resetBasePositionAndOrientation(body, pos, orn, physicsClientId=self.c)
+            pb.resetBaseVelocity(body, lin, ang, physicsClientId=self.c)
+            for j, (q, v) in enumerate(joints):
+                pb.resetJointState(body, j, q, v, physicsClientId=self.c)
 
     def step(self, steps: int = 1) -> None:
         for _ in range(steps):

@@ -392,3 +392,73 @@ def test_pipelined_in_process_engine_matches_the_processes(tmp_path):
              for who in ("mine", "theirs", "lockstep")}
     np.testing.assert_allclose(track["mine"], track["theirs"], atol=1e-6, rtol=0)
     assert np.abs(track["mine"] - track["lockstep"]).max() > 1e-4
+
+
+def test_detach_splits_the_shared_link_and_nodes_and_keeps_everything_where_it_was():
+    """line-6, 2-3 detached mid-gait: one link more (the shared one split in two, each of
+    its own module's mass), two nodes more, the same total mass, every body where it was,
+    and faces that no longer name each other; an uncut world is built as before."""
+    client = connect()
+    try:
+        shape = resolve_shape("line-6")
+        w = World(client, shape, P)
+        phases = np.array([math.pi * (c % 2) for _, c in shape.cells])
+        for k in range(20):
+            w.set_setpoints(setpoints(P.omega * k * P.tick, phases, 1, P.max_extension))
+            w.step(P.steps_per_tick)
+        links, nodes = len(w.link_keys), len(w.node_keys)
+        assert (w.neighbours() == shape.neighbours).all()
+        poses = {k: pb.getBasePositionAndOrientation(b, physicsClientId=client) for k, b in w.bodies.items()}
+        w.detach(2, 3)
+        assert (len(w.link_keys), len(w.node_keys)) == (links + 1, nodes + 2)
+        total = sum(pb.getDynamicsInfo(b, li, physicsClientId=client)[0] for b in w.bodies.values()
+                    for li in range(-1, 4))
+        assert total == pytest.approx(shape.n * P.module_mass)
+        for key, body in w.bodies.items():
+            pos, orn = pb.getBasePositionAndOrientation(body, physicsClientId=client)
+            np.testing.assert_allclose(pos, poses[key if key in poses else key[:3]][0], atol=1e-9)
+        nb = w.neighbours()
+        assert 3 not in nb[2] and 2 not in nb[3] and 1 in nb[2] and 4 in nb[3]
+        with pytest.raises(ValueError, match="not attached"):
+            w.detach(2, 3)
+        w.step(P.steps_per_tick)  # it goes on
+    finally:
+        disconnect(client)
+
+
+@pytest.mark.parametrize("args, what", [
+    (["--event", "detach:0-2@5"], "not adjacent"),
+    (["--event", "detach:0-1@-1"], "≥ 0"),
+    (["--event", "detach:0-9@5"], "not in 0..5"),
+    (["--event", "detach:0-1@5", "--event", "detach:1-0@7"], "only once"),
+    (["--event", "merge:0-1@5"], "expected detach"),
+])
+def test_bad_events_exit_2_before_anything_runs(tmp_path, args, what):
+    r = runner.invoke(app, ["run", "--shape", "line-6", "--out", str(tmp_path / "x"), *args])
+    assert r.exit_code == 2 and what in r.output, r.output
+    assert not (tmp_path / "x").exists()
+
+
+@pytest.mark.e2e
+def test_a_line_cut_in_two_walks_on_as_two_coordinated_robots(tmp_path):
+    """The issue's run: line-6 toward an east light, 2-3 detached at 15 s. Both parts walk on
+    east at one module's speed, each with its phases coordinated; the summary has the
+    detach and the final faces; the in-process engine walks the same path (1e-6)."""
+    from orchestrator.config import consensus_config, run_config
+    from orchestrator.engines.inprocess import run_in_process
+
+    args = ["--shape", "line-6", "--light", "east", "--event", "detach:2-3@15", "--cycles", 3]
+    s = amorph_run(tmp_path / "proc", *args, "--no-pictures")
+    assert s["topology_events"] == [{"t": 15.0, "kind": "detach", "modules": [2, 3]}]
+    faces = {m["id"]: m["faces"] for m in s["modules"]}
+    assert faces[2]["1"] is None and faces[3]["2"] is None and faces[2]["2"] == 1 and faces[3]["1"] == 4
+    assert [p["modules"] for p in s["parts"]] == [[0, 1, 2], [3, 4, 5]]
+    for p in s["parts"]:
+        assert p["direction"] == 1 and p["phase_error_ratio"] < 0.05
+        assert p["speed_pct_body_per_cycle"] > 30  # coordinated robots walk ~37 % a cycle, random ~5
+    rc = run_config(consensus_config("line-6", light="east", direction="adaptive"), cycles=3,
+                    events=["detach:2-3@15"])
+    mine = run_in_process(rc, tmp_path / "mine").to_dict()
+    assert mine["parts"] == s["parts"] and mine["topology_events"] == s["topology_events"]
+    track = [np.loadtxt(tmp_path / who / "trajectory.csv", delimiter=",", skiprows=1) for who in ("mine", "proc")]
+    np.testing.assert_allclose(track[0], track[1], atol=1e-6, rtol=0)

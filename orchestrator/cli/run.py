@@ -39,6 +39,7 @@ def run(
     phases: Annotated[Phases, typer.Option(help="coordinated: Alg. 1; synchronized: all φ = 0; random: fixed random φ (no coordination).")] = Phases.coordinated,
     arrive_at: Annotated[float, typer.Option(min=0.0, max=1.0, help="A point light is reached when the robot's best reading is this: the modules rest (actuators retracted) and walk again once it falls two grid steps (0.1) below. 0: never rest. A far light is never reached.")] = DEFAULT_ARRIVE_AT,
     fault: FaultOpt = None,
+    event: Annotated[Optional[list[str]], typer.Option("--event", help="Topology event, repeatable: detach:A-B@T opens the connector between adjacent modules A and B at T sim seconds; the robot goes on as its parts (they do not latch again).")] = None,
     alpha: AlphaOpt = None,
     seed: SeedOpt = 0,
     outlier_margin: MarginOpt = DEFAULT_MARGIN,
@@ -62,7 +63,7 @@ def run(
         cc = api.consensus_config(shape, mode.value, light, fault or (), alpha, seed, outlier_margin,
                                   direction.value, phase_rule.value)
         rc = api.run_config(cc, cycles, warmup, phases.value, friction, params, gui, light_path,
-                            None if arrive_at == 0 else arrive_at)
+                            None if arrive_at == 0 else arrive_at, event or ())
     if gui and not os.environ.get("DISPLAY"):
         raise bad_input("--gui needs a display (DISPLAY is not set)")
     if engine is RunEngine.inprocess:

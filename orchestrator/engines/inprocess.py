@@ -49,12 +49,14 @@ def run_in_process(cfg: RunConfig, out: Path | None = None, on_progress=None) ->
     try:
         world = World(client, shape, P)
         world.step(int(round(SETTLE / P.dt)))
-        task = PhysicsTask(world, cc.light, P)
+        task = PhysicsTask(world, cc.light, P, events=cfg.events)
         wall0 = time.perf_counter()
         ticks, live = cfg.ticks, set(range(n))
         while task.tick < ticks:
             now = task.time
             now_clock, ahead = task.asks(ticks)
+            for m in sorted(task.changed()):  # faces first, as the bridge tells them
+                bus.send(m, "faces", task.faces(m), now)
             if now_clock is not None:
                 bus.broadcast("sense", task.sense(), now)
                 bus.broadcast("clock", now_clock, now)
@@ -62,7 +64,10 @@ def run_in_process(cfg: RunConfig, out: Path | None = None, on_progress=None) ->
             if ahead is not None:
                 bus.broadcast("sense", task.sense(), now)
                 bus.broadcast("clock", ahead, now)
+            done = len(task.topology_events)
             task.step(acts, live, ticks)
+            for e in task.topology_events[done:]:
+                judge.detach(*e["modules"])
             judge.update(obs)
             if on_progress:
                 x, y = world.centroid(task.node_xy())

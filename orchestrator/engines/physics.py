@@ -57,6 +57,7 @@ def run_robot(cfg: RunConfig, opts: ProcessOptions, out: Path, on_progress=None)
         t0 = time.monotonic()
         last = None
         pending = list(cc.process_faults)  # in the order they fall due
+        topology = list(cfg.events)  # the physics carries them out; the judge follows
         restart_cmd = restarter(launch, cc)
         log: list[Carried] = []
         while True:
@@ -71,6 +72,8 @@ def run_robot(cfg: RunConfig, opts: ProcessOptions, out: Path, on_progress=None)
             while pending and last is not None and last.time >= pending[0].at and not last.done:
                 # process faults fall due on the sim clock
                 carry_out(pending.pop(0), host, judge, restart_cmd, log, round(last.time, 4))
+            while topology and last is not None and last.time >= topology[0].at:
+                judge.detach(*topology.pop(0).modules)
             host.check_children()
             if on_progress and last is not None:
                 on_progress(last, host.obs, judge)
@@ -101,4 +104,6 @@ def _bridge_command(cfg: RunConfig, host: Host, out: Path) -> list[str]:
         cmd += ["--params", str(cfg.params_file)]
     if cfg.gui:
         cmd.append("--gui")
+    for e in cfg.events:
+        cmd.append(f"--event={e.spec()}")
     return cmd

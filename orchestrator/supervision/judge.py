@@ -62,7 +62,7 @@ class Judge:
         self.cfg = config
         self.until = until
         self.sync = config.mode == "sync"
-        self.nb = config.shape.neighbours
+        self.nb = np.array(config.shape.neighbours)
         self.agree_iter: float | None = None
         self.phase_iter: float | None = None
         self.ratio: float | None = None
@@ -73,6 +73,12 @@ class Judge:
         self._rephase = False  # … and the return of ε below 5 % is not counted yet
         self.reagreement: list[float] = []  # updates from each fault to agreement again
         self.rephase: list[float] = []  # … and to ε < 5 % again
+
+    def detach(self, a: int, b: int) -> None:
+        """Modules ``a`` and ``b`` no longer touch: their edge leaves ε and agreement is
+        judged per part."""
+        self.nb[a][self.nb[a] == b] = -1
+        self.nb[b][self.nb[b] == a] = -1
 
     def rearm(self, obs: Observation) -> None:
         """Judge afresh from now on (after a fault); rounds before now are let go."""
