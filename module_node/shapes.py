@@ -253,3 +253,22 @@ def resolve_shape(spec: str) -> Shape:
         return parse_shape(text, path.stem, source=spec)  # named as the file, errors cite its path
     names = ", ".join(list(BUILTIN_TEXT) + list(_PARAMETRIC))
     raise ShapeError(f"no built-in shape of that name and no such file (built-ins: {names})", spec)
+
+
+def components(neighbours: np.ndarray, live: set[int]) -> list[list[int]]:
+    """Connected components of the live modules (edges between live modules only)."""
+    seen, out = set(), []
+    for start in sorted(live):
+        if start in seen:
+            continue
+        comp, stack = [], [start]
+        seen.add(start)
+        while stack:
+            i = stack.pop()
+            comp.append(i)
+            for j in neighbours[i]:
+                if j >= 0 and int(j) in live and int(j) not in seen:
+                    seen.add(int(j))
+                    stack.append(int(j))
+        out.append(sorted(comp))
+    return out

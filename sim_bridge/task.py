@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from module_node.sensing import Light, LightPath, face_readings
+from module_node.shapes import components
 from module_node.wire.messages import ActMsg, ClockMsg, FacesMsg, SenseMsg
 from sim_bridge.params import BodyParams
 from sim_bridge.world import World
@@ -185,21 +186,7 @@ class PhysicsTask:
     def part_tracks(self) -> list[dict]:
         """The robots at the end (modules joined by closed connectors), each with its
         centroid (t, x, y) at every recorded frame."""
-        nb = self.world.neighbours()
-        seen, parts = set(), []
-        for start in range(self.n):
-            if start in seen:
-                continue
-            comp, todo = [], [start]
-            seen.add(start)
-            while todo:
-                m = todo.pop()
-                comp.append(m)
-                for j in nb[m]:
-                    if j >= 0 and j not in seen:
-                        seen.add(int(j))
-                        todo.append(int(j))
-            parts.append(sorted(comp))
+        parts = components(self.world.neighbours(), set(range(self.n)))
         rows: dict[float, list] = {}
         for t, m, x, y, _ in self._rows:
             rows.setdefault(t, []).append((m, x, y))

@@ -25,7 +25,7 @@ from module_node.link import LinkFaults
 from module_node.shapes import Shape, resolve_shape
 from module_node.transport import DEFAULT_LEASE_MS
 from orchestrator.output import write_json
-from orchestrator.supervision.judge import components
+from module_node.shapes import components
 
 PERIOD = 0.05  # a module's update period: one "tick" of link delay
 # How fast a neighbour must notice a dead or a hung module. By construction: zenoh drops a

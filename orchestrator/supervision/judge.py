@@ -8,6 +8,7 @@ import numpy as np
 
 from module_node.core import desired_offsets, phase_error
 from module_node.core.phase import TARGET_RATIO
+from module_node.shapes import components
 from module_node.wire.messages import StateMsg
 
 
@@ -28,25 +29,6 @@ class Observation:
             self.latest[msg.module] = msg
         if sync:
             self.rounds.setdefault(msg.seq, {})[msg.module] = msg
-
-
-def components(neighbours: np.ndarray, live: set[int]) -> list[list[int]]:
-    """Connected components of the live modules (edges between live modules only)."""
-    seen, out = set(), []
-    for start in sorted(live):
-        if start in seen:
-            continue
-        comp, stack = [], [start]
-        seen.add(start)
-        while stack:
-            i = stack.pop()
-            comp.append(i)
-            for j in neighbours[i]:
-                if j >= 0 and int(j) in live and int(j) not in seen:
-                    seen.add(int(j))
-                    stack.append(int(j))
-        out.append(sorted(comp))
-    return out
 
 
 class Judge:
