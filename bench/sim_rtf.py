@@ -1,7 +1,7 @@
 """Benchmark: the bridge's real-time factor with live module processes (see
 orchestrator/benchmarks/sim.py).
 
-    .venv/bin/python -m bench.sim_rtf [--sizes 1,4,16,64] [--cycles 1] [--repeats 3]
+    .venv/bin/python -m bench.sim_rtf [--sizes 1,4,16,64] [--cycles 1] [--repeats 3] [--pipelined]
 """
 from orchestrator.benchmarks.sim import main
 

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Annotated
 
 import typer
 
@@ -41,11 +42,12 @@ def bench_fleet(out: OutOpt, quick: QuickOpt = False):
 
 
 @bench_app.command("sim")
-def bench_sim(out: OutOpt, quick: QuickOpt = False):
+def bench_sim(out: OutOpt, quick: QuickOpt = False,
+              pipelined: Annotated[bool, typer.Option(help="Also run each robot with pipelined control steps (the modules answer one step ahead), alternating with lockstep.")] = False):
     """The bridge's real-time factor in lockstep with live module processes."""
     from orchestrator.benchmarks.sim import measure
 
-    _bench(out, "sim", measure((1,), 1, 1) if quick else measure())
+    _bench(out, "sim", measure((1,), 1, 1, pipelined) if quick else measure(pipelined=pipelined))
 
 
 @bench_app.command("consensus")
