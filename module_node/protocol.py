@@ -209,6 +209,7 @@ class ModuleProtocol:
         for f in config.faults:
             self._set_fault(f)
         self.raw: tuple[float, ...] | None = None
+        self._raw_tick = -1  # the control step the readings are for (−1: any)
         self.reading: Reading | None = None  # what the last round (or the start) perceived
         self._face = 0  # the brightest face it saw (before any fault): face hysteresis keeps it
         self.state = None  # DirectionState, batch of one; None until started
@@ -238,7 +239,7 @@ class ModuleProtocol:
             elif topic == "sense":
                 msg = SenseMsg.from_wire(payload)
                 self._mine(msg.module, "sense")
-                self.raw = msg.readings
+                self.raw, self._raw_tick = msg.readings, msg.tick
             elif topic == "faces":
                 msg = FacesMsg.from_wire(payload)
                 self._mine(msg.module, "faces")
@@ -494,6 +495,8 @@ class ModuleProtocol:
         tick = self._tick
         if tick is None:
             return
+        if 0 <= self._raw_tick < tick.tick:
+            return  # this step's readings are still on their way: they come with its clock
         if self.state is None:
             if not self._can_start():
                 return

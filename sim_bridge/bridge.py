@@ -119,13 +119,16 @@ class Bridge:
                 self.dropped += 1
 
     # ---- outputs ------------------------------------------------------------------------
-    def publish_world(self, faces: bool) -> None:
-        """Every module's sensor readings (and its faces, if asked or if it just (re)started)."""
+    def publish_world(self, faces: bool, clock: bytes | None = None) -> None:
+        """Every module's sensor readings (and its faces, if asked or if it just (re)started),
+        then ``clock``, the control step they are for (None: readings only, before the start)."""
         due, self._faces_due = self._faces_due, set()
-        for i, wire in enumerate(self.task.sense()):
+        for i, wire in enumerate(self.task.sense(clock)):
             if faces or i in due:
                 self.pub_faces[i].put(self.task.faces(i))
             self.pub_sense[i].put(wire)
+        if clock is not None:
+            self.pub_clock.put(clock)
 
     def _status(self, ticks: int, done: bool) -> None:
         x, y = self.task.world.centroid(self.task.node_xy())
@@ -152,8 +155,7 @@ class Bridge:
             k = task.tick
             now_clock, ahead = task.asks(ticks)
             if now_clock is not None:
-                self.publish_world(faces=k == 0)
-                self.pub_clock.put(now_clock)
+                self.publish_world(k == 0, now_clock)
             deadline = time.monotonic() + self.cfg.deadline
             t_wait = time.monotonic()
             while True:  # lockstep: every live module's setpoints for this step
@@ -166,8 +168,7 @@ class Bridge:
             wait_s += time.monotonic() - t_wait
             acts = dict(self.acts)  # this step's; the modules answer the next one meanwhile
             if ahead is not None:
-                self.publish_world(faces=False)
-                self.pub_clock.put(ahead)
+                self.publish_world(False, ahead)
             task.step(acts, {m for m in self.alive if m < self.n}, ticks)
             self._faces_due |= task.changed()  # told with the next sensors
             self._status(ticks, False)  # once per step: process faults fall due on this clock

@@ -82,11 +82,13 @@ class PhysicsTask:
             self.topology_events.append({"t": round(self.time, 6), "kind": e.kind, "modules": list(e.modules)})
             self._changed.update(e.modules)
 
-    def sense(self) -> list[bytes]:
-        """Every module's per-face readings from its actual faces."""
+    def sense(self, clock: bytes | None = None) -> list[bytes]:
+        """Every module's per-face readings from its actual faces, marked for the control step
+        of ``clock`` (the clock message they go out with; None: no step)."""
         centres, normals = self.world.faces(self.node_xy())
         readings = np.clip(face_readings(self.light.at(self.time), centres, normals), 0.0, 1.0)
-        return [SenseMsg(i, tuple(float(x) for x in readings[i])).to_wire() for i in range(self.n)]
+        tick = -1 if clock is None else ClockMsg.from_wire(clock).tick
+        return [SenseMsg(i, tuple(float(x) for x in readings[i]), tick).to_wire() for i in range(self.n)]
 
     def step_ticks(self, total: int) -> int:
         """Ticks in the control step that starts now, of a run of ``total`` ticks."""

@@ -218,6 +218,32 @@ def test_clocked_round_then_setpoints_for_every_tick_of_the_step():
     assert act.tick == 4 and act.direction == 4 and len(act.setpoints) == 32
 
 
+def test_a_clocked_step_waits_for_the_readings_that_go_with_its_clock():
+    """Readings marked for tick 0 are held when the clock of tick 4 arrives first (messages on
+    two keys can cross): no round until tick 4's readings are in, and the round uses them."""
+    p = module(clocked=True)
+    alive(p, 0, 2)
+    p.receive("sense", SenseMsg(1, BRIGHT_EAST, 0).to_wire(), 0.0)
+    p.receive("clock", ClockMsg(0, 0.0, 4, 0.05).to_wire(), 0.0)
+    p.advance(0.0)
+    assert published(p, "act")[0].tick == 0
+    p.receive("state", state(0, 0), 0.1, sender=0)
+    p.receive("state", state(2, 0), 0.1, sender=2)
+    p.receive("clock", ClockMsg(4, 0.2, 4, 0.05).to_wire(), 0.2)
+    p.advance(0.2)
+    assert published(p, "act") == [] and p.seq == 0  # tick 4's readings are not in yet
+    p.receive("sense", SenseMsg(1, (0.1, 0.9, 0.2, 0.2), 4).to_wire(), 0.21)  # now the light is west
+    p.advance(0.21)
+    (act,) = published(p, "act")
+    assert act.tick == 4 and p.seq == 1 and p.reading.confidence[0] == pytest.approx(0.9)
+    p.receive("sense", SenseMsg(1, BRIGHT_EAST).to_wire(), 0.3)  # unmarked readings: any step
+    p.receive("clock", ClockMsg(8, 0.4, 4, 0.05).to_wire(), 0.4)
+    p.receive("state", state(0, 1), 0.4, sender=0)
+    p.receive("state", state(2, 1), 0.4, sender=2)
+    p.advance(0.4)
+    assert published(p, "act")[0].tick == 8
+
+
 def test_initial_phase_schemes():
     assert module(phases="synchronized").phase == 0.0
     p = module(phases="random", seed=3)

@@ -213,16 +213,20 @@ class StateMsg(Message):
 
 @dataclass(frozen=True)
 class SenseMsg(Message):
-    """Raw per-face sensor readings (faces in slot order east, west, north, south)."""
+    """Raw per-face sensor readings (faces in slot order east, west, north, south). ``tick``:
+    the clock tick whose control step they are for (the physics sends them with that
+    ``ClockMsg``); −1 (the default) for readings that go with no particular step."""
 
     TYPE: ClassVar[str] = "sense"
     module: int
     readings: tuple[float, float, float, float]
+    tick: int = -1
 
     @classmethod
     def _check(cls, d):
         return dict(module=_num(d["module"], "module", **_ID),
-                    readings=_vec(d["readings"], "readings", 4, lo=0.0, hi=1.0))
+                    readings=_vec(d["readings"], "readings", 4, lo=0.0, hi=1.0),
+                    tick=_num(d["tick"], "tick", lo=-1, hi=_SEQ["hi"], integer=True))
 
 
 @dataclass(frozen=True)

@@ -58,11 +58,11 @@ def run_in_process(cfg: RunConfig, out: Path | None = None, on_progress=None) ->
             for m in sorted(task.changed()):  # faces first, as the bridge tells them
                 bus.send(m, "faces", task.faces(m), now)
             if now_clock is not None:
-                bus.broadcast("sense", task.sense(), now)
+                bus.broadcast("sense", task.sense(now_clock), now)
                 bus.broadcast("clock", now_clock, now)
             acts = dict(bus.acts)  # this step's (pipelined: the modules answer the next one now)
             if ahead is not None:
-                bus.broadcast("sense", task.sense(), now)
+                bus.broadcast("sense", task.sense(ahead), now)
                 bus.broadcast("clock", ahead, now)
             done = len(task.topology_events)
             task.step(acts, live, ticks)
