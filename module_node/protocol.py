@@ -239,6 +239,8 @@ class ModuleProtocol:
             elif topic == "sense":
                 msg = SenseMsg.from_wire(payload)
                 self._mine(msg.module, "sense")
+                if msg.faces is not None:  # a connector opened: the faces come with the readings
+                    self.set_faces(msg.faces)
                 self.raw, self._raw_tick = msg.readings, msg.tick
             elif topic == "faces":
                 msg = FacesMsg.from_wire(payload)

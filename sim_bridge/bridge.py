@@ -169,8 +169,7 @@ class Bridge:
             acts = dict(self.acts)  # this step's; the modules answer the next one meanwhile
             if ahead is not None:
                 self.publish_world(False, ahead)
-            task.step(acts, {m for m in self.alive if m < self.n}, ticks)
-            self._faces_due |= task.changed()  # told with the next sensors
+            task.step(acts, {m for m in self.alive if m < self.n}, ticks)  # faces that change go with the next readings
             self._status(ticks, False)  # once per step: process faults fall due on this clock
         sim = task.write(self.cfg.out, wall_seconds=time.monotonic() - wall0, wait_seconds=wait_s,
                          dropped_messages=self.dropped)

@@ -69,11 +69,6 @@ class PhysicsTask:
         """What module ``module`` touches now (a detached neighbour no longer)."""
         return FacesMsg(module, tuple(int(f) for f in self.world.neighbours()[module])).to_wire()
 
-    def changed(self) -> set[int]:
-        """The modules whose faces changed since the last call (tell them again)."""
-        out, self._changed = self._changed, set()
-        return out
-
     def _topology(self) -> None:
         """Carry out the events that have fallen due (before the tick at :attr:`time`)."""
         while self.pending and self.pending[0].at <= self.time + 1e-9:
@@ -84,11 +79,16 @@ class PhysicsTask:
 
     def sense(self, clock: bytes | None = None) -> list[bytes]:
         """Every module's per-face readings from its actual faces, marked for the control step
-        of ``clock`` (the clock message they go out with; None: no step)."""
+        of ``clock`` (the clock message they go out with; None: no step), with the faces of a
+        module whose faces changed since it was last told."""
         centres, normals = self.world.faces(self.node_xy())
         readings = np.clip(face_readings(self.light.at(self.time), centres, normals), 0.0, 1.0)
         tick = -1 if clock is None else ClockMsg.from_wire(clock).tick
-        return [SenseMsg(i, tuple(float(x) for x in readings[i]), tick).to_wire() for i in range(self.n)]
+        changed, self._changed = self._changed, set()
+        nb = self.world.neighbours()
+        return [SenseMsg(i, tuple(float(x) for x in readings[i]), tick,
+                         tuple(int(f) for f in nb[i]) if i in changed else None).to_wire()
+                for i in range(self.n)]
 
     def step_ticks(self, total: int) -> int:
         """Ticks in the control step that starts now, of a run of ``total`` ticks."""

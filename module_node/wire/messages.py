@@ -215,18 +215,24 @@ class StateMsg(Message):
 class SenseMsg(Message):
     """Raw per-face sensor readings (faces in slot order east, west, north, south). ``tick``:
     the clock tick whose control step they are for (the physics sends them with that
-    ``ClockMsg``); −1 (the default) for readings that go with no particular step."""
+    ``ClockMsg``); −1 (the default) for readings that go with no particular step. ``faces``:
+    what the module touches now, when that changed (a connector opened) — in the same message
+    as the readings, so that no step is computed with one and not the other; None (the
+    default) when unchanged."""
 
     TYPE: ClassVar[str] = "sense"
     module: int
     readings: tuple[float, float, float, float]
     tick: int = -1
+    faces: tuple[int, int, int, int] | None = None
 
     @classmethod
     def _check(cls, d):
+        faces = d["faces"]
         return dict(module=_num(d["module"], "module", **_ID),
                     readings=_vec(d["readings"], "readings", 4, lo=0.0, hi=1.0),
-                    tick=_num(d["tick"], "tick", lo=-1, hi=_SEQ["hi"], integer=True))
+                    tick=_num(d["tick"], "tick", lo=-1, hi=_SEQ["hi"], integer=True),
+                    faces=None if faces is None else _vec(faces, "faces", 4, lo=-1, hi=1_000_000, integer=True))
 
 
 @dataclass(frozen=True)

@@ -55,8 +55,6 @@ def run_in_process(cfg: RunConfig, out: Path | None = None, on_progress=None) ->
         while task.tick < ticks:
             now = task.time
             now_clock, ahead = task.asks(ticks)
-            for m in sorted(task.changed()):  # faces first, as the bridge tells them
-                bus.send(m, "faces", task.faces(m), now)
             if now_clock is not None:
                 bus.broadcast("sense", task.sense(now_clock), now)
                 bus.broadcast("clock", now_clock, now)
