@@ -430,7 +430,7 @@ class ModuleProtocol:
             lag = None
             if self.estimate is not None:
                 lags = self._arrival_lags(msgs) if lags is None else lags
-                lag = np.array([[lags.get(nid, 0.0) if nid in msgs else 0.0 for nid in self.faces]])
+                lag = np.array([[lags.get(nid, 0.0) for nid in self.faces]])
             new, self.estimate = phase_step(
                 self.cfg.phase_rule, np.array([self.phase]), nb["phase"], desired_offsets(self.walking),
                 offers.present, self.cfg.alpha, phi_prev=np.array([self.phase_prev]),

@@ -68,7 +68,7 @@ class Shape:
 
     def faces(self, i: int) -> dict[int, int | None]:
         """{face 1-4: neighbour id or None} of module i."""
-        return {s + 1: (int(j) if j >= 0 else None) for s, j in enumerate(self.neighbours[i])}
+        return face_map(self.neighbours[i])
 
     def distances(self, source: int) -> np.ndarray:
         """Hop distances from ``source`` (BFS over shared edges)."""
@@ -253,6 +253,21 @@ def resolve_shape(spec: str) -> Shape:
         return parse_shape(text, path.stem, source=spec)  # named as the file, errors cite its path
     names = ", ".join(list(BUILTIN_TEXT) + list(_PARAMETRIC))
     raise ShapeError(f"no built-in shape of that name and no such file (built-ins: {names})", spec)
+
+
+def face_map(row) -> dict[int, int | None]:
+    """{face 1-4: neighbour id or None} of one row of a neighbours array (−1: free)."""
+    return {s + 1: (int(j) if j >= 0 else None) for s, j in enumerate(row)}
+
+
+def detached(neighbours: np.ndarray, pairs) -> np.ndarray:
+    """A copy of ``neighbours`` (N, 4) in which each pair (a, b) of ``pairs`` no longer
+    touches: b leaves a's row and a leaves b's."""
+    nb = np.array(neighbours, dtype=np.int64)
+    for a, b in pairs:
+        nb[a][nb[a] == b] = -1
+        nb[b][nb[b] == a] = -1
+    return nb
 
 
 def components(neighbours: np.ndarray, live: set[int]) -> list[list[int]]:

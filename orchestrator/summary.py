@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from module_node.core.compass import FACE_VECTORS
-from module_node.shapes import Shape
+from module_node.shapes import Shape, face_map
 from orchestrator.output import write_json
 
 
@@ -306,8 +306,7 @@ def with_crawl(summary: Summary, cfg, sim: dict) -> Summary:
     final_faces = sim.get("faces")
     modules = summary.modules
     if final_faces is not None:  # whom each module touches at the end
-        modules = [replace(m, faces={s + 1: (int(j) if j >= 0 else None) for s, j in enumerate(final_faces[m.id])})
-                   for m in modules]
+        modules = [replace(m, faces=face_map(final_faces[m.id])) for m in modules]
     crawl = CrawlReport(
         cycles=cfg.cycles, warmup_cycles=cfg.warmup, phases=cfg.phases,
         friction=body.ground_friction, travel_direction=direction,
@@ -326,7 +325,18 @@ def parts_report(parts: list[dict], modules: list[ModuleRecord], cfg, body) -> l
     agree), its speed over the measured cycles along it (% of a body length per cycle, from
     its centroid) and its phase error ε/ε(0) over its own joints (each module's offsets from
     the direction it walks at the end)."""
-    from module_node.core import desired_offsets
+    from module_node.core import desired_offsets, phase_error
+
+    nb = np.array([[-1 if j is None else j for _, j in sorted(m.faces.items())] for m in modules])
+    offsets = desired_offsets([m.final.direction or 0 for m in modules])
+
+    def error(which: str, part: list[int]) -> float:
+        """ε over the part's joints whose two ends both have a ``which`` phase."""
+        phi = np.array([getattr(m, which).phase for m in modules], dtype=float)  # None: NaN
+        known = ~np.isnan(phi)
+        inside = np.isin(np.arange(len(modules)), part)
+        on = (nb >= 0) & (known & inside)[:, None] & known[np.where(nb >= 0, nb, 0)]
+        return float(phase_error(np.nan_to_num(phi), np.where(on, nb, -1), offsets))
 
     out = []
     for p in parts:
@@ -336,20 +346,7 @@ def parts_report(parts: list[dict], modules: list[ModuleRecord], cfg, body) -> l
         speed = None
         if d is not None and len(p["centroids"]) > 1:
             speed = crawl_metrics(p["centroids"], d, cfg.cycles, cfg.warmup, body)["speed_pct_body_per_cycle"]
-        e0 = e = 0.0
-        for i in mine:
-            for k, j in modules[i].faces.items():
-                if j is None:
-                    continue
-                off = float(desired_offsets(modules[i].final.direction or 0)[0, k - 1])
-                for acc, which in ((0, "initial"), (1, "final")):
-                    a, b = getattr(modules[i], which).phase, getattr(modules[j], which).phase
-                    if a is None or b is None:
-                        continue
-                    if acc == 0:
-                        e0 += abs(b - a - off)
-                    else:
-                        e += abs(b - a - off)
+        e0, e = error("initial", mine), error("final", mine)
         out.append({"modules": mine, "direction": d, "speed_pct_body_per_cycle": speed,
                     "phase_error_ratio": (e / e0) if e0 > 0 else (0.0 if d is not None else None)})
     return out

@@ -18,7 +18,7 @@ import numpy as np
 import pybullet as pb
 
 from module_node.core.gait import ACTUATORS
-from module_node.shapes import Shape
+from module_node.shapes import Shape, detached
 from sim_bridge.params import BodyParams
 
 GROUND_GROUP, ROBOT_GROUP = 2, 1
@@ -69,13 +69,9 @@ class World:
         return b in self.shape.neighbours[a] and frozenset((a, b)) not in self.cut
 
     def neighbours(self) -> np.ndarray:
-        """(N, 4) the module attached on each face (slot order), −1 where none is."""
-        nb = np.array(self.shape.neighbours, dtype=np.int64)
-        for pair in self.cut:
-            a, b = sorted(pair)
-            nb[a][nb[a] == b] = -1
-            nb[b][nb[b] == a] = -1
-        return nb
+        """(N, 4) the module attached on each face (slot order), −1 where none is (read
+        only: it changes only when a connector opens)."""
+        return self._neighbours
 
     def detach(self, a: int, b: int) -> None:
         """Open the connector between adjacent modules ``a`` and ``b`` now: the world is
@@ -129,6 +125,8 @@ class World:
     # ---- building -----------------------------------------------------------------------
     def _build(self) -> None:
         c, P = self.c, self.p
+        self._neighbours = detached(self.shape.neighbours, [tuple(p) for p in self.cut])
+        self._neighbours.setflags(write=False)
         pb.resetSimulation(physicsClientId=c)
         pb.setGravity(0, 0, -P.gravity, physicsClientId=c)
         pb.setPhysicsEngineParameter(fixedTimeStep=P.dt, numSolverIterations=P.solver_iterations,

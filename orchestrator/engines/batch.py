@@ -227,7 +227,7 @@ class PhaseRun:
         self.alive = np.ones(fleet.modules, bool)
         self.frozen = np.zeros(fleet.modules, bool)  # never updates itself (a faulty module)
         self.lie = None  # fn(run) -> {field: value}: what the frozen modules publish instead
-        self.held = {k: self.published(k)[self.j] for k in self.fields}
+        self.held: dict[str, np.ndarray] = {}  # filled once messages can be lost or lie (iterate)
         self.valid = self.nb >= 0  # something is held of that face
         self._was_direct = True
 
@@ -330,14 +330,13 @@ class PhaseRun:
     def errors(self, without: np.ndarray | None = None) -> np.ndarray:
         """ε per robot over the links between live modules, with the phases they publish
         (``without``: a mask (M,) of modules whose links are left out)."""
-        phi = self.published("phase")
-        if without is None and self.alive.all():
-            return self.fleet.per_robot_sum(module_errors(phi, self.nb, self.offsets))
-        on = (self.nb >= 0) & self.alive[:, None] & self.alive[self.j]
-        if without is not None:
-            on &= ~without[:, None] & ~without[self.j]
-        diff = phi[self.j] - phi[:, None] - self.offsets
-        return self.fleet.per_robot_sum(np.abs(np.where(on, diff, 0.0)).sum(axis=1))
+        nb = self.nb
+        if without is not None or not self.alive.all():
+            on = (nb >= 0) & self.alive[:, None] & self.alive[self.j]
+            if without is not None:
+                on &= ~without[:, None] & ~without[self.j]
+            nb = np.where(on, nb, -1)
+        return self.fleet.per_robot_sum(module_errors(self.published("phase"), nb, self.offsets))
 
 
 def run_phase(fleet: Fleet, phase0: np.ndarray, direction: np.ndarray, alpha: np.ndarray,

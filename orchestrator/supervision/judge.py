@@ -8,7 +8,7 @@ import numpy as np
 
 from module_node.core import desired_offsets, phase_error
 from module_node.core.phase import TARGET_RATIO
-from module_node.shapes import components
+from module_node.shapes import components, detached
 from module_node.wire.messages import StateMsg
 
 
@@ -44,7 +44,7 @@ class Judge:
         self.cfg = config
         self.until = until
         self.sync = config.mode == "sync"
-        self.nb = np.array(config.shape.neighbours)
+        self.nb = config.shape.neighbours
         self.agree_iter: float | None = None
         self.phase_iter: float | None = None
         self.ratio: float | None = None
@@ -59,8 +59,7 @@ class Judge:
     def detach(self, a: int, b: int) -> None:
         """Modules ``a`` and ``b`` no longer touch: their edge leaves ε and agreement is
         judged per part."""
-        self.nb[a][self.nb[a] == b] = -1
-        self.nb[b][self.nb[b] == a] = -1
+        self.nb = detached(self.nb, [(a, b)])
 
     def rearm(self, obs: Observation) -> None:
         """Judge afresh from now on (after a fault); rounds before now are let go."""
