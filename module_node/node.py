@@ -29,6 +29,7 @@ from module_node.wire.keys import Keys
 from module_node.wire.messages import InfoMsg
 
 MAX_IDLE = 0.25  # seconds the loop sleeps at most (it also checks that its parent lives)
+QUERY_TIMEOUT = 2.0  # seconds a neighbour just watched has to answer for its last state
 
 
 @dataclass(frozen=True)
@@ -118,6 +119,19 @@ class ModuleNode:
         self._watched[nid] = [
             self._subscribe(self.keys.state(nid), "state", nid),
             self.session.liveliness().declare_subscriber(self.keys.alive(nid), on_alive, history=True)]
+        self._ask_state(nid)
+
+    def _ask_state(self, nid: int) -> None:
+        """Ask a neighbour just watched for the state it last sent: one that arrives while the
+        robot runs (a latched connector) sent its current round before anyone watched it,
+        and the barrier would otherwise wait for its next republish."""
+        inbox, clock, key = self.inbox, self.clock, self.keys.state(nid)
+
+        def on_reply(reply):
+            if reply.ok is not None:
+                inbox.put(("state", nid, (key, reply.ok.payload.to_bytes()), clock()))
+
+        self.session.get(key, on_reply, timeout=QUERY_TIMEOUT)
 
     def _unwatch(self, nid: int) -> None:
         for decl in self._watched.pop(nid, []):

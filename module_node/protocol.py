@@ -178,10 +178,11 @@ INPUTS = ("state", "sense", "faces", "fault", "clock")
 class _Neighbour:
     """What a module holds of one neighbour."""
 
-    __slots__ = ("id", "alive", "latest", "latest_at", "by_round")
+    __slots__ = ("id", "alive", "latest", "latest_at", "by_round", "since")
 
-    def __init__(self, nid: int):
+    def __init__(self, nid: int, since: float):
         self.id = nid
+        self.since = since  # when it came to touch a face (the driver's time)
         self.alive: bool | None = None  # None: not seen yet
         self.latest: StateMsg | None = None
         self.latest_at = 0.0  # when ``latest`` first arrived (the driver's time)
@@ -239,13 +240,13 @@ class ModuleProtocol:
             elif topic == "sense":
                 msg = SenseMsg.from_wire(payload)
                 self._mine(msg.module, "sense")
-                if msg.faces is not None:  # a connector opened: the faces come with the readings
-                    self.set_faces(msg.faces)
+                if msg.faces is not None:  # a connector opened or latched: the faces come with the readings
+                    self.set_faces(msg.faces, now)
                 self.raw, self._raw_tick = msg.readings, msg.tick
             elif topic == "faces":
                 msg = FacesMsg.from_wire(payload)
                 self._mine(msg.module, "faces")
-                self.set_faces(msg.faces)
+                self.set_faces(msg.faces, now)
             elif topic == "clock":
                 self._tick = ClockMsg.from_wire(payload)
             elif topic == "fault":
@@ -295,8 +296,10 @@ class ModuleProtocol:
             if not up:  # gone: its values are stale from now on
                 nb.latest, nb.by_round = None, {}
 
-    def set_faces(self, faces) -> None:
-        """Which neighbour touches each face (E, W, N, S; −1 free)."""
+    def set_faces(self, faces, now: float | None = None) -> None:
+        """Which neighbour touches each face (E, W, N, S; −1 free), since ``now`` (None: since
+        the start). A neighbour new on a face is waited for, as at the start, until it is
+        seen dead or ``neighbour_grace`` has passed unseen."""
         faces = tuple(int(f) for f in faces)
         if faces == self.faces:
             return
@@ -306,7 +309,7 @@ class ModuleProtocol:
             del self.neighbours[nid]
             self._out.append(Unwatch(nid))
         for nid in sorted(new - old):
-            self.neighbours[nid] = _Neighbour(nid)
+            self.neighbours[nid] = _Neighbour(nid, self.started_at if now is None else now)
             self._out.append(Watch(nid))
         self.faces = faces
 
@@ -375,8 +378,8 @@ class ModuleProtocol:
 
     def _present(self, now: float) -> list[_Neighbour]:
         """Neighbours to wait for and use: alive, or not seen yet within the grace period."""
-        grace = now - self.started_at < self.cfg.neighbour_grace
-        return [nb for nb in self.neighbours.values() if nb.alive or (nb.alive is None and grace)]
+        grace = self.cfg.neighbour_grace
+        return [nb for nb in self.neighbours.values() if nb.alive or (nb.alive is None and now - nb.since < grace)]
 
     def _start(self, now: float) -> None:
         self.state = self.rule.initial(self._perceive(), [self.me], self.cfg.params, self.rng)

@@ -116,9 +116,13 @@ class Shape:
         return "\n".join("".join(row) for row in grid)
 
 
-def parse_shape(text: str, name: str = "<shape>", source: str | None = None) -> Shape:
+def parse_shape(text: str, name: str = "<shape>", source: str | None = None,
+                parts: bool = False) -> Shape:
     """Parse and validate a text grid named ``name``. Raises :class:`ShapeError` with line
     and column in ``source`` (where the text came from; default the name).
+
+    A shape must be connected, unless ``parts``: then each connected part is a robot of its
+    own, and no two parts may touch, not even at a corner (a corner would be a shared node).
 
     Blank lines before the first and after the last row are ignored; trailing spaces are
     ignored; rows may be of different lengths (missing cells are empty).
@@ -142,6 +146,9 @@ def parse_shape(text: str, name: str = "<shape>", source: str | None = None) -> 
     if not cells:
         raise ShapeError("shape is empty: no '#' module in it", where)
     shape = Shape(name, tuple(cells))
+    if parts:
+        _check_parts_apart(shape, where, first)
+        return shape
     reach = shape.distances(0)
     if (reach < 0).any():
         r, c = cells[int(np.flatnonzero(reach < 0)[0])]
@@ -149,6 +156,25 @@ def parse_shape(text: str, name: str = "<shape>", source: str | None = None) -> 
                          f"module at line {first + cells[0][0] + 1}, column {cells[0][1] + 1}",
                          where, first + r + 1, c + 1)
     return shape
+
+
+def _check_parts_apart(shape: Shape, where: str, first: int) -> None:
+    part = part_index(shape.neighbours)
+    index = {rc: i for i, rc in enumerate(shape.cells)}
+    for i, (r, c) in enumerate(shape.cells):
+        for dr, dc in ((1, 1), (1, -1)):
+            j = index.get((r + dr, c + dc))
+            if j is not None and part[j] != part[i]:
+                raise ShapeError("two parts touch at a corner here (they would share a node): leave a "
+                                 "cell free between parts", where, first + r + dr + 1, c + dc + 1)
+
+
+def part_index(neighbours: np.ndarray) -> np.ndarray:
+    """(N,) the part (connected component) of every module, numbered by their smallest id."""
+    out = np.zeros(len(neighbours), dtype=np.int64)
+    for k, comp in enumerate(components(neighbours, set(range(len(neighbours))))):
+        out[comp] = k
+    return out
 
 
 BUILTIN_TEXT: dict[str, str] = {
@@ -224,8 +250,9 @@ MAX_SQUARE, MAX_MODULES = 100, 10_000
 _PARAM_RE = re.compile(r"^(square|line|random)-(\d+)(?::(\d+))?$")
 
 
-def resolve_shape(spec: str) -> Shape:
-    """A built-in name (``L``, ``square-4``, ``random-30:7`` …) or a path to a shape file."""
+def resolve_shape(spec: str, parts: bool = False) -> Shape:
+    """A built-in name (``L``, ``square-4``, ``random-30:7`` …) or a path to a shape file
+    (``parts``: which may hold several robots, see :func:`parse_shape`)."""
     if spec in BUILTIN_TEXT:
         return parse_shape(BUILTIN_TEXT[spec], spec)
     m = _PARAM_RE.match(spec)
@@ -250,7 +277,7 @@ def resolve_shape(spec: str) -> Shape:
             text = path.read_text(encoding="utf-8")
         except (OSError, UnicodeDecodeError) as exc:
             raise ShapeError(f"cannot read shape file: {exc}", spec) from exc
-        return parse_shape(text, path.stem, source=spec)  # named as the file, errors cite its path
+        return parse_shape(text, path.stem, source=spec, parts=parts)  # named as the file, errors cite its path
     names = ", ".join(list(BUILTIN_TEXT) + list(_PARAMETRIC))
     raise ShapeError(f"no built-in shape of that name and no such file (built-ins: {names})", spec)
 
@@ -267,6 +294,15 @@ def detached(neighbours: np.ndarray, pairs) -> np.ndarray:
     for a, b in pairs:
         nb[a][nb[a] == b] = -1
         nb[b][nb[b] == a] = -1
+    return nb
+
+
+def topology(neighbours: np.ndarray, cut, latches) -> np.ndarray:
+    """A robot's neighbours array (N, 4) after connectors changed: each pair (a, b) of
+    ``cut`` detached, then each latch (a, a's slot, b, b's slot) of ``latches`` joined."""
+    nb = detached(neighbours, cut)
+    for a, sa, b, sb in latches:
+        nb[a, sa], nb[b, sb] = b, a
     return nb
 
 

@@ -210,9 +210,9 @@ class ProcessOptions:
 
 # ---- built from text, as the CLI and scripts give it ---------------------------------------
 
-def shape_of(spec: str) -> Shape:
+def shape_of(spec: str, parts: bool = False) -> Shape:
     try:
-        return resolve_shape(spec)
+        return resolve_shape(spec, parts)
     except ShapeError as exc:
         raise ConfigError(f"--shape {exc}") from None
 
@@ -220,10 +220,11 @@ def shape_of(spec: str) -> Shape:
 def consensus_config(shape: str | Shape, mode: str = "sync", light: str = "east",
                      faults=(), alpha: float | None = None, seed: int = 0,
                      outlier_margin: float = DEFAULT_OUTLIER_MARGIN, direction: str = "paper",
-                     phase_rule: str = "paper") -> ConsensusConfig:
+                     phase_rule: str = "paper", parts: bool = False) -> ConsensusConfig:
     """A :class:`ConsensusConfig` from text: a shape name or file (or a Shape), a light
-    ``X,Y`` or compass name, fault specs. Raises :class:`ConfigError`."""
-    s = shape if isinstance(shape, Shape) else shape_of(shape)
+    ``X,Y`` or compass name, fault specs; ``parts``: the shape may hold several robots.
+    Raises :class:`ConfigError`."""
+    s = shape if isinstance(shape, Shape) else shape_of(shape, parts)
     try:
         lt = parse_light(light)
     except ValueError as exc:

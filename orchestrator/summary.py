@@ -125,8 +125,9 @@ class CrawlReport:
     arrived_s: float | None = None  # sim time every module first rested at the light
     light_distance_m: float | None = None  # nearest module centre to the light, at the end
     direction_history: list[dict] = field(default_factory=list)  # per control step, below
-    topology_events: list[dict] = field(default_factory=list)  # connectors opened: t, kind, modules
+    topology_events: list[dict] = field(default_factory=list)  # connectors opened or latched: t, kind, modules
     parts: list[dict] = field(default_factory=list)  # the robots at the end, see parts_report
+    merges: list[dict] = field(default_factory=list)  # per latching, see PhysicsTask.merge_report
 
 
 _PARTS = {"processes": ProcessReport, "crawl": CrawlReport}
@@ -316,7 +317,7 @@ def with_crawl(summary: Summary, cfg, sim: dict) -> Summary:
         late_ticks=sim["late_ticks"], body=body.to_dict(), arrived_s=arrived_at(history),
         light_distance_m=sim["light_distance_m"], direction_history=history,
         topology_events=sim.get("topology_events", []),
-        parts=parts_report(sim.get("parts", []), modules, cfg, body))
+        parts=parts_report(sim.get("parts", []), modules, cfg, body), merges=sim.get("merges", []))
     return Summary(**{f.name: getattr(summary, f.name) for f in fields(summary)} | {"crawl": crawl, "modules": modules})
 
 

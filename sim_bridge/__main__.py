@@ -35,6 +35,7 @@ def main(argv=None) -> int:
     ap.add_argument("--record-every", type=int, default=10)
     ap.add_argument("--gui", action="store_true", help="open PyBullet's window (needs a display)")
     ap.add_argument("--event", action="append", default=[], help="topology event detach:A-B@T (repeatable)")
+    ap.add_argument("--parts", action="store_true", help="the shape may hold several robots, which latch where they meet")
     args = ap.parse_args(argv)
     try:
         check_robot(args.robot)
@@ -43,7 +44,7 @@ def main(argv=None) -> int:
             if not args.friction > 0:
                 raise ValueError(f"--friction must be > 0, got {args.friction}")
             params = params.with_friction(args.friction)
-        shape = resolve_shape(args.shape)
+        shape = resolve_shape(args.shape, args.parts)
         events = check_events([parse_event(e, shape) for e in args.event], shape)
         cfg = BridgeConfig(robot=args.robot, shape=shape, events=events,
                            zenoh=ZenohOptions(mode="client", connect=tuple(args.connect),

@@ -131,9 +131,7 @@ class Bridge:
             self.pub_clock.put(clock)
 
     def _status(self, ticks: int, done: bool) -> None:
-        x, y = self.task.world.centroid(self.task.node_xy())
-        self.pub_status.put(SimStatusMsg(self.task.tick, ticks, self.task.time, float(x), float(y),
-                                         self.task.late, done).to_wire())
+        self.pub_status.put(self.task.status(ticks, done).to_wire())
 
     # ---- the run ------------------------------------------------------------------------
     def wait_for_start(self, stop: threading.Event) -> bool:

@@ -18,6 +18,13 @@ back to back, at most 2.3 cm/s. In the simulation:
   modules* and holds only ``inter_module_force`` (a latch that slips above ~250 g-force and
   springs back below it). With rigid connectors, synchronized phases walk T-, comb- and
   ladder-shaped robots as if they were one big module, which the paper's Fig. 8A does not see.
+* **Latch** — parts of a robot that started apart (``amorph run --parts``) collide with
+  each other, and two modules of different parts latch where a face of one meets the
+  opposite face of the other (E to W, N to S, so their frames agree): both of the face's
+  node pairs within ``latch_distance`` centre to centre. Node boxes touch at 3 cm, so the
+  default 4 cm is "touching, within 1 cm, and no more than about a sixth of a side out of
+  line". The latch ties each node pair with a connector (``inter_module_force``, like any
+  other), which pulls them together; the latched parts then no longer collide.
 * **Stepping** — ``dt`` 1/60 s (3 steps per tick) needs ~30 solver iterations to resolve the
   friction of a line of modules at μ = 1 (fewer than ~15 and the actuators stall).
 * **Shared edge** — one link with doubled mass (paper §IV-A): the masses of a link and of a
@@ -67,6 +74,7 @@ class BodyParams:
     control_ticks: int = 4  # ticks per control step: sensors, a consensus round, one setpoint message
     gravity: float = 9.81
     pipelined: bool = False  # modules answer one control step ahead (physics and messaging overlap)
+    latch_distance: float = 0.04  # node centre to node centre at which two parts' facing nodes latch
 
     def __post_init__(self):
         if not isinstance(self.pipelined, bool):

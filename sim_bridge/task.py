@@ -21,9 +21,12 @@ from pathlib import Path
 
 import numpy as np
 
+from module_node.core import desired_offsets
+from module_node.core.compass import direction_name
+from module_node.core.phase import TARGET_RATIO
 from module_node.sensing import Light, LightPath, face_readings
 from module_node.shapes import components
-from module_node.wire.messages import ActMsg, ClockMsg, FacesMsg, SenseMsg
+from module_node.wire.messages import ActMsg, ClockMsg, FacesMsg, SenseMsg, SimStatusMsg
 from sim_bridge.params import BodyParams
 from sim_bridge.world import World
 
@@ -39,6 +42,7 @@ class PhysicsTask:
         self.pending = sorted(events, key=lambda e: e.at)  # topology events still to come
         self.topology_events: list[dict] = []  # those carried out: t, kind, modules
         self._changed: set[int] = set()  # modules whose faces changed since last asked
+        self.merges: list[dict] = []  # per latching: its joints and their phase error per step
         self.n = world.shape.n
         self.t0 = world.t  # sim time of tick 0
         self.tick = 0  # the next tick to simulate
@@ -77,6 +81,49 @@ class PhysicsTask:
             self.topology_events.append({"t": round(self.time, 6), "kind": e.kind, "modules": list(e.modules)})
             self._changed.update(e.modules)
 
+    def _latch(self) -> None:
+        """Close the connectors of parts that meet face to face now (the physical event; what
+        to make of a new neighbour is the modules' business)."""
+        found = self.world.latchable(self.node_xy())
+        if not found:
+            return
+        t = round(self.time, 6)
+        for a, sa, b, sb in found:
+            self.world.attach(a, sa, b, sb)
+            (a, sa), (b, sb) = sorted([(a, sa), (b, sb)])
+            self.topology_events.append({"t": t, "kind": "attach", "modules": [a, b],
+                                         "faces": [direction_name(sa + 1), direction_name(sb + 1)]})
+            self._changed.update((a, b))
+        merge = {"t": t, "joints": [list(j) for j in found], "errors": []}
+        self.merges.append(merge)
+        self._joint_error(merge)  # as they latch: the phases of the step before anyone knew
+
+    def _joint_error(self, merge: dict) -> None:
+        """A merge's phase error over its new joints now (each module's offsets from its own
+        direction, both ways, as ε counts an edge), from the phases the modules last sent."""
+        e = 0.0
+        for a, sa, b, sb in merge["joints"]:
+            for i, s, j in ((a, sa, b), (b, sb, a)):
+                e += abs(self.phase[j] - self.phase[i] - desired_offsets(int(self.direction[i]))[0, s])
+        merge["errors"].append(round(float(e), 6))
+
+    def merge_report(self) -> list[dict]:
+        """Per latching: when, its joints, the control steps (one consensus round each) until
+        ε over the new joints fell below 5 % of its value when they latched, and the offset
+        error across each joint at the end (wrapped to ±π, radians)."""
+        out = []
+        for m in self.merges:
+            e = m["errors"]
+            hit = next((k for k, x in enumerate(e) if e[0] <= 0 or x / e[0] < TARGET_RATIO), None)
+            wrapped = []
+            for a, sa, b, sb in m["joints"]:
+                d = self.phase[b] - self.phase[a] - desired_offsets(int(self.direction[a]))[0, sa]
+                wrapped.append(round(float(abs((d + np.pi) % (2 * np.pi) - np.pi)), 6))
+            out.append({"t": m["t"], "modules": sorted({x for a, _, b, _ in m["joints"] for x in (a, b)}),
+                        "joints": [[a, b] for a, _, b, _ in m["joints"]], "rounds_to_coordinate": hit,
+                        "offset_error_rad": wrapped, "joint_error": e})
+        return out
+
     def sense(self, clock: bytes | None = None) -> list[bytes]:
         """Every module's per-face readings from its actual faces, marked for the control step
         of ``clock`` (the clock message they go out with; None: no step), with the faces of a
@@ -89,6 +136,12 @@ class PhysicsTask:
         return [SenseMsg(i, tuple(float(x) for x in readings[i]), tick,
                          tuple(int(f) for f in nb[i]) if i in changed else None).to_wire()
                 for i in range(self.n)]
+
+    def status(self, ticks: int, done: bool) -> SimStatusMsg:
+        """Where the physics is, for observers (with every connector latched so far)."""
+        x, y = self.world.centroid(self.node_xy())
+        return SimStatusMsg(self.tick, ticks, self.time, float(x), float(y), self.late, done,
+                            tuple(v for latch in self.world.latches for v in latch))
 
     def step_ticks(self, total: int) -> int:
         """Ticks in the control step that starts now, of a run of ``total`` ticks."""
@@ -134,10 +187,14 @@ class PhysicsTask:
                 self.phase[m], self.direction[m], active[m] = a.phase, a.direction, True
         self.steps.append((round(self.time, 6), {m: (a.direction, a.resting) for m, a in fresh.items()},
                            self.light_distance()))
+        for merge in self.merges:  # one more round since each latched
+            self._joint_error(merge)
         for i in range(n_k):
             if self.tick % self.record_every == 0:
                 self.record()
             self._topology()
+            if i == 0:
+                self._latch()
             for m, a in fresh.items():  # a late module's last setpoints stay in last_sp
                 if i < a.ticks:
                     self.last_sp[m] = a.at(i)
@@ -181,6 +238,7 @@ class PhysicsTask:
                 "topology_events": self.topology_events,
                 "faces": self.world.neighbours().tolist(),
                 "parts": self.part_tracks(),
+                "merges": self.merge_report(),
                 "centroids": [[round(float(v), 7) for v in c] for c in self.centroids],
                 "steps": [[t, {str(m): [int(d), bool(r)] for m, (d, r) in acts.items()},
                            None if far is None else round(far, 6)] for t, acts, far in self.steps]}

@@ -18,10 +18,14 @@ import numpy as np
 import pybullet as pb
 
 from module_node.core.gait import ACTUATORS
-from module_node.shapes import Shape, detached
+from module_node.shapes import Shape, part_index, topology
 from sim_bridge.params import BodyParams
 
 GROUND_GROUP, ROBOT_GROUP = 2, 1
+#: The facing faces that latch: (slot of a, slot of b, [(a's corner, b's corner) for the two
+#: node pairs]), corners as in :func:`module_corners` (0 SW, 1 SE, 2 NE, 3 NW). a's east
+#: meets b's west, a's north b's south (the reverse pairs are the same with a and b swapped).
+LATCH_FACES = ((0, 1, ((1, 0), (2, 3))), (2, 3, ((3, 0), (2, 1))))
 
 
 def module_links(row: int, col: int) -> dict[int, tuple]:
@@ -41,6 +45,11 @@ def end_of(toward: int) -> int:
     return 1 if toward in (1, 3) else 0
 
 
+def part_group(part: int) -> int:
+    """The collision group bit of a robot's part (part 0 keeps the one-robot bit)."""
+    return ROBOT_GROUP if part == 0 else 1 << (part + 1)
+
+
 def module_corners(row: int, col: int) -> tuple[tuple[int, int], ...]:
     """The module's four nodes: SW, SE, NE, NW."""
     return (col, -row), (col + 1, -row), (col + 1, -row + 1), (col, -row + 1)
@@ -53,7 +62,13 @@ class World:
     (joined there by connectors). :meth:`detach` opens the connector between two adjacent
     modules: their shared link becomes one link each (each of its own module's mass), and a
     node they shared is split where no other attached module still joins them.
+
+    A shape of several parts (robots that start apart) is built as such: each part collides
+    with the others, and :meth:`latchable` / :meth:`attach` close a connector where two of
+    them meet face to face (see :mod:`sim_bridge.params`, *Latch*).
     """
+
+    MAX_PARTS = 30  # a collision group bit each, beside the ground's
 
     def __init__(self, client: int, shape: Shape, params: BodyParams):
         self.c = client
@@ -61,6 +76,12 @@ class World:
         self.p = params
         self.t = 0.0
         self.cut: set[frozenset[int]] = set()  # pairs of adjacent modules detached
+        self.part_of = part_index(shape.neighbours)  # the part each module started in
+        self.parts = int(self.part_of.max(initial=0)) + 1
+        if self.parts > self.MAX_PARTS:
+            raise ValueError(f"a world holds at most {self.MAX_PARTS} parts, got {self.parts}")
+        self._merged = list(range(self.parts))  # union-find: parts latched into one robot
+        self.latches: list[tuple[int, int, int, int]] = []  # (a, a's slot, b, b's slot)
         self._build()
 
     # ---- topology -----------------------------------------------------------------------
@@ -70,8 +91,55 @@ class World:
 
     def neighbours(self) -> np.ndarray:
         """(N, 4) the module attached on each face (slot order), −1 where none is (read
-        only: it changes only when a connector opens)."""
+        only: it changes only when a connector opens or latches)."""
         return self._neighbours
+
+    def _topology(self) -> None:
+        nb = topology(self.shape.neighbours, [tuple(p) for p in self.cut], self.latches)
+        nb.setflags(write=False)
+        self._neighbours = nb
+
+    def _root(self, part: int) -> int:
+        while self._merged[part] != part:
+            part = self._merged[part]
+        return part
+
+    def latchable(self, node_xy: np.ndarray | None = None) -> list[tuple[int, int, int, int]]:
+        """The connectors that latch now: (a, a's slot, b, b's slot) for every free face of a
+        module that meets the opposite free face of a module of another part, both node
+        pairs within ``latch_distance`` (each face once, the nearest first)."""
+        if self.parts == 1:
+            return []
+        q = self.module_outlines(node_xy)
+        nb, part = self._neighbours, self.part_of
+        found = []
+        for sa, sb, pairs in LATCH_FACES:
+            A, B = np.flatnonzero(nb[:, sa] < 0), np.flatnonzero(nb[:, sb] < 0)
+            if not len(A) or not len(B):
+                continue
+            d = np.maximum(*(np.linalg.norm(q[A, ca][:, None] - q[B, cb][None], axis=-1) for ca, cb in pairs))
+            ok = (d <= self.p.latch_distance) & (part[A][:, None] != part[B][None])
+            found += [(float(d[i, j]), int(A[i]), sa, int(B[j]), sb) for i, j in zip(*np.nonzero(ok))]
+        out, taken = [], set()
+        for _, a, sa, b, sb in sorted(found):
+            if (a, sa) not in taken and (b, sb) not in taken:
+                taken |= {(a, sa), (b, sb)}
+                out.append((a, sa, b, sb))
+        return out
+
+    def attach(self, a: int, sa: int, b: int, sb: int) -> None:
+        """Latch the connector between module ``a``'s face slot ``sa`` and ``b``'s ``sb``
+        (from :meth:`latchable`): a connector ties each facing node pair, and the two
+        robots no longer collide."""
+        if self.part_of[a] == self.part_of[b] or self._neighbours[a, sa] >= 0 or self._neighbours[b, sb] >= 0:
+            raise ValueError(f"modules {a} and {b} cannot latch there")
+        self.latches.append((a, sa, b, sb))
+        ra, rb = self._root(int(self.part_of[a])), self._root(int(self.part_of[b]))
+        if ra != rb:
+            self._merged[max(ra, rb)] = min(ra, rb)
+            self._collision_masks()
+        self._tie_latch(a, sa, b, sb)
+        self._topology()
 
     def detach(self, a: int, b: int) -> None:
         """Open the connector between adjacent modules ``a`` and ``b`` now: the world is
@@ -125,8 +193,7 @@ class World:
     # ---- building -----------------------------------------------------------------------
     def _build(self) -> None:
         c, P = self.c, self.p
-        self._neighbours = detached(self.shape.neighbours, [tuple(p) for p in self.cut])
-        self._neighbours.setflags(write=False)
+        self._topology()
         pb.resetSimulation(physicsClientId=c)
         pb.setGravity(0, 0, -P.gravity, physicsClientId=c)
         pb.setPhysicsEngineParameter(fixedTimeStep=P.dt, numSolverIterations=P.solver_iterations,
@@ -135,7 +202,7 @@ class World:
         plane = pb.createCollisionShape(pb.GEOM_PLANE, physicsClientId=c)
         self.ground = pb.createMultiBody(0, plane, physicsClientId=c)
         pb.changeDynamics(self.ground, -1, lateralFriction=P.ground_friction, physicsClientId=c)
-        pb.setCollisionFilterGroupMask(self.ground, -1, GROUND_GROUP, ROBOT_GROUP, physicsClientId=c)
+        self._colliders: list[tuple[int, int, int]] = []  # (body, link, part) with a collision shape
 
         by_edge: dict[tuple, list[tuple[int, int]]] = {}  # grid edge -> [(module, link number)]
         at_node: dict[tuple[int, int], list[int]] = {}  # grid point -> modules there
@@ -204,7 +271,8 @@ class World:
                 linkParentIndices=parents, linkJointTypes=types, linkJointAxis=axes,
                 physicsClientId=c)
             pb.changeDynamics(body, -1, lateralFriction=P.robot_friction, physicsClientId=c)
-            pb.setCollisionFilterGroupMask(body, -1, ROBOT_GROUP, GROUND_GROUP, physicsClientId=c)
+            part = int(self.part_of[owners[key][0][0]])
+            self._colliders.append((body, -1, part))
             inertia = (2 * P.rod_half) ** 2 / 6
             for li in range(nl):
                 if shapes[li] < 0:  # no collision shape: give the rods a small cube's inertia
@@ -215,7 +283,7 @@ class World:
                 if foot_of[n] == (key, e):
                     self.node_at[n] = (body, tip)
                     pb.changeDynamics(body, tip, lateralFriction=P.robot_friction, physicsClientId=c)
-                    pb.setCollisionFilterGroupMask(body, tip, ROBOT_GROUP, GROUND_GROUP, physicsClientId=c)
+                    self._colliders.append((body, tip, part))
                 pb.setJointMotorControl2(body, tip, pb.VELOCITY_CONTROL, force=0, physicsClientId=c)
                 pb.changeDynamics(body, slide, jointLowerLimit=0.0, jointUpperLimit=P.max_extension,
                                   physicsClientId=c)
@@ -242,8 +310,36 @@ class World:
                 own = {m for m, _ in owners[key]} & {m for m, _ in owners[foot_of[n][0]]}
                 force = P.corner_force if own else P.inter_module_force
                 pb.changeConstraint(cid, maxForce=force, physicsClientId=c)
+        self._node_orn = {n: orientations[foot_of[n][0]] for n in ends}
+        self._collision_masks()
         self._command_tables()
+        for latch in self.latches:  # rebuilt after a detach: the latched connectors again
+            self._tie_latch(*latch)
         self.targets = np.zeros((len(self.link_keys), 2))
+
+    def _collision_masks(self) -> None:
+        """The ground collides with every part; a part with the parts it is not latched to
+        (one robot: with the ground only, as it always did)."""
+        c = self.c
+        bits = [part_group(p) for p in range(self.parts)]
+        pb.setCollisionFilterGroupMask(self.ground, -1, GROUND_GROUP, sum(bits), physicsClientId=c)
+        masks = [GROUND_GROUP + sum(bits[q] for q in range(self.parts) if self._root(q) != self._root(p))
+                 for p in range(self.parts)]
+        for body, link, part in self._colliders:
+            pb.setCollisionFilterGroupMask(body, link, bits[part], masks[part], physicsClientId=c)
+
+    def _tie_latch(self, a: int, sa: int, b: int, sb: int) -> None:
+        """A connector between each node pair of a latched face."""
+        pairs = next(pr for x, y, pr in LATCH_FACES if (x, y) == (sa, sb))
+        for ca, cb in pairs:
+            ka, kb = (self.node_keys[self.module_nodes[m][k]] for m, k in ((a, ca), (b, cb)))
+            (ba, la), (bb, lb) = self.node_at[ka], self.node_at[kb]
+            rel = pb.multiplyTransforms([0, 0, 0], pb.invertTransform([0, 0, 0], self._node_orn[kb])[1],
+                                        [0, 0, 0], self._node_orn[ka])[1]
+            cid = pb.createConstraint(ba, la, bb, lb, pb.JOINT_FIXED, [0, 0, 0], [0, 0, 0], [0, 0, 0],
+                                      parentFrameOrientation=[0, 0, 0, 1], childFrameOrientation=rel,
+                                      physicsClientId=self.c)
+            pb.changeConstraint(cid, maxForce=self.p.inter_module_force, physicsClientId=self.c)
 
     def _node_xy0(self, n) -> np.ndarray:
         return (np.array(n, float) - 0.5) * self.p.side

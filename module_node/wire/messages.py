@@ -316,7 +316,9 @@ class SimControlMsg(Message):
 class SimStatusMsg(Message):
     """Bridge → observers: where the physics is (``time``: sim seconds since tick 0; sent
     once per control step). ``late``: control steps at which some live module's setpoints
-    had not come in by the deadline (its last ones were used)."""
+    had not come in by the deadline (its last ones were used). ``latches``: every connector
+    latched so far, four numbers each (module a, a's face slot 0-3, module b, b's slot), so
+    an observer that missed a status still learns them all."""
 
     TYPE: ClassVar[str] = "simstatus"
     tick: int
@@ -326,12 +328,19 @@ class SimStatusMsg(Message):
     y: float
     late: int
     done: bool
+    latches: tuple[int, ...] = ()
 
     @classmethod
     def _check(cls, d):
+        v = d["latches"]
+        if not isinstance(v, (list, tuple)) or len(v) % 4 or len(v) > 4 * MAX_ITEMS:
+            raise WireError(f"latches: expected four numbers per latch, at most {MAX_ITEMS} latches")
+        latches = _vec(v, "latches", len(v), lo=0, hi=_ID["hi"], integer=True)
+        if any(s > 3 for s in latches[1::2]):
+            raise WireError("latches: a face slot is 0-3")
         return dict(tick=_num(d["tick"], "tick", **_SEQ), ticks=_num(d["ticks"], "ticks", **_SEQ),
                     time=_num(d["time"], "time", lo=0.0), x=_num(d["x"], "x"), y=_num(d["y"], "y"),
-                    late=_num(d["late"], "late", **_SEQ), done=_bool(d["done"], "done"))
+                    late=_num(d["late"], "late", **_SEQ), done=_bool(d["done"], "done"), latches=latches)
 
 
 @dataclass(frozen=True)

@@ -53,6 +53,7 @@ def run(
     listen: EndpointsOpt = None,
     pictures: Annotated[bool, typer.Option("--pictures/--no-pictures", help="Write run.gif and final.png.")] = True,
     secure: SecureOpt = False,
+    parts: Annotated[bool, typer.Option("--parts", help="The shape may hold several robots apart (no two touching, not even at a corner): each is its own robot from the start, and robots that meet face to face latch and go on as one.")] = False,
 ):
     """The main job: the physics and N module processes agree, coordinate and crawl.
 
@@ -61,7 +62,7 @@ def run(
 
     with config_errors():
         cc = api.consensus_config(shape, mode.value, light, fault or (), alpha, seed, outlier_margin,
-                                  direction.value, phase_rule.value)
+                                  direction.value, phase_rule.value, parts)
         rc = api.run_config(cc, cycles, warmup, phases.value, friction, params, gui, light_path,
                             None if arrive_at == 0 else arrive_at, event or ())
     if gui and not os.environ.get("DISPLAY"):

@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 
 from module_node.protocol import ModuleProtocol
-from module_node.wire.messages import SimStatusMsg, StateMsg
+from module_node.wire.messages import StateMsg
 from orchestrator.config import RunConfig
 from orchestrator.engines.bus import Bus
 from orchestrator.summary import Summary, observed_summary, with_crawl
@@ -62,15 +62,12 @@ def run_in_process(cfg: RunConfig, out: Path | None = None, on_progress=None) ->
             if ahead is not None:
                 bus.broadcast("sense", task.sense(ahead), now)
                 bus.broadcast("clock", ahead, now)
-            done = len(task.topology_events)
             task.step(acts, live, ticks)
-            for e in task.topology_events[done:]:
-                judge.detach(*e["modules"])
+            status = task.status(ticks, task.tick >= ticks)
+            judge.follow(cfg.events, status)
             judge.update(obs)
             if on_progress:
-                x, y = world.centroid(task.node_xy())
-                on_progress(SimStatusMsg(task.tick, ticks, task.time, float(x), float(y), task.late,
-                                         task.tick >= ticks), obs, judge)
+                on_progress(status, obs, judge)
         extra = {"wall_seconds": time.perf_counter() - wall0}
         sim = task.write(out, **extra) if out is not None else task.results(**extra)
     finally:

@@ -16,6 +16,7 @@ import sys
 import time
 from pathlib import Path
 
+from module_node.shapes import part_index
 from module_node.transport import put_reliably
 from module_node.wire.keys import BRIDGE
 from module_node.wire.messages import SimControlMsg, SimStatusMsg, WireError
@@ -57,7 +58,6 @@ def run_robot(cfg: RunConfig, opts: ProcessOptions, out: Path, on_progress=None)
         t0 = time.monotonic()
         last = None
         pending = list(cc.process_faults)  # in the order they fall due
-        topology = list(cfg.events)  # the physics carries them out; the judge follows
         restart_cmd = restarter(launch, cc)
         log: list[Carried] = []
         while True:
@@ -72,8 +72,8 @@ def run_robot(cfg: RunConfig, opts: ProcessOptions, out: Path, on_progress=None)
             while pending and last is not None and last.time >= pending[0].at and not last.done:
                 # process faults fall due on the sim clock
                 carry_out(pending.pop(0), host, judge, restart_cmd, log, round(last.time, 4))
-            while topology and last is not None and last.time >= topology[0].at:
-                judge.detach(*topology.pop(0).modules)
+            if last is not None:
+                judge.follow(cfg.events, last)
             host.check_children()
             if on_progress and last is not None:
                 on_progress(last, host.obs, judge)
@@ -106,4 +106,6 @@ def _bridge_command(cfg: RunConfig, host: Host, out: Path) -> list[str]:
         cmd.append("--gui")
     for e in cfg.events:
         cmd.append(f"--event={e.spec()}")
+    if part_index(cfg.consensus.shape.neighbours).max(initial=0) > 0:
+        cmd.append("--parts")
     return cmd

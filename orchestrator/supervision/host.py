@@ -22,7 +22,7 @@ from orchestrator.output import write_json
 from orchestrator.supervision.judge import Observation
 from orchestrator.supervision.launch import ProcessGroup, log_tail
 from orchestrator.supervision.registry import new_robot_id, registry_dir
-from orchestrator.supervision.secure import Credentials, create_credentials, router_options
+from orchestrator.supervision.secure import Credentials, create_credentials, possible_neighbours, router_options
 
 
 class RunFailed(RuntimeError):
@@ -101,7 +101,7 @@ class Host:
             return self.zopts
         self._private = Path(tempfile.mkdtemp(prefix=f"amorph-{self.robot}-"))  # mode 0700
         self.credentials = create_credentials(self._private, range(self.n))
-        return router_options(self.zopts, self.credentials, self.keys, self.shape.neighbours)
+        return router_options(self.zopts, self.credentials, self.keys, possible_neighbours(self.shape))
 
     def _forget_credentials(self) -> None:
         if self._private is not None:

@@ -8,7 +8,7 @@ import numpy as np
 
 from module_node.core import desired_offsets, phase_error
 from module_node.core.phase import TARGET_RATIO
-from module_node.shapes import components, detached
+from module_node.shapes import components, topology
 from module_node.wire.messages import StateMsg
 
 
@@ -56,10 +56,13 @@ class Judge:
         self.reagreement: list[float] = []  # updates from each fault to agreement again
         self.rephase: list[float] = []  # … and to ε < 5 % again
 
-    def detach(self, a: int, b: int) -> None:
-        """Modules ``a`` and ``b`` no longer touch: their edge leaves ε and agreement is
-        judged per part."""
-        self.nb = detached(self.nb, [(a, b)])
+    def follow(self, events, status) -> None:
+        """The robot's topology as the physics reports it in a status message: the detach
+        ``events`` (of the run's config) due by its time leave ε, each latched connector of
+        its ``latches`` joins it; agreement is judged per part."""
+        latches = status.latches
+        self.nb = topology(self.cfg.shape.neighbours, [e.modules for e in events if e.at <= status.time + 1e-9],
+                           [latches[k:k + 4] for k in range(0, len(latches), 4)])
 
     def rearm(self, obs: Observation) -> None:
         """Judge afresh from now on (after a fault); rounds before now are let go."""

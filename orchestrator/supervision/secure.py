@@ -15,7 +15,9 @@ bypasses it):
 * a module puts only its own state and setpoints (``act``), answers queries only on its
   own ``state``/``info``, declares only its own liveliness token; it subscribes to, and
   receives, only its neighbours' state and liveliness and its own inputs (sense, faces,
-  fault, clock);
+  fault, clock), and may ask its neighbours for their last state; for a shape of several robots (``--parts``), its neighbours are every
+  module it may ever latch to (:func:`possible_neighbours`), so the rules stand as the
+  robots meet;
 * the bridge puts sense, faces, clock and sim status, and hears setpoints, the start
   signal and liveliness;
 * only the orchestrator may do anything else under ``amorph/<robot>/``.
@@ -32,6 +34,9 @@ import secrets
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+import numpy as np
+
+from module_node.shapes import part_index
 from module_node.transport import ZenohOptions
 from module_node.wire.keys import BRIDGE, Keys
 
@@ -123,6 +128,8 @@ def access_control(keys: Keys, neighbours) -> dict:
                ("ingress", ["declare_subscriber"], hears),
                ("egress", ["put"], hears),
                ("egress", ["declare_subscriber"], [k.everything()]),
+               ("ingress", ["query"], [k.state(j) for j in nbs]),
+               ("egress", ["reply"], [k.state(j) for j in nbs]),
                ("ingress", ["declare_liveliness_subscriber"], [k.alive(j) for j in nbs]),
                ("egress", ["liveliness_token"], [k.alive(j) for j in nbs]))
     bridge_hears = [k.all_acts(), k.sim_control()]
@@ -138,6 +145,19 @@ def access_control(keys: Keys, neighbours) -> dict:
            ("egress", _ALL_MESSAGES, [k.everything()]))
     return {"enabled": True, "default_permission": "deny",
             "rules": rules, "subjects": subjects, "policies": policies}
+
+
+def possible_neighbours(shape) -> list[list[int]]:
+    """Whom each module may ever touch: its neighbours in the shape, and, where the shape
+    holds several robots (``amorph run --parts``), every module of the other robots, since
+    any of them may latch to it. The rules are set once, for every possible neighbour: the
+    router's access control is not changed while the robot runs."""
+    part = part_index(shape.neighbours)
+    out = []
+    for i, faces in enumerate(shape.neighbours):
+        others = np.flatnonzero(part != part[i]).tolist()
+        out.append(sorted({int(j) for j in faces if j >= 0} | set(others)))
+    return out
 
 
 def router_options(base: ZenohOptions, creds: Credentials, keys: Keys, neighbours) -> ZenohOptions:
