@@ -22,7 +22,7 @@ from module_node.link import LinkFaults
 from module_node.node import NodeConfig, run_node
 from module_node.core.adaptive import AdaptiveParams
 from module_node.core.rules import DIRECTION_RULES
-from module_node.protocol import MODES, PHASE_SCHEMES, ProtocolConfig
+from module_node.protocol import ARRIVALS, MODES, PHASE_SCHEMES, ProtocolConfig
 from module_node.service import serve
 from module_node.transport import DEFAULT_LEASE_MS, EndpointError, ZenohOptions
 from module_node.wire.keys import WireKeyError, check_robot
@@ -88,6 +88,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--cycle-seconds", type=float, default=d.cycle_seconds, help="gait period (s)")
     ap.add_argument("--arrive-at", type=float,
                     help="clocked: rest (actuators retracted) once the robot's best reading reaches this")
+    ap.add_argument("--arrival", choices=ARRIVALS, default=d.arrival,
+                    help="near: rest at --arrive-at; under: rest once the light is under one of the robot's modules")
     return ap
 
 
@@ -108,7 +110,8 @@ def config_from_args(args) -> NodeConfig:
                            phase_rule=args.phase_rule,
                            phases=args.phases, initial_phase=args.initial_phase, faults=tuple(faults),
                            clocked=args.clocked, round_steps=args.round_steps, gait_L=args.gait_l,
-                           cycle_seconds=args.cycle_seconds, arrive_at=args.arrive_at)
+                           cycle_seconds=args.cycle_seconds, arrive_at=args.arrive_at,
+                           arrival=args.arrival)
     zopts = ZenohOptions(mode=args.zenoh_mode, connect=tuple(args.connect), listen=tuple(args.listen),
                          config_file=args.zenoh_config, lease_ms=args.lease_ms, user=args.user,
                          password_file=args.password_file)
@@ -146,7 +149,7 @@ def node_args(config: NodeConfig) -> list[str]:
     if p.clocked:
         args.append("--clocked")
     if p.arrive_at is not None:
-        args += ["--arrive-at", repr(p.arrive_at)]
+        args += ["--arrive-at", repr(p.arrive_at), "--arrival", p.arrival]
     if p.direction == "adaptive":
         for name in ADAPTIVE_OPTIONS:
             args += [f"--{name.replace('_', '-')}", repr(getattr(p.params, name))]

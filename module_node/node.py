@@ -122,16 +122,17 @@ class ModuleNode:
         self._ask_state(nid)
 
     def _ask_state(self, nid: int) -> None:
-        """Ask a neighbour just watched for the state it last sent: one that arrives while the
-        robot runs (a latched connector) sent its current round before anyone watched it,
-        and the barrier would otherwise wait for its next republish."""
+        """Ask a neighbour just watched for the states it last sent (its last two rounds'): one
+        that arrives while the robot runs (a latched connector) sent its current round before
+        anyone watched it, and the barrier would otherwise wait for its next republish."""
         inbox, clock, key = self.inbox, self.clock, self.keys.state(nid)
 
         def on_reply(reply):
             if reply.ok is not None:
                 inbox.put(("state", nid, (key, reply.ok.payload.to_bytes()), clock()))
 
-        self.session.get(key, on_reply, timeout=QUERY_TIMEOUT)
+        self.session.get(f"{key}?recent", on_reply, consolidation=zenoh.ConsolidationMode.NONE,
+                         timeout=QUERY_TIMEOUT)
 
     def _unwatch(self, nid: int) -> None:
         for decl in self._watched.pop(nid, []):
@@ -143,8 +144,12 @@ class ModuleNode:
         if kind == "alive":
             self.proto.liveliness(nid, payload, stamp)
         elif kind == "query-state":
-            if self.proto.latest_state is not None:
-                payload.reply(self.keys.state(self.me), self.proto.latest_state)
+            # ``?recent``: a neighbour that has just come to touch a face asks for the last two,
+            # so it has the round it waits for even if this module has since made the next
+            asked = self.proto.recent_states if payload.parameters.get("recent") is not None else (
+                [] if self.proto.latest_state is None else [self.proto.latest_state])
+            for wire in asked:
+                payload.reply(self.keys.state(self.me), wire)
         elif kind == "query-info":
             payload.reply(self.keys.info(self.me), self.info().to_wire())
         elif kind == "state":  # neighbours' messages come over the (possibly faulty) link

@@ -41,7 +41,7 @@ from module_node.core import (
 from module_node.core.rules import DIRECTION_RULES, RULES
 from module_node.core.gait import CYCLE_SECONDS, MAX_EXTENSION
 from module_node.faults import FaultSpecError, SensorFault, apply_sensor_fault, parse_fault
-from module_node.sensing import STEP, perceive
+from module_node.sensing import STEP, UNDER_READING, covers, perceive
 from module_node.wire.messages import (
     ActMsg, ClockMsg, FacesMsg, FaultMsg, SenseMsg, StateMsg, WireError,
 )
@@ -64,6 +64,27 @@ MAX_DETECTIONS = 32  # the latest neighbour losses and returns kept for the info
 #: steps put about 0.3 module between resting and walking again at ``arrive_at`` = 1.0
 #: (a face within 0.4 module of the light rests; one 0.71 module away walks).
 ARRIVE_HYSTERESIS = 2 * STEP
+#: Where a clocked robot rests (``arrive_at`` set): "near" — its best reading reaches
+#: ``arrive_at`` (a face within 0.4 module of the light at 1.0); "under" — the light is under
+#: one of its modules (:func:`~module_node.sensing.covers`). "under" lets robots gather: a
+#: robot that comes up beside, behind or head-on to one already over the light never has
+#: it under itself, so it walks on until it touches, latches, and rests with the other.
+ARRIVALS = ("near", "under")
+#: "under": hops to the nearest module with the light under it, flooded (−1: none). A hop
+#: count past this is none, which is how a count that climbs once the light is gone (the
+#: modules echo each other's hops) ends; robots wider than this many hops rest only as far
+#: out as it reaches.
+UNDER_HOP_CAP = 64
+
+
+def under_hops(own: bool, heard) -> int:
+    """This round's hops to a module with the light under it: 0 if this one has it, else
+    one more than the fewest a neighbour reports (``heard``, −1 for none), −1 past the cap."""
+    if own:
+        return 0
+    known = [h for h in heard if h >= 0]
+    hops = min(known) + 1 if known else -1
+    return hops if 0 <= hops <= UNDER_HOP_CAP else -1
 
 
 def rests(resting: bool, held: float, arrive_at: float) -> bool:
@@ -100,6 +121,7 @@ class ProtocolConfig:
     gait_L: float = MAX_EXTENSION  # maximal actuator extension L (m)
     cycle_seconds: float = CYCLE_SECONDS  # gait period 2π/ω
     arrive_at: float | None = None  # clocked: rest once the held confidence reaches this
+    arrival: str = "near"  # where it rests: near the light, or where one of its modules covers it
 
     def __post_init__(self):
         if isinstance(self.module, bool) or not isinstance(self.module, int) or self.module < 0:
@@ -127,6 +149,8 @@ class ProtocolConfig:
             raise ValueError("gait_L and cycle_seconds must be > 0")
         if self.arrive_at is not None and not 0 < self.arrive_at <= 1:
             raise ValueError(f"arrive_at must be in (0, 1], got {self.arrive_at!r}")
+        if self.arrival not in ARRIVALS:
+            raise ValueError(f"arrival must be one of {ARRIVALS}, got {self.arrival!r}")
         for f in self.faults:
             if f.module != self.module:
                 raise FaultSpecError(f"fault {f.spec()} is not for module {self.module}")
@@ -178,11 +202,12 @@ INPUTS = ("state", "sense", "faces", "fault", "clock")
 class _Neighbour:
     """What a module holds of one neighbour."""
 
-    __slots__ = ("id", "alive", "latest", "latest_at", "by_round", "since")
+    __slots__ = ("id", "alive", "latest", "latest_at", "by_round", "since", "strict")
 
-    def __init__(self, nid: int, since: float):
+    def __init__(self, nid: int, since: float, strict: bool = False):
         self.id = nid
         self.since = since  # when it came to touch a face (the driver's time)
+        self.strict = strict  # new while running: its first round is waited for exactly
         self.alive: bool | None = None  # None: not seen yet
         self.latest: StateMsg | None = None
         self.latest_at = 0.0  # when ``latest`` first arrived (the driver's time)
@@ -222,12 +247,15 @@ class ModuleProtocol:
         self.seq = 0
         self.started_at = now
         self.latest_state: bytes | None = None  # the state message last published
+        self._recent: list[tuple[int, bytes]] = []  # (seq, state message) of the last two rounds
         self._last_step = -math.inf
         self._last_publish = -math.inf
         self._next_async: float | None = None
         self._blocked = False  # sync: waiting at the barrier; any message may release it
         self._tick: ClockMsg | None = None  # clocked: the step waiting for our setpoints
         self.resting = False  # clocked: arrived at the light, actuators retracted
+        self.covers = False  # arrival "under": the light is under this module
+        self.under = -1  # arrival "under": hops to a module the light is under (−1: none known)
         self._next_round_tick = 1  # clocked: no round at tick 0, where the sensors are first read
 
     # ---- inputs -----------------------------------------------------------------------
@@ -308,8 +336,9 @@ class ModuleProtocol:
         for nid in sorted(old - new):  # no longer touching: forget it
             del self.neighbours[nid]
             self._out.append(Unwatch(nid))
-        for nid in sorted(new - old):
-            self.neighbours[nid] = _Neighbour(nid, self.started_at if now is None else now)
+        for nid in sorted(new - old):  # (the driver asks a new one for its last two rounds)
+            running = now is not None and self.state is not None
+            self.neighbours[nid] = _Neighbour(nid, self.started_at if now is None else now, running)
             self._out.append(Watch(nid))
         self.faces = faces
 
@@ -356,6 +385,12 @@ class ModuleProtocol:
                 return Wakeup(repeat, True)
             return Wakeup(self._last_step + self.cfg.period, False)
         return Wakeup(self._next_async, False)
+
+    @property
+    def recent_states(self) -> list[bytes]:
+        """The state messages of its last two rounds, older first (what a neighbour that has
+        just come to touch a face asks for)."""
+        return [wire for _, wire in self._recent]
 
     def take(self) -> list:
         """What the protocol asks the driver to do, in order (and forgets it)."""
@@ -441,6 +476,9 @@ class ModuleProtocol:
                 neighbour_estimate=[nb.get(f) for f in ESTIMATE_FIELDS],
                 neighbour_step=nb.get("step"), lag=lag)
             self.phase_prev, self.phase = self.phase, float(new[0])
+        if self.cfg.arrival == "under":
+            self.covers = covers(self.raw, self.cfg.sensor_step, held=self.covers and self.resting)
+            self.under = under_hops(self.covers, [m.under for m in msgs.values()])
         if self._updated_at is not None:
             gap = now - self._updated_at
             self._interval = gap if self._interval is None else 0.75 * self._interval + 0.25 * gap
@@ -469,10 +507,16 @@ class ModuleProtocol:
             m = nb.by_round.get(r)
             if m is None:
                 later = [s for s in nb.by_round if s > r]
-                if not later:
-                    return False  # barrier: still waiting for this neighbour's round r
+                if not later or (nb.strict and now - nb.since < self.cfg.neighbour_grace):
+                    # barrier: still waiting for this neighbour's round r (one that came to
+                    # touch a face while running: its round r, which it sent before it was
+                    # watched, is on its way back from asking; a later one would make this
+                    # round depend on which arrived first)
+                    return False
                 m = nb.by_round[min(later)]
             msgs[nb.id] = m
+        for nb in present:
+            nb.strict = False
         # A later round's message is newer than this module's phase by the rounds between.
         self._update(msgs, now, {nid: float(r - m.seq) for nid, m in msgs.items()})
         for nb in self.neighbours.values():
@@ -529,8 +573,13 @@ class ModuleProtocol:
         """Arriving: the robot's best reading (the confidence this module holds, which the
         robot agrees on) has reached ``arrive_at`` — rest; it has fallen two grid steps below
         it (the light moved away, or was a stale value now forgotten) — walk again."""
-        if self.cfg.arrive_at is not None:
-            self.resting = rests(self.resting, float(self.state.confidence[0]), self.cfg.arrive_at)
+        if self.cfg.arrive_at is None:
+            return
+        held = float(self.state.confidence[0])
+        if self.cfg.arrival == "under":  # the light is under the robot, and still there
+            self.resting = self.under >= 0 and held >= UNDER_READING - 1e-9
+        else:
+            self.resting = rests(self.resting, held, self.cfg.arrive_at)
 
     def _publish(self, now: float) -> None:
         s = self.state
@@ -541,7 +590,9 @@ class ModuleProtocol:
                           step=float(self.phase - self.phase_prev))
         msg = StateMsg(self.me, int(self.seq), int(s.direction[0]), float(s.confidence[0]),
                        float(s.tie[0]), float(self.reading.confidence[0]) if ok else None,
-                       float(self.phase), heading=self.walking, **source)
+                       float(self.phase), heading=self.walking, under=self.under, **source)
         self.latest_state = msg.to_wire()
+        keep = self._recent[-2:-1] if self._recent and self._recent[-1][0] == msg.seq else self._recent[-1:]
+        self._recent = keep + [(msg.seq, self.latest_state)]  # a repeat of a round replaces it
         self._last_publish = now
         self._out.append(Publish("state", self.latest_state))

@@ -156,6 +156,19 @@ def perceive(readings: np.ndarray, step: float = STEP, keep=None) -> tuple[np.nd
     return (np.asarray(DIRECTIONS)[best]).astype(np.int64), np.round(conf, 10)
 
 
+#: A module has the light under it when every one of its four faces reads at least this (on
+#: the grid): the light is inside its square, at least ~0.08 module from its edges. While
+#: it rests there, one grid step less (~0.6 module from its centre) keeps it so.
+UNDER_READING = 0.90
+
+
+def covers(readings, step: float = STEP, held: bool = False) -> bool:
+    """Whether the light is under this module, from its per-face readings (4,) on the
+    sensor grid; ``held``: it was, so the lower mark applies."""
+    least = float(np.min(_on_grid(np.asarray(readings, float), step)))
+    return least >= UNDER_READING - (step if held else 0.0) - 1e-9
+
+
 def _on_grid(x, step: float):
     """To the nearest grid value (half up), so that 1.0 is a reading a sensor near the
     light gives (≥ 0.975: within 0.4 module of it), not only one exactly on it."""

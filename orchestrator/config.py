@@ -15,9 +15,9 @@ from module_node.core.direction import DEFAULT_OUTLIER_MARGIN
 from module_node.faults import FaultSpecError, ProcessFault, SensorFault, parse_fault
 from module_node.link import LinkFaults
 from module_node.core.rules import DIRECTION_RULES, RULES
-from module_node.protocol import PHASE_SCHEMES, ProtocolConfig
+from module_node.protocol import ARRIVALS, PHASE_SCHEMES, ProtocolConfig
 from module_node.sensing import Light, LightPath, parse_light, parse_light_path
-from module_node.shapes import Shape, ShapeError, resolve_shape
+from module_node.shapes import Shape, ShapeError, part_index, resolve_shape
 from sim_bridge.events import EventSpecError, TopologyEvent, check_events, parse_event
 from sim_bridge.params import BodyParams, load_params
 
@@ -120,7 +120,12 @@ class ConsensusConfig:
 
     @property
     def effective_alpha(self) -> float:
-        return self.alpha if self.alpha is not None else default_alpha(self.shape.max_degree)
+        """``alpha``, or the shape's own safe default; a shape of several robots may latch
+        into any square-grid robot, so it gets the default safe for degree 4."""
+        if self.alpha is not None:
+            return self.alpha
+        several = part_index(self.shape.neighbours).max(initial=0) > 0
+        return default_alpha(4 if several else self.shape.max_degree)
 
     @property
     def max_direction_iterations(self) -> int:
@@ -153,6 +158,7 @@ class RunConfig:
     deadline: float = 2.0  # seconds the bridge waits for a step's setpoints
     arrive_at: float | None = DEFAULT_ARRIVE_AT  # point lights: rest once the best reading is this
     events: tuple[TopologyEvent, ...] = ()  # connectors that open at a sim time
+    arrival: str = "near"  # where a point light is reached (module_node.protocol.ARRIVALS)
 
     def __post_init__(self):
         object.__setattr__(self, "events", check_events(self.events, self.consensus.shape))
@@ -174,7 +180,8 @@ class RunConfig:
         return self.consensus.module_template(phases=self.phases, clocked=True,
                                               gait_L=self.body.max_extension,
                                               cycle_seconds=self.body.cycle_seconds,
-                                              arrive_at=self.arrive_at if reachable else None)
+                                              arrive_at=self.arrive_at if reachable else None,
+                                              arrival=self.arrival)
 
 
 @dataclass(frozen=True)
@@ -256,7 +263,7 @@ def run_config(consensus: ConsensusConfig, cycles: int = 10, warmup: int = 1,
                phases: str = "coordinated", friction: float | None = None,
                params: Path | None = None, gui: bool = False,
                light_path: str | None = None, arrive_at: float | None = DEFAULT_ARRIVE_AT,
-               events=()) -> RunConfig:
+               events=(), arrival: str = "near") -> RunConfig:
     """A :class:`RunConfig`; ``params`` a JSON file of body parameters; ``light_path``
     ``X,Y@T;…`` a light that moves on the sim clock (instead of the consensus config's
     fixed one). Raises ConfigError."""
@@ -278,9 +285,12 @@ def run_config(consensus: ConsensusConfig, cycles: int = 10, warmup: int = 1,
         raise ConfigError(f"--cycles/--warmup: need cycles ≥ 1 and warmup ≥ 0, got {cycles}, {warmup}")
     if arrive_at is not None and not (math.isfinite(arrive_at) and 0 < arrive_at <= 1):
         raise ConfigError(f"--arrive-at: expected a reading in (0, 1], got {arrive_at!r}")
+    if arrival not in ARRIVALS:
+        raise ConfigError(f"--arrival: expected one of {', '.join(ARRIVALS)}, got {arrival!r}")
     try:
         evs = check_events([parse_event(e, consensus.shape) for e in events], consensus.shape)
     except EventSpecError as exc:
         raise ConfigError(f"--event: {exc}") from None
     return RunConfig(consensus=consensus, cycles=cycles, warmup=warmup, phases=phases, body=body,
-                     params_file=params, gui=gui, arrive_at=arrive_at, events=evs)
+                     params_file=params, gui=gui, arrive_at=arrive_at, events=evs,
+                     arrival=arrival)

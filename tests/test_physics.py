@@ -462,3 +462,106 @@ def test_a_line_cut_in_two_walks_on_as_two_coordinated_robots(tmp_path):
     assert mine["parts"] == s["parts"] and mine["topology_events"] == s["topology_events"]
     track = [np.loadtxt(tmp_path / who / "trajectory.csv", delimiter=",", skiprows=1) for who in ("mine", "proc")]
     np.testing.assert_allclose(track[0], track[1], atol=1e-6, rtol=0)
+
+
+def _shift_part(w: World, part: int, dx: float) -> list[int]:
+    """Move every body of one part of ``w`` by ``dx`` metres along x; its body ids."""
+    moved = []
+    for key, body in w.bodies.items():
+        if w.part_of[w.owners[key][0][0]] == part:
+            pos, orn = pb.getBasePositionAndOrientation(body, physicsClientId=w.c)
+            pb.resetBasePositionAndOrientation(body, [pos[0] + dx, pos[1], pos[2]], orn, physicsClientId=w.c)
+            moved.append(body)
+    return moved
+
+
+def _contacts(w: World, a: list[int], b: list[int]) -> int:
+    return sum(len(pb.getContactPoints(x, y, physicsClientId=w.c)) for x in a for y in b)
+
+
+def test_parts_collide_until_they_latch_and_latch_only_face_to_face_within_the_distance():
+    """Two single modules one cell apart: nothing latches; brought to 3.5 cm node to node
+    (boxes 5 mm apart) module 0's east face and 1's west face latch; pressed into each
+    other the parts collide, and once latched they no longer do; a latch is one connector
+    per node pair and both faces name the other."""
+    from module_node.shapes import parse_shape
+
+    client = connect()
+    try:
+        w = World(client, parse_shape("#.#", "two", parts=True), P)
+        assert w.parts == 2 and (w.neighbours() == -1).all()
+        assert w.latchable() == []
+        others = [b for b in w.bodies.values()]
+        b_bodies = _shift_part(w, 1, -(P.side - 0.035))
+        a_bodies = [b for b in others if b not in b_bodies]
+        assert w.latchable() == [(0, 0, 1, 1)]
+        _shift_part(w, 1, -0.03)  # nodes 5 mm apart, boxes overlapping
+        pb.performCollisionDetection(physicsClientId=client)
+        assert _contacts(w, a_bodies, b_bodies) > 0
+        ties = pb.getNumConstraints(physicsClientId=client)
+        w.attach(0, 0, 1, 1)
+        assert pb.getNumConstraints(physicsClientId=client) == ties + 2
+        assert w.neighbours()[0].tolist() == [1, -1, -1, -1] and w.neighbours()[1].tolist() == [-1, 0, -1, -1]
+        assert w.latchable() == []  # both faces are taken
+        pb.performCollisionDetection(physicsClientId=client)
+        assert _contacts(w, a_bodies, b_bodies) == 0
+        with pytest.raises(ValueError, match="cannot latch"):
+            w.attach(0, 0, 1, 1)
+        w.step(P.steps_per_tick)
+        xy = w.node_xy()
+        q = w.module_outlines(xy)
+        assert np.linalg.norm(q[0, 1] - q[1, 0]) < 0.005  # the connector pulls the nodes together
+    finally:
+        disconnect(client)
+
+
+def test_a_robot_and_its_own_detached_half_never_latch():
+    """A detached pair stays apart: halves of one part never latch, and do not collide."""
+    client = connect()
+    try:
+        w = World(client, resolve_shape("pair-along"), P)
+        w.detach(0, 1)
+        assert w.parts == 1 and w.latchable() == []
+    finally:
+        disconnect(client)
+
+
+@pytest.mark.e2e
+def test_a_robot_behind_catches_up_latches_and_they_walk_on_as_one(tmp_path):
+    """Two modules one cell apart on the way to a light: the front one rests near it, the
+    one behind catches up and latches east to west; the light jumps away and the pair walks
+    after it coordinated across the joint. Over module processes, as the issue's scenario,
+    and the in-process engine walks the same path (1e-6)."""
+    from module_node.shapes import parse_shape
+    from orchestrator.config import consensus_config, run_config
+    from orchestrator.engines.inprocess import run_in_process
+
+    (tmp_path / "two.txt").write_text("#.#\n")
+    path = "3.0,0.0@0;3.0,0.0@50;9.0,0.0@50.2"
+    s = amorph_run(tmp_path / "proc", "--shape", str(tmp_path / "two.txt"), "--parts", "--light-path", path,
+                   "--cycles", 7, "--warmup", 0, "--no-pictures")
+    attach = [e for e in s["topology_events"] if e["kind"] == "attach"]
+    assert [(e["modules"], e["faces"]) for e in attach] == [([0, 1], ["east", "west"])]
+    assert attach[0]["t"] < 50  # before the light moved: the one behind caught up
+    faces = {m["id"]: m["faces"] for m in s["modules"]}
+    assert faces[0]["1"] == 1 and faces[1]["2"] == 0
+    assert [p["modules"] for p in s["parts"]] == [[0, 1]] and s["parts"][0]["direction"] == 1
+    (merge,) = s["merges"]
+    assert merge["rounds_to_coordinate"] is not None and max(merge["offset_error_rad"]) < 0.3
+    rc = run_config(consensus_config(parse_shape("#.#", "two", parts=True), light="east", direction="adaptive"),
+                    cycles=7, warmup=0, light_path=path)
+    mine = run_in_process(rc, tmp_path / "mine").to_dict()
+    assert mine["topology_events"] == s["topology_events"] and mine["merges"] == s["merges"]
+    track = [np.loadtxt(tmp_path / who / "trajectory.csv", delimiter=",", skiprows=1) for who in ("mine", "proc")]
+    np.testing.assert_allclose(track[0], track[1], atol=1e-6, rtol=0)
+
+
+@pytest.mark.parametrize("text, args, what", [
+    ("#.#\n", [], "disconnected"),
+    ("#.\n.#\n", ["--parts"], "touch at a corner"),
+])
+def test_shapes_of_several_robots_need_parts_and_a_free_cell_between(tmp_path, text, what, args):
+    (tmp_path / "s.txt").write_text(text)
+    r = runner.invoke(app, ["run", "--shape", str(tmp_path / "s.txt"), *args, "--out", str(tmp_path / "x")])
+    assert r.exit_code == 2 and what in r.output, r.output
+    assert not (tmp_path / "x").exists()

@@ -222,3 +222,25 @@ def test_secure_run_crawls(tmp_path):
 def test_secure_where_unsupported_exits_2(tmp_path, args, what):
     r = runner.invoke(app, [*args, *(["--out", str(tmp_path / "o")] if args[0] == "consensus" else [])])
     assert r.exit_code == 2 and "--secure" in r.output and what in r.output, r.output
+
+
+def test_a_module_may_ask_its_neighbours_for_their_last_two_states_and_nobody_else(tmp_path):
+    """line-5: module 2's credentials get module 1's last two rounds (a module that comes to
+    touch a new neighbour asks for them) and nothing from module 0, which it does not touch."""
+    from module_node.wire.messages import StateMsg
+
+    p, run, creds = held_secure_robot(tmp_path, "line-5")
+    try:
+        keys, ep = Keys(run["robot"]), (run["endpoint"],)
+        with open_session(creds.client(module_user(2), ep)) as me:
+            def ask(module: int) -> list[StateMsg]:
+                replies = me.get(f"{keys.state(module)}?recent", consolidation=zenoh.ConsolidationMode.NONE,
+                                 timeout=5.0)
+                return [StateMsg.from_wire(r.ok.payload.to_bytes()) for r in replies if r.ok is not None]
+
+            got = wait_for(lambda: (lambda m: m if len(m) == 2 else None)(ask(1)), 30, "module 1's two rounds")
+            assert [m.module for m in got] == [1, 1] and got[1].seq == got[0].seq + 1
+            assert ask(0) == []  # not a neighbour: the router lets no query through
+    finally:
+        stop(p)
+    assert module_processes(run["robot"]) == []

@@ -159,7 +159,9 @@ class StateMsg(Message):
     :mod:`module_node.core.adaptive`. The accelerated phase rule also carries the module's
     last phase ``step`` (φ − φ before its last update) and its diameter estimate: ``lead``
     (−1: none, as Alg. 1 keeps none), ``hop``, ``beat``, ``far``, ``dhat``; see
-    :func:`module_node.core.phase.estimate_update`."""
+    :func:`module_node.core.phase.estimate_update`. A robot that rests where the light is
+    under it carries ``under``, the hops to the nearest module the light is under (−1: none
+    known; see :data:`module_node.protocol.ARRIVALS`)."""
 
     TYPE: ClassVar[str] = "state"
     module: int
@@ -182,6 +184,7 @@ class StateMsg(Message):
     beat: int = 0
     far: int = 0
     dhat: int = 0
+    under: int = -1
 
     @classmethod
     def _fill(cls, d):
@@ -208,7 +211,8 @@ class StateMsg(Message):
                     step=_num(d["step"], "step", **_PHASE),
                     lead=_num(d["lead"], "lead", lo=-1, hi=_ID["hi"], integer=True),
                     hop=_num(d["hop"], "hop", **_HOPS), beat=_num(d["beat"], "beat", **_SEQ),
-                    far=_num(d["far"], "far", **_HOPS), dhat=_num(d["dhat"], "dhat", **_HOPS))
+                    far=_num(d["far"], "far", **_HOPS), dhat=_num(d["dhat"], "dhat", **_HOPS),
+                    under=_num(d["under"], "under", lo=-1, hi=_HOPS["hi"], integer=True))
 
 
 @dataclass(frozen=True)

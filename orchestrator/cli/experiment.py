@@ -14,7 +14,7 @@ from orchestrator.cli.common import (
 )
 from orchestrator.config import shape_of
 from orchestrator.experiments.presets import (
-    PRESETS, Aggregation, DirectionScaling, PhaseScaling, PhaseSchemes, Phototaxis, Reliability, Shapes,
+    PRESETS, Aggregation, DirectionScaling, Gathering, PhaseScaling, PhaseSchemes, Phototaxis, Reliability, Shapes,
     run_experiment,
 )
 
@@ -119,6 +119,25 @@ def aggregation(out: OutOpt,
                 cycles: CyclesOpt = Aggregation.cycles, seeds: SeedsOpt = Aggregation.seeds):
     """Fig. 7B / 9: 1-4 modules along and across the travel direction, at several frictions."""
     _run(Aggregation(_floats(frictions, "--frictions"), cycles, seeds), out)
+
+
+@experiment_app.command("gathering")
+def gathering(out: OutOpt,
+              layouts: Annotated[str, typer.Option(help=f"Comma-separated, of: {', '.join(Gathering.layouts)}.")] = ",".join(Gathering.layouts),
+              seeds: SeedsOpt = Gathering.seeds,
+              split: Annotated[bool, typer.Option("--split/--no-split", help="Also cut a 2×4 robot in two under a far light.")] = Gathering.split,
+              quick: QuickOpt = False):
+    """Robots walk to a light, latch where they meet and walk on as one when it moves; a robot cut in two walks on as two."""
+    if quick:
+        _run(PRESETS["gathering"].quick, out)
+        return
+    from orchestrator.experiments.gathering import LAYOUTS
+
+    names = tuple(x.strip() for x in layouts.split(",") if x.strip())
+    unknown = [x for x in names if x not in LAYOUTS]
+    if not names or unknown:
+        raise bad_input(f"--layouts {layouts!r}: expected some of {', '.join(LAYOUTS)}")
+    _run(Gathering(names, seeds, split), out)
 
 
 @experiment_app.command("reliability")

@@ -22,6 +22,11 @@ class Phases(str, Enum):
     random = "random"
 
 
+class Arrival(str, Enum):
+    near = "near"
+    under = "under"
+
+
 class RunEngine(str, Enum):
     processes = "processes"
     inprocess = "inprocess"
@@ -38,6 +43,7 @@ def run(
     friction: Annotated[Optional[float], typer.Option(help="Ground friction coefficient (default from the body parameters: 0.6).")] = None,
     phases: Annotated[Phases, typer.Option(help="coordinated: Alg. 1; synchronized: all φ = 0; random: fixed random φ (no coordination).")] = Phases.coordinated,
     arrive_at: Annotated[float, typer.Option(min=0.0, max=1.0, help="A point light is reached when the robot's best reading is this: the modules rest (actuators retracted) and walk again once it falls two grid steps (0.1) below. 0: never rest. A far light is never reached.")] = DEFAULT_ARRIVE_AT,
+    arrival: Annotated[Arrival, typer.Option(help="Where a point light is reached (with --arrive-at > 0). near: the best reading is --arrive-at. under: the light is under one of the robot's modules (all four of its faces read ≥ 0.90; --arrive-at's value is not used): a robot that comes up to one already over the light walks on until it touches, so robots gather (with --parts).")] = Arrival.near,
     fault: FaultOpt = None,
     event: Annotated[Optional[list[str]], typer.Option("--event", help="Topology event, repeatable: detach:A-B@T opens the connector between adjacent modules A and B at T sim seconds; the robot goes on as its parts (they do not latch again).")] = None,
     alpha: AlphaOpt = None,
@@ -64,7 +70,7 @@ def run(
         cc = api.consensus_config(shape, mode.value, light, fault or (), alpha, seed, outlier_margin,
                                   direction.value, phase_rule.value, parts)
         rc = api.run_config(cc, cycles, warmup, phases.value, friction, params, gui, light_path,
-                            None if arrive_at == 0 else arrive_at, event or ())
+                            None if arrive_at == 0 else arrive_at, event or (), arrival.value)
     if gui and not os.environ.get("DISPLAY"):
         raise bad_input("--gui needs a display (DISPLAY is not set)")
     if engine is RunEngine.inprocess:

@@ -71,9 +71,9 @@ class Bus:
             elif isinstance(out, Watch):
                 self.watchers.setdefault(out.module, set()).add(module)
                 proto.liveliness(out.module, True, now)
-                # the state it last sent, as a module process asks for it when it starts watching
-                last = self.protocols[out.module].latest_state if out.module in self.protocols else None
-                if last is not None:
-                    self._queue.append((module, "state", last, out.module))
+                # the states of its last two rounds, as a module process asks when it starts watching
+                watched = self.protocols.get(out.module)
+                for wire in [] if watched is None else watched.recent_states:
+                    self._queue.append((module, "state", wire, out.module))
             elif isinstance(out, Unwatch):
                 self.watchers.get(out.module, set()).discard(module)

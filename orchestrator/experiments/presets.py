@@ -237,6 +237,38 @@ class Phototaxis(Experiment):
 
 
 @dataclass(frozen=True)
+class Gathering(Experiment):
+    """Robots that walk to a light, latch where they meet and walk on as one; robots cut in two."""
+
+    name: ClassVar[str] = "gathering"
+    picture: ClassVar[str] = "gathering.png"
+    module: ClassVar[str] = "gathering"
+    layouts: tuple[str, ...] = ("behind", "head-on", "side-by-side")
+    seeds: int = 2
+    split: bool = True
+
+    def run(self, out: Path, progress: Progress | None = None) -> dict:
+        return self.impl().run(list(self.layouts), self.seeds, self.split, out, progress=progress)
+
+    def report(self, results: dict) -> list[str]:
+        lines = []
+        for r in results["rows"]:
+            if r["layout"] == "split":
+                lines.append(f"{'split':>12} s{r['seed']}: {'ok' if r['ok'] else 'FAIL'} — parts at "
+                             f"{', '.join(f'{v:.1f}' for v in r['part_speed_pct'] if v is not None)} % body/cycle, "
+                             f"ε ratio {', '.join(f'{v:.1e}' for v in r['part_phase_error_ratio'] if v is not None)}")
+                continue
+            speed = r.get("speed_vs_one_module")
+            lines.append(f"{r['layout']:>12} s{r['seed']}: {'ok' if r['ok'] else 'FAIL'} — {r['latches']} latches at "
+                         f"{r['merge_t']} s, {r['parts_at_end']} robot(s) at the end, rounds to ε < 5 % "
+                         f"{r['rounds_to_coordinate']}, offset error ≤ {r['offset_error_rad_max']}, speed "
+                         + ("—" if speed is None else f"{speed:.2f}× one module's"))
+        s = results["summary"]
+        lines.append(f"{s['ok']} of {s['of']} trials ok; {s['failed_to_latch']} of {s['trials']} failed to latch")
+        return lines
+
+
+@dataclass(frozen=True)
 class Preset:
     full: object
     quick: object
@@ -252,6 +284,7 @@ PRESETS: dict[str, Preset] = {p.full.name: p for p in (
     Preset(Reliability(), Reliability(quick=True)),
     Preset(Phototaxis(), Phototaxis(shapes=("L",), placements=("near",), faults=("none", "stuck-front"),
                                     seeds=1)),
+    Preset(Gathering(), Gathering(layouts=("behind",), seeds=1, split=False)),
 )}
 
 
