@@ -399,3 +399,81 @@ def test_the_adaptive_rule_keeps_its_brightest_face_while_another_only_equals_it
         published(p)
         got.append(int(p.reading.direction[0]))  # this round's perception
     assert got == want
+
+
+def test_a_neighbour_that_latches_while_running_is_waited_for_at_its_round_exactly():
+    """Module 1 runs with only 0; 3 comes to touch its north face at round 1 (faces inside
+    the readings). 3 is present at once although it has not been seen (it came within the
+    grace), the round waits for 3's round 1 even when 3's round 2 arrived first, and uses
+    it; from then on 3 is an ordinary neighbour."""
+    p = ModuleProtocol(ProtocolConfig(module=1, mode="sync", period=0.1, neighbour_grace=10.0), now=0.0)
+    p.receive("faces", FacesMsg(1, (-1, 0, -1, -1)).to_wire(), 0.0)
+    p.receive("sense", SenseMsg(1, BRIGHT_EAST).to_wire(), 0.0)
+    alive(p, 0)
+    p.advance(0.0)
+    published(p)
+    p.receive("state", state(0, 0), 0.0, sender=0)
+    p.advance(0.1)
+    assert [m.seq for m in published(p)] == [1]
+    p.receive("sense", SenseMsg(1, BRIGHT_EAST, faces=(-1, 0, 3, -1)).to_wire(), 50.0)
+    assert [type(o) for o in p.take()] == [Watch]
+    p.receive("state", state(0, 1), 50.0, sender=0)
+    p.receive("state", state(3, 2, direction=4, confidence=0.95, sensed=0.95), 50.0, sender=3)  # ran ahead
+    p.advance(50.1)
+    assert {m.seq for m in published(p)} <= {1} and p.seq == 1  # (a repeat) waits for 3's round 1
+    p.receive("state", state(3, 1, direction=2, confidence=0.3, sensed=0.3), 50.1, sender=3)
+    p.advance(50.1)
+    (msg,) = published(p)
+    assert msg.seq == 2 and msg.confidence == 0.8  # round 1's values: its own 0.8 beats 3's 0.3
+    p.receive("state", state(0, 3), 50.2, sender=0)
+    p.receive("state", state(3, 3), 50.2, sender=3)
+    p.advance(50.2)
+    assert [m.seq for m in published(p)] == [3]  # a later one is used as before
+
+
+def test_recent_states_are_the_last_two_rounds_a_repeat_replacing_its_own():
+    p = started()
+    assert [StateMsg.from_wire(w).seq for w in p.recent_states] == [0]
+    for nid in (0, 2):
+        p.receive("state", state(nid, 0), 0.1, sender=nid)
+    p.advance(0.1)
+    p.advance(0.4)  # a republish of round 1
+    assert [StateMsg.from_wire(w).seq for w in p.recent_states] == [0, 1]
+    for nid in (0, 2):
+        p.receive("state", state(nid, 1), 0.5, sender=nid)
+    p.advance(0.5)
+    assert [StateMsg.from_wire(w).seq for w in p.recent_states] == [1, 2]
+
+
+def test_under_hops_and_covers():
+    from module_node.protocol import UNDER_HOP_CAP, under_hops
+    from module_node.sensing import covers
+
+    assert under_hops(True, [5]) == 0 and under_hops(False, [3, -1, 1]) == 2 and under_hops(False, [-1]) == -1
+    assert under_hops(False, [UNDER_HOP_CAP - 1]) == UNDER_HOP_CAP and under_hops(False, [UNDER_HOP_CAP]) == -1
+    light_at = lambda x, y: [1 / (1 + ((x - fx) ** 2 + (y - fy) ** 2) / 2.5 ** 2)
+                             for fx, fy in ((0.5, 0), (-0.5, 0), (0, 0.5), (0, -0.5))]
+    assert covers(light_at(0.0, 0.0)) and covers(light_at(0.35, 0.35))
+    assert not covers(light_at(0.45, 0.0)) and not covers(light_at(0.9, 0.0))  # near its face, outside
+    assert covers(light_at(0.45, 0.0), held=True) and not covers(light_at(0.75, 0.0), held=True)
+
+
+def test_arrival_under_rests_only_where_the_robot_has_the_light_under_it():
+    """Module 1 reads the light bright on its east face but not under it: it walks on; a
+    neighbour one hop from a module the light is under makes it rest (2 hops); its own
+    readings all high make it say 0."""
+    p = module(clocked=True, arrive_at=1.0, arrival="under", phases="synchronized")
+    alive(p, 0, 2)
+    steps = [((1.0, 0.85, 0.9, 0.9), -1, False, -1), ((1.0, 0.85, 0.9, 0.9), 1, True, 2),
+             ((0.96, 0.96, 0.96, 0.96), -1, True, 0)]
+    for k, (readings, nb_under, want, hops) in enumerate(steps):
+        p.receive("sense", SenseMsg(1, readings).to_wire(), 0.2 * k)
+        for nid in (0, 2):
+            p.receive("state", StateMsg(nid, p.seq, 1, 0.95, 0.0, 0.95, 0.0, heading=1,
+                                        under=nb_under if nid == 2 else -1).to_wire(), 0.2 * k, sender=nid)
+        p.receive("clock", ClockMsg(4 * k, 0.2 * k, 4, 0.05).to_wire(), 0.2 * k)
+        p.advance(0.2 * k)
+        outs = p.take()
+        act = next(ActMsg.from_wire(o.payload) for o in outs if isinstance(o, Publish) and o.topic == "act")
+        st = next(StateMsg.from_wire(o.payload) for o in outs if isinstance(o, Publish) and o.topic == "state")
+        assert (act.resting, st.under) == (want, hops), k

@@ -105,3 +105,15 @@ def test_random_shapes_are_connected_and_round_trip(n, seed):
 def test_rows_filled_is_near_square():
     s = rows_filled(10)
     assert s.n == 10 and max(c for _, c in s.cells) == 3
+
+
+def test_a_shape_of_several_robots_parses_only_with_parts():
+    from module_node.shapes import part_index
+
+    with pytest.raises(ShapeError, match="disconnected"):
+        parse_shape("##.#\n##..")
+    s = parse_shape("##.#\n##..", parts=True)
+    assert part_index(s.neighbours).tolist() == [0, 0, 1, 0, 0]
+    with pytest.raises(ShapeError, match="touch at a corner") as exc:
+        parse_shape("#..\n.##", "x", parts=True)
+    assert (exc.value.line, exc.value.column) == (2, 2)

@@ -10,7 +10,7 @@ from hypothesis import given, settings, strategies as st
 from module_node.wire.keys import Keys, WireKeyError, check_robot, parse_key
 from module_node.wire.messages import (
     MAX_BYTES, MAX_CONTROL_TICKS, MAX_ITEMS, SCHEMA, ActMsg, ClockMsg, FacesMsg, FaultMsg, InfoMsg, RunMsg,
-    SenseMsg, StateMsg, WireError,
+    SenseMsg, SimStatusMsg, StateMsg, WireError,
 )
 
 K = Keys("run-1")
@@ -54,6 +54,8 @@ MESSAGES = [
     StateMsg(3, 7, 2, 0.55, -0.0004, 0.5, 12.25),
     StateMsg(3, 0, 0, 0.0, 0.0, None, 0.0),
     StateMsg(3, 9, 1, 0.5, 0.0, 0.5, -3.5, step=0.125, lead=0, hop=4, beat=81, far=9, dhat=18),
+    StateMsg(3, 9, 1, 0.5, 0.0, 0.5, -3.5, under=2),
+    SimStatusMsg(40, 400, 2.0, 0.1, -0.2, 0, False, (1, 0, 2, 1, 5, 2, 9, 3)),
     SenseMsg(1, (0.1, 0.2, 0.3, 0.4)),
     FacesMsg(1, (2, -1, -1, 5)),
     ClockMsg(100, 0.4166, 4, 0.05),
@@ -115,6 +117,7 @@ GOOD = {"v": SCHEMA, "t": "state", "module": 1, "seq": 2, "direction": 1, "confi
     (pack({**GOOD, "module": True}), "expected a number"),
     (pack({**GOOD, "hop": 1 << 16}), "outside"), (pack({**GOOD, "lead": -2}), "outside"),
     (pack({**GOOD, "dhat": 2.0}), "whole number"), (pack({**GOOD, "step": math.nan}), "not finite"),
+    (pack({**GOOD, "under": -2}), "outside"),
     (pack({k: v for k, v in GOOD.items() if k != "tie"}), "missing"),
     (b"\x00" * (MAX_BYTES + 1), "exceeds"),
 ])
@@ -168,3 +171,13 @@ def test_state_of_a_paper_module_may_leave_out_the_adaptive_fields():
     del body["phase"]  # the paper's fields stay required
     with pytest.raises(WireError, match="missing"):
         StateMsg.from_wire(msgpack.packb(body))
+
+
+@pytest.mark.parametrize("latches, what", [((1, 0, 2), "four numbers"), ((1, 4, 2, 1), "slot"),
+                                           ((1, 0, -2, 1), "outside"), ((1.5, 0, 2, 1), "whole number")])
+def test_bad_latches_in_a_status_raise_wire_error(latches, what):
+    good = SimStatusMsg(1, 2, 0.1, 0.0, 0.0, 0, False)
+    wire = msgpack.unpackb(good.to_wire())
+    with pytest.raises(WireError, match=what):
+        SimStatusMsg.from_wire(msgpack.packb({**wire, "latches": list(latches)}))
+    assert SimStatusMsg.from_wire(good.to_wire()).latches == ()  # left out: none

@@ -103,3 +103,11 @@ def run(
               f"(efficiency {c.efficiency:.2f}, drift {c.lateral_drift_m * 100:.1f} cm), "
               f"real-time factor {c.real_time_factor:.2f}; wrote {out}/summary.json"
               + (", run.gif, final.png" if pictures else ""))
+    if len(c.parts) > 1 or c.topology_events:
+        for p in c.parts:
+            speed = p["speed_pct_body_per_cycle"]
+            say.print(f"  robot of modules {p['modules']}: direction {p['direction']}, "
+                      + ("—" if speed is None else f"{speed:.1f} %") + " body length per cycle")
+        for m in c.merges:
+            say.print(f"  latched at {m['t']:g} s ({m['joints']}): ε over the new joints < 5 % after "
+                      f"{m['rounds_to_coordinate']} rounds, offset error at the end ≤ {max(m['offset_error_rad']):.3f} rad")
