@@ -84,7 +84,7 @@ def test_all_quick_and_resume(tmp_path):
     for sub, png in [("direction-scaling", "direction_scaling.png"), ("phase-scaling", "phase_scaling.png"),
                      ("phase-schemes", "phase_schemes.png"), ("shapes", "shapes.png"),
                      ("aggregation", "aggregation.png"), ("reliability", "reliability.png"),
-                     ("phototaxis", "phototaxis.png")]:
+                     ("phototaxis", "phototaxis.png"), ("gathering", "gathering.png")]:
         assert (tmp_path / sub / "results.json").is_file(), sub
         assert (tmp_path / sub / png).stat().st_size > 5_000, sub
     ps = json.loads((tmp_path / "phase-schemes" / "results.json").read_text())
@@ -107,6 +107,10 @@ def test_all_quick_and_resume(tmp_path):
         assert row["arrived"] and row["reached"] and row["time_over_ideal"] > 1.0, row
     assert pt["rows"][1]["following_faulty"] == 0.0  # never a step the stuck sensor's way
     assert pt["summary"]["arrived_fraction"] == 1.0
+    ga = json.loads((tmp_path / "gathering" / "results.json").read_text())
+    (row,) = ga["rows"]  # two 2×2 robots one behind the other: they latch, rest, and follow as one
+    assert row["layout"] == "behind" and row["ok"] and row["latches"] >= 1 and row["parts_at_end"] == 1, row
+    assert row["offset_error_rad_max"] < 0.3 and row["speed_vs_one_module"] >= 0.5
     trials = sorted((tmp_path / "phase-schemes" / "trials").glob("*.json"))
     assert len(trials) == 6
     stamp = {t: t.stat().st_mtime_ns for t in trials}

@@ -1,13 +1,15 @@
 """Robots that gather at a light, latch, and walk on as one; and a robot cut in two.
 
 Each trial is an in-process physics run (the module protocol and physics of ``amorph run
---parts``, sync) of a shape that holds several 2×2 robots apart. The robots rest where the
+--parts``, sync) of a shape that holds two small robots apart (2×2, or an L of three). The robots rest where the
 light is under one of their modules (``--arrival under``): one that comes up to a robot
 already over the light never has it under itself, so it walks on until it touches and
 latches, and then rests with the other (the merged robot holds the light under one of its
-modules). At ``move_s`` the light jumps away and the merged robot follows it.
+modules). At ``move_s`` the light jumps about four modules away and the merged robot
+follows it.
 
-Measured per trial: every latch (when, which faces), per merge the consensus rounds until
+Measured per trial: when each robot first rested whole (in a "behind" layout the front one
+must have, before the one behind reached it), every latch (when, which faces), per merge the consensus rounds until
 ε over its new joints fell below 5 % of its value as they latched, the offset error across
 each joint at the end (wrapped, radians), whether the robots ended as one, and the merged
 robot's speed over the last cycles toward the moved light against one module's own speed.
@@ -23,11 +25,18 @@ import numpy as np
 from orchestrator.experiments import trials as trials_common
 from orchestrator.experiments.phototaxis import cycle_seconds, single_module_speed
 
-#: name: (shape text, light until move_s (x, y), light after it, cycles before it, after it)
+#: name: (shape text, light until move_s (x, y), light after it, cycles before it, after it).
+#: The light moves about four modules: further, the 0.05 sensor grid reads every face of a
+#: 2×4 robot alike and the robot cannot tell which way it went. "side-offset" is
+#: "side-by-side" with the light off the line between the two robots: they turn toward it
+#: at different times and may meet out of line, where no connector latches.
 LAYOUTS: dict[str, tuple[str, tuple[float, float], tuple[float, float], int, int]] = {
     "behind": ("##.##\n##.##", (5.3, 0.0), (9.5, 0.0), 8, 5),
+    "behind-gap3": ("##...##\n##...##", (7.3, 0.0), (11.5, 0.0), 12, 5),
+    "behind-L": ("#..##\n##.##", (5.3, 0.0), (9.5, 0.0), 8, 5),
     "head-on": ("##..##\n##..##", (2.3, 0.0), (2.3, 4.5), 8, 5),
     "side-by-side": ("##\n##\n..\n##\n##", (3.3, -2.0), (7.5, -2.0), 12, 5),
+    "side-offset": ("##\n##\n..\n##\n##", (3.3, -2.3), (7.5, -2.3), 12, 5),
 }
 SPLIT = ("####\n####", ("detach:1-2@15", "detach:5-6@15"), 6)  # shape, events, cycles
 OFFSET_BOUND = 0.3  # rad: a joint is coordinated when its wrapped offset error is below this
@@ -49,7 +58,7 @@ def _run_trial(trial: Trial) -> dict:
     import tempfile
     from pathlib import Path
 
-    from module_node.shapes import parse_shape
+    from module_node.shapes import parse_shape, part_index
     from orchestrator.config import consensus_config, run_config
     from orchestrator.engines.inprocess import run_in_process
 
@@ -69,7 +78,13 @@ def _run_trial(trial: Trial) -> dict:
         s = run_in_process(rc, Path(tmp))
         sim = json.loads((Path(tmp) / "sim.json").read_text())
     c = s.crawl
-    return {"key": trial.key, "trial": trial.__dict__, "move_s": move_s, "away": away,
+    part = part_index(rc.consensus.shape.neighbours)
+    rested = []  # per robot of the start: when all its modules first rested (None: never)
+    for k in range(int(part.max()) + 1):
+        mine = [str(m) for m in range(len(part)) if part[m] == k]
+        rested.append(next((t for t, acts, _ in sim["steps"] if all(acts.get(m, [0, False])[1] for m in mine)),
+                           None))
+    return {"key": trial.key, "rested_s": rested, "trial": trial.__dict__, "move_s": move_s, "away": away,
             "topology_events": c.topology_events, "merges": [{k: v for k, v in m.items() if k != "joint_error"}
                                                              for m in c.merges],
             "joint_error": [m["joint_error"] for m in c.merges],
@@ -86,6 +101,10 @@ def judge(r: dict, v_cycle: float) -> dict:
     out = {"layout": r["trial"]["layout"], "seed": r["trial"]["seed"], "parts_at_end": len(parts),
            "latches": sum(1 for e in r["topology_events"] if e["kind"] == "attach"),
            "merge_t": [m["t"] for m in r["merges"]],
+           "rested_s": r["rested_s"],  # per robot of the start: when it first rested whole
+           # one robot arrived and stopped before the other reached it
+           "rested_before_latch": bool(r["merges"]) and any(t is not None and t < r["merges"][0]["t"]
+                                                            for t in r["rested_s"]),
            "rounds_to_coordinate": [m["rounds_to_coordinate"] for m in r["merges"]],
            "offset_error_rad_max": max(offsets) if offsets else None,
            "part_phase_error_ratio": [p["phase_error_ratio"] for p in parts],
@@ -109,6 +128,8 @@ def judge(r: dict, v_cycle: float) -> dict:
     out["ok"] = (len(parts) == 1 and out["offset_error_rad_max"] is not None
                  and out["offset_error_rad_max"] < OFFSET_BOUND and speed is not None
                  and speed >= FOLLOWS * v_cycle)
+    if out["layout"].startswith("behind"):  # the front one arrived and stopped first
+        out["ok"] = out["ok"] and out["rested_before_latch"]
     return out
 
 

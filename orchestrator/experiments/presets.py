@@ -243,7 +243,7 @@ class Gathering(Experiment):
     name: ClassVar[str] = "gathering"
     picture: ClassVar[str] = "gathering.png"
     module: ClassVar[str] = "gathering"
-    layouts: tuple[str, ...] = ("behind", "head-on", "side-by-side")
+    layouts: tuple[str, ...] = ("behind", "behind-gap3", "behind-L", "head-on", "side-by-side", "side-offset")
     seeds: int = 2
     split: bool = True
 
@@ -259,8 +259,10 @@ class Gathering(Experiment):
                              f"ε ratio {', '.join(f'{v:.1e}' for v in r['part_phase_error_ratio'] if v is not None)}")
                 continue
             speed = r.get("speed_vs_one_module")
-            lines.append(f"{r['layout']:>12} s{r['seed']}: {'ok' if r['ok'] else 'FAIL'} — {r['latches']} latches at "
-                         f"{r['merge_t']} s, {r['parts_at_end']} robot(s) at the end, rounds to ε < 5 % "
+            rested = ", ".join("—" if t is None else f"{t:g}" for t in r["rested_s"])
+            lines.append(f"{r['layout']:>12} s{r['seed']}: {'ok' if r['ok'] else 'FAIL'} — rested at {rested} s, "
+                         f"{r['latches']} latches at {r['merge_t']} s, {r['parts_at_end']} robot(s) at the end, "
+                         "rounds to ε < 5 % "
                          f"{r['rounds_to_coordinate']}, offset error ≤ {r['offset_error_rad_max']}, speed "
                          + ("—" if speed is None else f"{speed:.2f}× one module's"))
         s = results["summary"]
