@@ -30,7 +30,7 @@ from module_node.service import drain
 from module_node.shapes import Shape
 from module_node.transport import ZenohOptions, open_session
 from module_node.wire.keys import BRIDGE, Keys, WireKeyError, parse_key
-from module_node.wire.messages import ActMsg, SimControlMsg, SimStatusMsg, WireError
+from module_node.wire.messages import ActMsg, SimControlMsg, WireError
 from sim_bridge.params import BodyParams
 from sim_bridge.task import PhysicsTask
 from sim_bridge.world import World, connect, disconnect
