@@ -21,11 +21,11 @@ from pathlib import Path
 
 import numpy as np
 
-from module_node.core import desired_offsets
+from module_node.core import desired_offsets, phase_error
 from module_node.core.compass import direction_name
 from module_node.core.phase import TARGET_RATIO
 from module_node.sensing import Light, LightPath, face_readings
-from module_node.shapes import components
+from module_node.shapes import components, topology
 from module_node.wire.messages import ActMsg, ClockMsg, FacesMsg, SenseMsg, SimStatusMsg
 from sim_bridge.params import BodyParams
 from sim_bridge.world import World
@@ -99,12 +99,10 @@ class PhysicsTask:
         self._joint_error(merge)  # as they latch: the phases of the step before anyone knew
 
     def _joint_error(self, merge: dict) -> None:
-        """A merge's phase error over its new joints now (each module's offsets from its own
-        direction, both ways, as ε counts an edge), from the phases the modules last sent."""
-        e = 0.0
-        for a, sa, b, sb in merge["joints"]:
-            for i, s, j in ((a, sa, b), (b, sb, a)):
-                e += abs(self.phase[j] - self.phase[i] - desired_offsets(int(self.direction[i]))[0, s])
+        """A merge's ε over its new joints now (the core's, each module's offsets from its
+        own direction), from the phases the modules last sent."""
+        joints = topology(np.full((self.n, 4), -1), (), merge["joints"])
+        e = phase_error(self.phase, joints, desired_offsets(self.direction))
         merge["errors"].append(round(float(e), 6))
 
     def merge_report(self) -> list[dict]:
