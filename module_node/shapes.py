@@ -52,6 +52,21 @@ class Shape:
         return out
 
     @cached_property
+    def part_of(self) -> np.ndarray:
+        """(N,) the part (connected component: a robot of its own) of every module,
+        numbered by their smallest id; all 0 for a connected shape."""
+        out = np.zeros(self.n, dtype=np.int64)
+        for k, comp in enumerate(components(self.neighbours, set(range(self.n)))):
+            out[comp] = k
+        out.setflags(write=False)
+        return out
+
+    @property
+    def parts(self) -> int:
+        """How many robots the shape holds (1 unless parsed with ``parts``)."""
+        return int(self.part_of.max(initial=0)) + 1
+
+    @cached_property
     def positions(self) -> np.ndarray:
         """(N, 2) module centres (x, y) in module units: x = col, y = −row."""
         p = np.array([(c, -r) for r, c in self.cells], dtype=float).reshape(-1, 2)
@@ -159,7 +174,7 @@ def parse_shape(text: str, name: str = "<shape>", source: str | None = None,
 
 
 def _check_parts_apart(shape: Shape, where: str, first: int) -> None:
-    part = part_index(shape.neighbours)
+    part = shape.part_of
     index = {rc: i for i, rc in enumerate(shape.cells)}
     for i, (r, c) in enumerate(shape.cells):
         for dr, dc in ((1, 1), (1, -1)):
@@ -167,14 +182,6 @@ def _check_parts_apart(shape: Shape, where: str, first: int) -> None:
             if j is not None and part[j] != part[i]:
                 raise ShapeError("two parts touch at a corner here (they would share a node): leave a "
                                  "cell free between parts", where, first + r + dr + 1, c + dc + 1)
-
-
-def part_index(neighbours: np.ndarray) -> np.ndarray:
-    """(N,) the part (connected component) of every module, numbered by their smallest id."""
-    out = np.zeros(len(neighbours), dtype=np.int64)
-    for k, comp in enumerate(components(neighbours, set(range(len(neighbours))))):
-        out[comp] = k
-    return out
 
 
 BUILTIN_TEXT: dict[str, str] = {

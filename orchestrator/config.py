@@ -17,7 +17,7 @@ from module_node.link import LinkFaults
 from module_node.core.rules import DIRECTION_RULES, RULES
 from module_node.protocol import ARRIVALS, PHASE_SCHEMES, ProtocolConfig
 from module_node.sensing import Light, LightPath, parse_light, parse_light_path
-from module_node.shapes import Shape, ShapeError, part_index, resolve_shape
+from module_node.shapes import Shape, ShapeError, resolve_shape
 from sim_bridge.events import EventSpecError, TopologyEvent, check_events, parse_event
 from sim_bridge.params import BodyParams, load_params
 
@@ -124,8 +124,7 @@ class ConsensusConfig:
         into any square-grid robot, so it gets the default safe for degree 4."""
         if self.alpha is not None:
             return self.alpha
-        several = part_index(self.shape.neighbours).max(initial=0) > 0
-        return default_alpha(4 if several else self.shape.max_degree)
+        return default_alpha(4 if self.shape.parts > 1 else self.shape.max_degree)
 
     @property
     def max_direction_iterations(self) -> int:

@@ -18,7 +18,7 @@ import numpy as np
 import pybullet as pb
 
 from module_node.core.gait import ACTUATORS
-from module_node.shapes import Shape, part_index, topology
+from module_node.shapes import Shape, topology
 from sim_bridge.params import BodyParams
 
 GROUND_GROUP, ROBOT_GROUP = 2, 1
@@ -76,8 +76,8 @@ class World:
         self.p = params
         self.t = 0.0
         self.cut: set[frozenset[int]] = set()  # pairs of adjacent modules detached
-        self.part_of = part_index(shape.neighbours)  # the part each module started in
-        self.parts = int(self.part_of.max(initial=0)) + 1
+        self.part_of = shape.part_of  # the part each module started in
+        self.parts = shape.parts
         if self.parts > self.MAX_PARTS:
             raise ValueError(f"a world holds at most {self.MAX_PARTS} parts, got {self.parts}")
         self._merged = list(range(self.parts))  # union-find: parts latched into one robot

@@ -108,12 +108,10 @@ def test_rows_filled_is_near_square():
 
 
 def test_a_shape_of_several_robots_parses_only_with_parts():
-    from module_node.shapes import part_index
-
     with pytest.raises(ShapeError, match="disconnected"):
         parse_shape("##.#\n##..")
     s = parse_shape("##.#\n##..", parts=True)
-    assert part_index(s.neighbours).tolist() == [0, 0, 1, 0, 0]
+    assert s.part_of.tolist() == [0, 0, 1, 0, 0] and s.parts == 2 and parse_shape("##").parts == 1
     with pytest.raises(ShapeError, match="touch at a corner") as exc:
         parse_shape("#..\n.##", "x", parts=True)
     assert (exc.value.line, exc.value.column) == (2, 2)

@@ -16,7 +16,6 @@ import sys
 import time
 from pathlib import Path
 
-from module_node.shapes import part_index
 from module_node.transport import put_reliably
 from module_node.wire.keys import BRIDGE
 from module_node.wire.messages import SimControlMsg, SimStatusMsg, WireError
@@ -67,13 +66,12 @@ def run_robot(cfg: RunConfig, opts: ProcessOptions, out: Path, on_progress=None)
             while not status_q.empty():
                 try:
                     last = SimStatusMsg.from_wire(status_q.get_nowait())
+                    judge.follow(cfg.events, last)  # the topology changes only with the physics
                 except WireError:
                     host.obs.dropped += 1
             while pending and last is not None and last.time >= pending[0].at and not last.done:
                 # process faults fall due on the sim clock
                 carry_out(pending.pop(0), host, judge, restart_cmd, log, round(last.time, 4))
-            if last is not None:
-                judge.follow(cfg.events, last)
             host.check_children()
             if on_progress and last is not None:
                 on_progress(last, host.obs, judge)
@@ -106,6 +104,6 @@ def _bridge_command(cfg: RunConfig, host: Host, out: Path) -> list[str]:
         cmd.append("--gui")
     for e in cfg.events:
         cmd.append(f"--event={e.spec()}")
-    if part_index(cfg.consensus.shape.neighbours).max(initial=0) > 0:
+    if cfg.consensus.shape.parts > 1:
         cmd.append("--parts")
     return cmd

@@ -58,7 +58,7 @@ def _run_trial(trial: Trial) -> dict:
     import tempfile
     from pathlib import Path
 
-    from module_node.shapes import parse_shape, part_index
+    from module_node.shapes import parse_shape
     from orchestrator.config import consensus_config, run_config
     from orchestrator.engines.inprocess import run_in_process
 
@@ -78,9 +78,10 @@ def _run_trial(trial: Trial) -> dict:
         s = run_in_process(rc, Path(tmp))
         sim = json.loads((Path(tmp) / "sim.json").read_text())
     c = s.crawl
-    part = part_index(rc.consensus.shape.neighbours)
+    shape = rc.consensus.shape
+    part = shape.part_of
     rested = []  # per robot of the start: when all its modules first rested (None: never)
-    for k in range(int(part.max()) + 1):
+    for k in range(shape.parts):
         mine = [str(m) for m in range(len(part)) if part[m] == k]
         rested.append(next((t for t, acts, _ in sim["steps"] if all(acts.get(m, [0, False])[1] for m in mine)),
                            None))

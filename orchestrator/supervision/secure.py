@@ -36,7 +36,6 @@ from pathlib import Path
 
 import numpy as np
 
-from module_node.shapes import part_index
 from module_node.transport import ZenohOptions
 from module_node.wire.keys import BRIDGE, Keys
 
@@ -152,7 +151,7 @@ def possible_neighbours(shape) -> list[list[int]]:
     holds several robots (``amorph run --parts``), every module of the other robots, since
     any of them may latch to it. The rules are set once, for every possible neighbour: the
     router's access control is not changed while the robot runs."""
-    part = part_index(shape.neighbours)
+    part = shape.part_of
     out = []
     for i, faces in enumerate(shape.neighbours):
         others = np.flatnonzero(part != part[i]).tolist()
