@@ -19,7 +19,7 @@ from module_node.protocol import ARRIVALS, PHASE_SCHEMES, ProtocolConfig
 from module_node.sensing import Light, LightPath, parse_light, parse_light_path
 from module_node.shapes import Shape, ShapeError, resolve_shape
 from sim_bridge.events import EventSpecError, TopologyEvent, check_events, parse_event
-from sim_bridge.params import BodyParams, load_params
+from sim_bridge.params import MAX_PARTS, BodyParams, load_params
 
 
 class ConfigError(ValueError):
@@ -286,6 +286,9 @@ def run_config(consensus: ConsensusConfig, cycles: int = 10, warmup: int = 1,
         raise ConfigError(f"--arrive-at: expected a reading in (0, 1], got {arrive_at!r}")
     if arrival not in ARRIVALS:
         raise ConfigError(f"--arrival: expected one of {', '.join(ARRIVALS)}, got {arrival!r}")
+    if consensus.shape.parts > MAX_PARTS:
+        raise ConfigError(f"--shape {consensus.shape.name}: holds {consensus.shape.parts} robots; the physics "
+                          f"takes at most {MAX_PARTS}")
     try:
         evs = check_events([parse_event(e, consensus.shape) for e in events], consensus.shape)
     except EventSpecError as exc:

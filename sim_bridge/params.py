@@ -51,6 +51,10 @@ from module_node.core.gait import MAX_EXTENSION, VMAX, cycle_seconds
 from module_node.wire.messages import MAX_CONTROL_TICKS
 
 
+#: Robots a world holds at most (``--parts``): a collision group bit each, beside the ground's.
+MAX_PARTS = 30
+
+
 @dataclass(frozen=True)
 class BodyParams:
     side: float = 0.16  # link length when contracted: node centre to node centre

@@ -19,7 +19,7 @@ import pybullet as pb
 
 from module_node.core.gait import ACTUATORS
 from module_node.shapes import Shape, topology
-from sim_bridge.params import BodyParams
+from sim_bridge.params import MAX_PARTS, BodyParams
 
 GROUND_GROUP, ROBOT_GROUP = 2, 1
 #: The facing faces that latch: (slot of a, slot of b, [(a's corner, b's corner) for the two
@@ -68,8 +68,6 @@ class World:
     them meet face to face (see :mod:`sim_bridge.params`, *Latch*).
     """
 
-    MAX_PARTS = 30  # a collision group bit each, beside the ground's
-
     def __init__(self, client: int, shape: Shape, params: BodyParams):
         self.c = client
         self.shape = shape
@@ -78,8 +76,8 @@ class World:
         self.cut: set[frozenset[int]] = set()  # pairs of adjacent modules detached
         self.part_of = shape.part_of  # the part each module started in
         self.parts = shape.parts
-        if self.parts > self.MAX_PARTS:
-            raise ValueError(f"a world holds at most {self.MAX_PARTS} parts, got {self.parts}")
+        if self.parts > MAX_PARTS:
+            raise ValueError(f"a world holds at most {MAX_PARTS} parts, got {self.parts}")
         self._merged = list(range(self.parts))  # union-find: parts latched into one robot
         self.latches: list[tuple[int, int, int, int]] = []  # (a, a's slot, b, b's slot)
         self._build()

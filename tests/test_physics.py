@@ -559,6 +559,7 @@ def test_a_robot_behind_catches_up_latches_and_they_walk_on_as_one(tmp_path):
 @pytest.mark.parametrize("text, args, what", [
     ("#.#\n", [], "disconnected"),
     ("#.\n.#\n", ["--parts"], "touch at a corner"),
+    (".".join("#" * 31) + "\n", ["--parts"], "at most 30"),
 ])
 def test_shapes_of_several_robots_need_parts_and_a_free_cell_between(tmp_path, text, what, args):
     (tmp_path / "s.txt").write_text(text)
