@@ -22,7 +22,7 @@ import numpy as np
 import zenoh
 
 from module_node.link import FaultyLink, LinkFaults
-from module_node.protocol import STREAM_LINK, ModuleProtocol, ProtocolConfig, Publish, Unwatch, Watch
+from module_node.protocol import STREAM_LINK, Ask, ModuleProtocol, ProtocolConfig, Publish, Unwatch, Watch
 from module_node.service import drain
 from module_node.transport import ZenohOptions, open_session
 from module_node.wire.keys import Keys
@@ -122,9 +122,9 @@ class ModuleNode:
         self._ask_state(nid)
 
     def _ask_state(self, nid: int) -> None:
-        """Ask a neighbour just watched for the states it last sent (its last two rounds'): one
-        that arrives while the robot runs (a latched connector) sent its current round before
-        anyone watched it, and the barrier would otherwise wait for its next republish."""
+        """Ask a neighbour for the states it last sent (its last two rounds'): one just watched
+        (a latched connector) sent its current round before anyone watched it, and a clocked
+        module waiting at its barrier asks for the round it waits for (:class:`Ask`)."""
         inbox, clock, key = self.inbox, self.clock, self.keys.state(nid)
 
         def on_reply(reply):
@@ -171,6 +171,8 @@ class ModuleNode:
                 self._watch(out.module)
             elif isinstance(out, Unwatch):
                 self._unwatch(out.module)
+            elif isinstance(out, Ask):
+                self._ask_state(out.module)
 
     def info(self) -> InfoMsg:
         p = self.proto

@@ -115,7 +115,7 @@ class ProtocolConfig:
     faults: tuple[SensorFault, ...] = ()
     sensor_step: float = STEP
     neighbour_grace: float = 10.0  # a face-neighbour never seen alive this long is absent
-    republish: float = 0.25  # a module that has not sent its state this long sends it again
+    republish: float = 0.25  # a module that has not sent its state this long sends it again (clocked: while it waits)
     clocked: bool = False  # rounds follow the sim clock, setpoints go out per control step
     round_steps: int = 1  # clocked: control steps between rounds (async: the mean)
     gait_L: float = MAX_EXTENSION  # maximal actuator extension L (m)
@@ -181,6 +181,16 @@ class Watch:
 @dataclass(frozen=True)
 class Unwatch:
     """Stop hearing neighbour ``module`` (it no longer touches any face)."""
+
+    module: int
+
+
+@dataclass(frozen=True)
+class Ask:
+    """Ask neighbour ``module`` for the state messages of its last two rounds (the answer
+    arrives as that neighbour's state messages): a clocked module that has waited at its
+    barrier for the neighbour's round this long pulls it, instead of every module pushing
+    its state again on a timer."""
 
     module: int
 
@@ -253,6 +263,8 @@ class ModuleProtocol:
         self._next_async: float | None = None
         self._blocked = False  # sync: waiting at the barrier; any message may release it
         self._tick: ClockMsg | None = None  # clocked: the step waiting for our setpoints
+        self._waiting: tuple[int, ...] = ()  # clocked sync: the neighbours whose round the barrier waits for
+        self._asked_at: float | None = None  # clocked sync: when it began waiting, or last asked them
         self.resting = False  # clocked: arrived at the light, actuators retracted
         self.covers = False  # arrival "under": the light is under this module
         self.under = -1  # arrival "under": hops to a module the light is under (−1: none known)
@@ -369,16 +381,34 @@ class ModuleProtocol:
                 self._next_async = now + cfg.period * (1.0 + cfg.jitter * self.rng.uniform(-1, 1))
             else:  # not every neighbour heard yet: look again shortly
                 self._next_async = now + min(cfg.period, 0.01)
-        if self.state is not None and now - self._last_publish >= cfg.republish:
-            # A neighbour that lost it, or restarted, hears it again. Clocked modules too: a
-            # restarted one that heard nobody would start at round 0 and wait for its
-            # neighbours' round 0 while they, at the barrier, wait for its current round.
+        if self.state is not None and now - self._last_publish >= cfg.republish and self._may_repeat():
+            # A neighbour that lost it, or restarted, hears it again. Clocked modules while
+            # they wait for a step: a restarted one that heard nobody would start at round 0
+            # and wait for its neighbours' round 0 while they, at the barrier, wait for its
+            # current round.
             self._publish(now)
+        if self._waiting:
+            if self._asked_at is None:
+                self._asked_at = now
+            elif now - self._asked_at >= cfg.republish:
+                self._out += [Ask(nid) for nid in self._waiting]
+                self._asked_at = now
+
+    def _may_repeat(self) -> bool:
+        """Whether a state not put for ``republish`` seconds is put again. A clocked module
+        puts one every round, one round per control step; between steps it has nothing new
+        to say, and a run slower than real time would otherwise put each round several
+        times over (at 64 modules, three times). So it repeats only while its own step
+        waits; a neighbour that waits for it at the barrier asks (:class:`Ask`)."""
+        return not self.cfg.clocked or self._tick is not None
 
     def wakeup(self) -> Wakeup:
         """When :meth:`advance` is next needed."""
-        repeat = None if self.state is None else self._last_publish + self.cfg.republish
+        repeat = None if self.state is None or not self._may_repeat() else self._last_publish + self.cfg.republish
         if self.state is None or self.cfg.clocked:
+            if self._asked_at is not None:
+                ask = self._asked_at + self.cfg.republish
+                repeat = ask if repeat is None else min(repeat, ask)
             return Wakeup(repeat, True)  # what arrives (faces, a reading, a tick) drives it
         if self.cfg.mode == "sync":
             if self._blocked:
@@ -502,7 +532,7 @@ class ModuleProtocol:
             self.phase_prev = self.phase  # no momentum across the rounds it skipped
             self._publish(now)
             return True
-        msgs = {}
+        msgs, waiting = {}, []
         for nb in present:
             m = nb.by_round.get(r)
             if m is None:
@@ -512,9 +542,14 @@ class ModuleProtocol:
                     # touch a face while running: its round r, which it sent before it was
                     # watched, is on its way back from asking; a later one would make this
                     # round depend on which arrived first)
-                    return False
+                    waiting.append(nb.id)
+                    continue
                 m = nb.by_round[min(later)]
             msgs[nb.id] = m
+        if waiting:
+            if self.cfg.clocked:
+                self._waiting = tuple(waiting)
+            return False
         for nb in present:
             nb.strict = False
         # A later round's message is newer than this module's phase by the rounds between.
@@ -554,6 +589,7 @@ class ModuleProtocol:
             if self.cfg.mode == "sync":
                 if not self._try_sync_step(now):
                     return  # wait for the neighbours' previous round
+                self._waiting, self._asked_at = (), None
                 self._next_round_tick = tick.tick + self.cfg.round_steps * tick.ticks
             elif self._async_step(now):
                 spread = self.cfg.round_steps * (1.0 + self.cfg.jitter * self.rng.uniform(-1, 1))

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from module_node.faults import SensorFault
-from module_node.protocol import ModuleProtocol, ProtocolConfig, Publish, Unwatch, Watch, Wakeup
+from module_node.protocol import Ask, ModuleProtocol, ProtocolConfig, Publish, Unwatch, Watch, Wakeup
 from module_node.wire.messages import ActMsg, ClockMsg, FacesMsg, FaultMsg, SenseMsg, StateMsg
 
 # Module 1 in a row 0-1-2: neighbour 0 on its west face, 2 on its east face.
@@ -216,6 +216,45 @@ def test_clocked_round_then_setpoints_for_every_tick_of_the_step():
     p.advance(0.2)
     (act,) = published(p, "act")
     assert act.tick == 4 and act.direction == 4 and len(act.setpoints) == 32
+
+
+def test_a_clocked_module_repeats_its_state_only_while_its_step_waits_and_asks_whom_it_waits_for():
+    """Between control steps a clocked module has nothing new to say: however long the
+    physics takes (here 2 s a step), it puts each round once. Held at the barrier, it asks
+    the neighbour whose round is missing, every ``republish`` seconds, and puts its own
+    state again (a restarted neighbour may need it); once the round is made, it stops."""
+    p = module(clocked=True)
+    alive(p, 0, 2)
+    p.receive("clock", ClockMsg(0, 0.0, 4, 0.05).to_wire(), 0.0)
+    p.advance(0.0)
+    assert [type(o) for o in p.take()] == [Watch, Watch, Publish, Publish]  # state of round 0, act of tick 0
+    for t in (0.3, 1.0, 1.9):
+        p.advance(t)
+        assert p.take() == [] and p.wakeup() == Wakeup(None, True)
+    for nid in (0, 2):
+        p.receive("state", state(nid, 0), 2.0, sender=nid)
+    p.receive("clock", ClockMsg(4, 0.2, 4, 0.05).to_wire(), 2.0)
+    p.advance(2.0)
+    assert [m.seq for m in published(p)] == [1]  # (and the act)
+    p.receive("clock", ClockMsg(8, 0.4, 4, 0.05).to_wire(), 4.0)
+    p.receive("state", state(0, 1), 4.0, sender=0)
+    p.advance(4.0)
+    assert published(p, "act") == []  # held: 2's round 1 is missing
+    assert p.wakeup() == Wakeup(4.25, True)
+    p.advance(4.25)
+    out = p.take()
+    assert Ask(2) in out and Ask(0) not in out
+    assert [StateMsg.from_wire(o.payload).seq for o in out if isinstance(o, Publish)] == [1]  # its own, again
+    p.advance(4.3)
+    assert p.take() == []
+    p.advance(4.5)
+    assert [o for o in p.take() if isinstance(o, Ask)] == [Ask(2)]  # still waiting: asks again
+    p.receive("state", state(2, 1), 4.6, sender=2)
+    p.advance(4.6)
+    assert [m.seq for m in published(p)] == [2]
+    for t in (5.0, 6.0):
+        p.advance(t)
+        assert p.take() == []  # no repeats, no asks between steps
 
 
 def test_a_clocked_step_waits_for_the_readings_that_go_with_its_clock():

@@ -13,7 +13,7 @@ from __future__ import annotations
 from collections import deque
 from typing import Callable
 
-from module_node.protocol import ModuleProtocol, Publish, Unwatch, Watch
+from module_node.protocol import Ask, ModuleProtocol, Publish, Unwatch, Watch
 from module_node.wire.messages import ActMsg
 
 
@@ -71,9 +71,14 @@ class Bus:
             elif isinstance(out, Watch):
                 self.watchers.setdefault(out.module, set()).add(module)
                 proto.liveliness(out.module, True, now)
-                # the states of its last two rounds, as a module process asks when it starts watching
-                watched = self.protocols.get(out.module)
-                for wire in [] if watched is None else watched.recent_states:
-                    self._queue.append((module, "state", wire, out.module))
+                self._answer(module, out.module)  # as a module process asks when it starts watching
+            elif isinstance(out, Ask):
+                self._answer(module, out.module)
             elif isinstance(out, Unwatch):
                 self.watchers.get(out.module, set()).discard(module)
+
+    def _answer(self, module: int, asked: int) -> None:
+        """Hand ``module`` the state messages of ``asked``'s last two rounds."""
+        watched = self.protocols.get(asked)
+        for wire in [] if watched is None else watched.recent_states:
+            self._queue.append((module, "state", wire, asked))
