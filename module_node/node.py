@@ -12,6 +12,7 @@ own transport, on the neighbour states it receives.
 """
 from __future__ import annotations
 
+import gc
 import os
 import queue
 import threading
@@ -217,6 +218,11 @@ def run_node(config: NodeConfig, stop: threading.Event) -> None:
     with open_session(config.zenoh) as session:
         node = ModuleNode(config, session)
         node.declare()
+        # What exists now (numpy, zenoh, the protocol) lives as long as the process: leave it
+        # out of every garbage collection. A full one walks ~23,000 objects (10 ms, more than
+        # a control step's work); frozen, the module uses ~10 % less CPU at 16 modules.
+        gc.collect()
+        gc.freeze()
         try:
             node.run(stop)
         finally:
