@@ -79,6 +79,29 @@ _PHASE = dict(lo=-1e9, hi=1e9)
 _HOPS = dict(lo=0, hi=(1 << 16) - 1, integer=True)  # below core.phase.HOP_LIMIT
 
 
+def _fields_by_spec(d: dict, spec) -> dict:
+    """``d``'s fields checked by ``spec`` ((name, bounds of :func:`_num`) pairs, all bounds
+    finite). Every value is first tried in one pass with exact types (what msgpack makes);
+    only if one fails does :func:`_num` go through them for the error that says why."""
+    out = {}
+    for name, kw in spec:
+        v = d[name]
+        t = type(v)
+        if v is None and kw.get("optional"):
+            out[name] = None
+        elif kw.get("integer"):
+            if t is not int or not kw["lo"] <= v <= kw["hi"]:
+                break
+            out[name] = v
+        elif (t is float or t is int) and kw["lo"] <= v <= kw["hi"]:  # NaN and ±inf fail here
+            out[name] = float(v)
+        else:
+            break
+    else:
+        return out
+    return {name: _num(d[name], name, **kw) for name, kw in spec}
+
+
 @dataclass(frozen=True)
 class Message:
     TYPE: ClassVar[str] = ""
@@ -104,7 +127,7 @@ class Message:
         missing = names - d.keys()
         if missing:
             raise WireError(f"{cls.TYPE}: missing {sorted(missing)}")
-        return cls(**cls._check({k: d[k] for k in names}))
+        return cls(**cls._check(d))  # each _check reads its own fields only
 
     @classmethod
     def _fill(cls, d: dict) -> dict:
@@ -194,25 +217,20 @@ class StateMsg(Message):
             d = {**d, "heading": d["direction"]}
         return super()._fill(d)
 
+    _SPEC: ClassVar[tuple] = (
+        ("module", _ID), ("seq", _SEQ), ("direction", dict(lo=0, hi=4, integer=True)),
+        ("confidence", dict(lo=0.0, hi=1.0)), ("tie", dict(lo=-1.0, hi=1.0)),
+        ("sensed", dict(lo=0.0, hi=1.0, optional=True)), ("phase", _PHASE),
+        ("heading", dict(lo=0, hi=4, integer=True)), ("src", dict(lo=-1, hi=_ID["hi"], integer=True)),
+        ("stamp", _SEQ), ("stale", _SEQ), ("age", _SEQ),
+        ("gone_src", dict(lo=-1, hi=_ID["hi"], integer=True)),
+        ("gone_stamp", dict(lo=-1, hi=_SEQ["hi"], integer=True)), ("step", _PHASE),
+        ("lead", dict(lo=-1, hi=_ID["hi"], integer=True)), ("hop", _HOPS), ("beat", _SEQ),
+        ("far", _HOPS), ("dhat", _HOPS), ("under", dict(lo=-1, hi=_HOPS["hi"], integer=True)))
+
     @classmethod
     def _check(cls, d):
-        return dict(module=_num(d["module"], "module", **_ID), seq=_num(d["seq"], "seq", **_SEQ),
-                    direction=_num(d["direction"], "direction", lo=0, hi=4, integer=True),
-                    confidence=_num(d["confidence"], "confidence", lo=0.0, hi=1.0),
-                    tie=_num(d["tie"], "tie", lo=-1.0, hi=1.0),
-                    sensed=_num(d["sensed"], "sensed", lo=0.0, hi=1.0, optional=True),
-                    phase=_num(d["phase"], "phase", **_PHASE),
-                    heading=_num(d["heading"], "heading", lo=0, hi=4, integer=True),
-                    src=_num(d["src"], "src", lo=-1, hi=_ID["hi"], integer=True),
-                    stamp=_num(d["stamp"], "stamp", **_SEQ),
-                    stale=_num(d["stale"], "stale", **_SEQ), age=_num(d["age"], "age", **_SEQ),
-                    gone_src=_num(d["gone_src"], "gone_src", lo=-1, hi=_ID["hi"], integer=True),
-                    gone_stamp=_num(d["gone_stamp"], "gone_stamp", lo=-1, hi=_SEQ["hi"], integer=True),
-                    step=_num(d["step"], "step", **_PHASE),
-                    lead=_num(d["lead"], "lead", lo=-1, hi=_ID["hi"], integer=True),
-                    hop=_num(d["hop"], "hop", **_HOPS), beat=_num(d["beat"], "beat", **_SEQ),
-                    far=_num(d["far"], "far", **_HOPS), dhat=_num(d["dhat"], "dhat", **_HOPS),
-                    under=_num(d["under"], "under", lo=-1, hi=_HOPS["hi"], integer=True))
+        return _fields_by_spec(d, cls._SPEC)
 
 
 @dataclass(frozen=True)
