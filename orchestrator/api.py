@@ -18,8 +18,8 @@ from pathlib import Path
 import numpy as np
 
 from orchestrator.config import (  # noqa: F401  (the API's configs, re-exported)
-    RUN_TIMEOUT_S, ConfigError, ConsensusConfig, ProcessOptions, RunConfig, check_processes_fit, consensus_config,
-    run_config,
+    RUN_TIMEOUT_S, ConfigError, ConsensusConfig, ProcessOptions, RunConfig, check_physics_cpu, check_processes_fit,
+    consensus_config, run_config,
 )
 from orchestrator.experiments.presets import PRESETS, run_experiment
 from orchestrator.summary import Summary
@@ -66,6 +66,7 @@ def run(config: RunConfig, out: Path, engine: str = "processes", options: Proces
 
         options = options or ProcessOptions(timeout=RUN_TIMEOUT_S)
         check_processes_fit(options.local_modules(config.consensus.shape.n))
+        check_physics_cpu(options.physics_cpu, "physics_cpu")
         summary = run_robot(config, options, out, on_progress)
     elif engine == "inprocess":
         from orchestrator.engines.inprocess import run_in_process

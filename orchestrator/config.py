@@ -6,6 +6,8 @@ CLI spells it) and says what was wrong; the CLI prints it and exits 2.
 """
 from __future__ import annotations
 
+import os
+
 import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -64,6 +66,20 @@ def check_processes_fit(count: int, available_mb: float | None = None,
             f"({MODULE_PROCESS_MB} MB each) and this machine has {avail / 1024:.1f} GiB available; "
             "run the consensus in the batch engine (`amorph consensus --engine batch`), or "
             "fewer modules on each host (--spawn here, `amorph launch` on the others)")
+
+
+def check_physics_cpu(cpu: int | None, option: str = "--physics-cpu") -> None:
+    """Refuse, before anything starts, a CPU for the physics that this command may not use,
+    or one that would leave the modules none."""
+    if cpu is None:
+        return
+    if not hasattr(os, "sched_setaffinity"):
+        raise ConfigError(f"{option}: this platform cannot place processes on CPUs")
+    allowed = sorted(os.sched_getaffinity(0))
+    if cpu not in allowed:
+        raise ConfigError(f"{option} {cpu}: this command may use CPUs {allowed}")
+    if len(allowed) < 2:
+        raise ConfigError(f"{option} {cpu}: it is the only CPU this command may use; the modules need another")
 
 
 def direction_iteration_cap(modules: int) -> int:
@@ -208,6 +224,7 @@ class ProcessOptions:
     until: str = "phase"  # "phase": agreed and ε < 5 %; "direction": agreed
     link: LinkFaults = field(default_factory=LinkFaults)  # injected where every module receives
     secure: bool = False  # per-run credentials and access control (supervision/secure.py)
+    physics_cpu: int | None = None  # amorph run: the CPU the physics has to itself (check_physics_cpu)
 
     def local_modules(self, n: int) -> int:
         """How many of a robot's ``n`` module processes this host starts (``spawn`` picks some)."""

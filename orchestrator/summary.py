@@ -100,6 +100,7 @@ class ProcessReport:
     reagreement_iterations: list[float] = field(default_factory=list)
     rephase_iterations: list[float] = field(default_factory=list)
     alive: list[int] = field(default_factory=list)
+    cpus: dict[str, list[int]] | None = None  # amorph run --physics-cpu: where the physics and the modules ran
 
 
 @dataclass(frozen=True)

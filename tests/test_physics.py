@@ -4,6 +4,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import os
 
 import numpy as np
 import pybullet as pb
@@ -207,6 +208,8 @@ def test_same_seed_same_trajectory_in_lockstep(tmp_path):
     (["--phases", "wild"], "wild"),
     (["--shape", "nosuch"], "--shape"),
     (["--light-path", "1,2@3;2,2@1"], "--light-path"),
+    (["--physics-cpu", "4096"], "--physics-cpu 4096: this command may use CPUs"),
+    (["--physics-cpu", "0", "--engine", "inprocess"], "--physics-cpu needs module processes"),
 ])
 def test_run_bad_input_exits_2(tmp_path, args, what):
     base = ["run", "--out", str(tmp_path / "o")]
@@ -366,7 +369,9 @@ def test_pipelined_control_steps_ask_one_step_ahead():
 def test_pipelined_in_process_engine_matches_the_processes(tmp_path):
     """Pipelined control steps, a light that jumps behind the robot at 2 s: the one-process
     engine and the real processes walk the same path (1e-6), and it is not lockstep's path
-    (the modules sense one control step earlier than they act)."""
+    (the modules sense one control step earlier than they act). The processes run with the
+    physics on a CPU of its own (--physics-cpu): it ran there alone, the modules on the
+    others, and this process may use every CPU again afterwards."""
     from dataclasses import replace
 
     from module_node.sensing import parse_light_path
@@ -380,8 +385,12 @@ def test_pipelined_in_process_engine_matches_the_processes(tmp_path):
                          direction="adaptive")
     for who, body in (("mine", replace(BodyParams(), pipelined=True)), ("lockstep", BodyParams())):
         run_in_process(RunConfig(consensus=cc, cycles=1, warmup=0, body=body), tmp_path / who)
+    allowed = sorted(os.sched_getaffinity(0))
+    cpu = allowed[-1]
     theirs = amorph_run(tmp_path / "theirs", "--shape", "L", "--light-path", path, "--seed", 3, "--cycles", 1,
-                        "--warmup", 0, "--no-pictures", "--params", params)
+                        "--warmup", 0, "--no-pictures", "--params", params, "--physics-cpu", cpu)
+    assert theirs["cpus"] == {"physics": [cpu], "modules": allowed[:-1]}
+    assert sorted(os.sched_getaffinity(0)) == allowed
     mine = read_json(tmp_path / "mine" / "summary.json")
     assert mine["body"]["pipelined"] is True and theirs["body"]["pipelined"] is True
     assert mine["direction_history"] == theirs["direction_history"]

@@ -6,13 +6,16 @@ the physics alone (the same World driven in-process by the same gait, no messagi
     amorph bench sim [--quick] [--pipelined] --out DIR
 
 ``--pipelined``: the runs with processes also once more each with pipelined control steps
-(the modules answer one step ahead), alternating with the lockstep runs.
+(the modules answer one step ahead) and the physics on a CPU of its own (`amorph run
+--physics-cpu`, the last CPU this command may use, where there are two or more),
+alternating with the lockstep runs.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import math
+import os
 import statistics
 import subprocess
 import sys
@@ -52,6 +55,9 @@ def with_processes(name: str, cycles: int, pipelined: bool = False) -> dict:
             params = Path(tmp) / "pipelined.json"
             params.write_text('{"pipelined": true}')
             extra = ["--params", str(params)]
+            cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+            if len(cpus) >= 2:
+                extra += ["--physics-cpu", str(cpus[-1])]
         r = subprocess.run([sys.executable, "-m", "orchestrator.cli", "run", "--shape", name, "--light", "east",
                             "--cycles", str(cycles), "--warmup", "0", "--no-pictures", "--out", str(Path(tmp) / "run"),
                             *extra], capture_output=True, text=True, timeout=3600)

@@ -43,7 +43,7 @@ def bench_fleet(out: OutOpt, quick: QuickOpt = False):
 
 @bench_app.command("sim")
 def bench_sim(out: OutOpt, quick: QuickOpt = False,
-              pipelined: Annotated[bool, typer.Option(help="Also run each robot with pipelined control steps (the modules answer one step ahead), alternating with lockstep.")] = False):
+              pipelined: Annotated[bool, typer.Option(help="Also run each robot with pipelined control steps (the modules answer one step ahead) and the physics on a CPU of its own (amorph run --physics-cpu, where there are two CPUs or more), alternating with lockstep.")] = False):
     """The bridge's real-time factor in lockstep with live module processes."""
     from orchestrator.benchmarks.sim import measure
 

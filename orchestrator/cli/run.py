@@ -59,6 +59,7 @@ def run(
     listen: EndpointsOpt = None,
     pictures: Annotated[bool, typer.Option("--pictures/--no-pictures", help="Write run.gif and final.png.")] = True,
     secure: SecureOpt = False,
+    physics_cpu: Annotated[Optional[int], typer.Option(min=0, help="Give the physics process this CPU to itself (Linux); the module processes and this command use the others. Pays with pipelined control steps (\"pipelined\": true in --params): the modules then answer the next step on their CPUs while the physics runs on its own.")] = None,
     parts: Annotated[bool, typer.Option("--parts", help="The shape may hold several robots apart (no two touching, not even at a corner): each is its own robot from the start, and robots that meet face to face latch and go on as one.")] = False,
 ):
     """The main job: the physics and N module processes agree, coordinate and crawl.
@@ -75,15 +76,16 @@ def run(
         raise bad_input("--gui needs a display (DISPLAY is not set)")
     if engine is RunEngine.inprocess:
         for option, given in (("--mode async", mode is Mode.async_), ("--secure", secure),
-                              ("--robot", robot), ("--listen", listen),
+                              ("--robot", robot), ("--listen", listen), ("--physics-cpu", physics_cpu is not None),
                               ("a process fault", cc.process_faults)):
             if given:
                 raise bad_input(f"--engine inprocess: {option} needs module processes")
     opts = api.ProcessOptions(robot=check_robot_id(robot), listen=endpoints(listen, "--listen"),
-                              timeout=timeout, secure=secure)
+                              timeout=timeout, secure=secure, physics_cpu=physics_cpu)
     if engine is RunEngine.processes:
         with config_errors():
             api.check_processes_fit(opts.local_modules(cc.shape.n))
+            api.check_physics_cpu(physics_cpu)
     out_dir(out)
     with run_errors(), progress_bar() as progress:
         task = progress.add_task("crawling", total=rc.ticks)

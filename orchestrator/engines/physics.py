@@ -24,7 +24,7 @@ from orchestrator.summary import ProcessReport, Summary, observed_summary, with_
 from orchestrator.supervision.faults import Carried, carry_out, fault_report, restarter
 from orchestrator.supervision.host import Host, RunFailed
 from orchestrator.supervision.judge import Judge
-from orchestrator.supervision.launch import ModuleLaunch
+from orchestrator.supervision.launch import ModuleLaunch, cpus_of, physics_on_own_cpu
 from orchestrator.supervision.secure import BRIDGE_USER
 
 
@@ -41,17 +41,21 @@ def run_robot(cfg: RunConfig, opts: ProcessOptions, out: Path, on_progress=None)
     (out / "shape.txt").write_text(shape.to_text() + "\n")
     judge = Judge(cc)
     ticks = cfg.ticks
-    with Host(opts.robot, opts.listen, opts.connect, opts.zenoh_config, out, shape,
-              cc.mode == "sync", opts.secure) as host:
+    with physics_on_own_cpu(opts.physics_cpu) as place, \
+            Host(opts.robot, opts.listen, opts.connect, opts.zenoh_config, out, shape,
+                 cc.mode == "sync", opts.secure) as host:
         host.announce({"shape": shape.name, "modules": shape.n, "mode": cc.mode, "physics": True})
         status_q: queue.SimpleQueue = queue.SimpleQueue()
         host.subscribe(host.keys.sim_status(), lambda s: status_q.put(s.payload.to_bytes()))
-        host.group.start(BRIDGE, _bridge_command(cfg, host, out))
+        bridge = host.group.start(BRIDGE, _bridge_command(cfg, host, out))
+        place(bridge.proc.pid)
         launch = ModuleLaunch(robot=host.robot, connect=host.connect_for_children,
                               template=cfg.module_template(), credentials=host.credentials)
         for i in range(shape.n):
             host.group.start(i, launch.command(shape, i, cc.sensor_faults))
         pids = host.pids()
+        cpus = None if opts.physics_cpu is None else {
+            "physics": cpus_of([bridge.proc.pid]), "modules": cpus_of(p for p in pids if p is not None)}
         ready = host.wait_ready(set(range(shape.n)) | {BRIDGE}, opts.ready_timeout or 30.0 + 0.5 * shape.n)
         put_reliably(host.session, host.keys.sim_control(), SimControlMsg(ticks).to_wire())
         t0 = time.monotonic()
@@ -81,7 +85,7 @@ def run_robot(cfg: RunConfig, opts: ProcessOptions, out: Path, on_progress=None)
                 raise RunFailed(f"the physics did not finish {ticks} ticks within {opts.timeout:g} s "
                                 f"(at tick {last.tick if last else 0})")
         report = ProcessReport(robot=host.robot, endpoint=host.listen[0], pids=pids, ready_seconds=ready,
-                               wall_seconds=round(time.monotonic() - t0, 3), status="done",
+                               wall_seconds=round(time.monotonic() - t0, 3), status="done", cpus=cpus,
                                **fault_report(host, cc, judge, log))
     sim = json.loads((out / "sim.json").read_text())
     summary = with_crawl(observed_summary(cc, host.obs, judge, "processes+physics", report,

@@ -7,6 +7,7 @@ import signal
 import subprocess
 import sys
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -145,6 +146,34 @@ class ProcessGroup:
     def __exit__(self, *exc):
         self.stop()
         return False
+
+
+@contextmanager
+def physics_on_own_cpu(cpu: int | None):
+    """While the block runs, this thread keeps off CPU ``cpu``, and so does every process it
+    starts (a child inherits its CPUs): the module processes, the bridge until it is moved.
+    Yields ``place(pid)``, which gives the physics process ``pid`` that CPU alone. None: no
+    placement (``place`` does nothing). See ``amorph run --physics-cpu``."""
+    if cpu is None:
+        yield lambda pid: None
+        return
+    before = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, before - {cpu})
+    try:
+        yield lambda pid: os.sched_setaffinity(pid, {cpu})
+    finally:
+        os.sched_setaffinity(0, before)
+
+
+def cpus_of(pids) -> list[int]:
+    """The CPUs any of the live processes ``pids`` may run on (sorted; [] where unknown)."""
+    out: set[int] = set()
+    for pid in pids:
+        try:
+            out |= os.sched_getaffinity(pid)
+        except (OSError, AttributeError):
+            pass
+    return sorted(out)
 
 
 def log_tail(path: Path, lines: int = 20) -> str:
