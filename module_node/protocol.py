@@ -3,8 +3,9 @@ are for their protocols).
 
 A :class:`ModuleProtocol` is fed what arrives — a payload on one of its keys, a
 neighbour's liveliness, and the time — and answers with what to send
-(:class:`Publish`), which neighbours to listen to (:class:`Watch`, :class:`Unwatch`), and
-when it wants to be woken (:meth:`ModuleProtocol.wakeup`). It reads no clock, opens no
+(:class:`Publish`), which neighbours to listen to (:class:`Watch`, :class:`Unwatch`), whom
+to ask for the round it waits for (:class:`Ask`), and when it wants to be woken
+(:meth:`ModuleProtocol.wakeup`). It reads no clock, opens no
 session and never sleeps: the zenoh process (:mod:`module_node.node`), the in-process
 physics engine and the tests are its drivers, so a module decides in exactly one place.
 
