@@ -6,9 +6,8 @@ CLI spells it) and says what was wrong; the CLI prints it and exits 2.
 """
 from __future__ import annotations
 
-import os
-
 import math
+import os
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
