@@ -66,7 +66,6 @@ class ModuleNode:
         self._watched: dict[int, list] = {}  # neighbour -> its state subscriber and liveliness one
         self._decls: list = []  # queryables and the token
         self.pubs: dict[str, object] = {}
-        self._parent = os.getppid()
         # Link faults draw from their own stream, so they do not shift the consensus draws.
         self.link = FaultyLink(self._deliver, config.link,
                                np.random.default_rng([config.protocol.seed, self.me, STREAM_LINK]))
@@ -195,8 +194,6 @@ class ModuleNode:
                 wait = 0.0
             for item in drain(self.inbox, wait):
                 self._handle(item)
-            if os.getppid() != self._parent:
-                break  # whoever launched us is gone: nobody will stop us, so stop now
             now = self.clock()
             self.link.flush(now)
             self.proto.advance(now)

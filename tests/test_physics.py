@@ -5,6 +5,8 @@ import csv
 import json
 import math
 import os
+import signal
+import uuid
 
 import numpy as np
 import pybullet as pb
@@ -18,7 +20,7 @@ from orchestrator.cli import app
 from orchestrator.config import RunConfig
 from sim_bridge.params import BodyParams, load_params
 from sim_bridge.world import World, connect, disconnect
-from orchestrator.supervision.launch import module_processes, pid_alive
+from orchestrator.supervision.launch import module_processes, pid_alive, processes_of
 from tests.helpers import read_json
 
 P = BodyParams()
@@ -319,6 +321,40 @@ def test_a_bad_status_message_is_counted(tmp_path):
             p.kill()
     s = read_json(tmp_path / "summary.json")
     assert s["dropped_messages"] == 3 and s["late_ticks"] == 0
+
+
+@pytest.mark.e2e
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGKILL], ids=["SIGTERM", "SIGKILL"])
+def test_a_run_ended_by_a_signal_leaves_no_process(tmp_path, signum):
+    """SIGTERM (``kill``, ``timeout``, a batch scheduler) stops every process of the run, as
+    Ctrl-C does, and exits 143. SIGKILL cannot be handled: then the modules and the physics
+    see that whoever started them is gone, and stop themselves."""
+    from module_node.transport import ZenohOptions, open_session
+    from module_node.wire.keys import Keys
+    from orchestrator.supervision.host import query_states
+    from tests.helpers import start_amorph, wait_for
+
+    robot = "k" + uuid.uuid4().hex[:10]
+    p = start_amorph("run", "--shape", "square-2", "--cycles", 50, "--warmup", 0, "--no-pictures",
+                     "--robot", robot, "--out", tmp_path)
+    try:
+        run = wait_for(lambda: read_json(tmp_path / "run.json"), 60, "run.json")
+        with open_session(ZenohOptions(mode="client", connect=(run["endpoint"],))) as s:
+            # Walking, not starting: every module has made its control steps with the physics.
+            wait_for(lambda: len(states := query_states(s, Keys(robot))) == 4
+                     and min(st.seq for st in states.values()) > 10, 120, "every module past 10 steps")
+        assert len(module_processes(robot)) == 4 and processes_of(robot, "sim_bridge")
+        p.send_signal(signum)
+        _, err = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    if signum == signal.SIGTERM:
+        assert p.returncode == 143 and "terminated: every process was stopped" in err, err
+    else:
+        assert p.returncode == -signal.SIGKILL
+    wait_for(lambda: not module_processes(robot) and not processes_of(robot, "sim_bridge"), 30,
+             "no module process and no physics process left")
 
 
 @pytest.mark.e2e

@@ -8,6 +8,7 @@ from __future__ import annotations
 import typer
 
 from orchestrator.cli.bench import bench_app
+from orchestrator.cli.common import terminate_as_interrupt
 from orchestrator.cli.consensus import consensus
 from orchestrator.cli.experiment import experiment_app
 from orchestrator.cli.robot import inject, launch, status
@@ -27,4 +28,5 @@ app.add_typer(bench_app, name="bench")
 
 
 def main() -> None:
+    terminate_as_interrupt()
     app()

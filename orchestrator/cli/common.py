@@ -3,6 +3,7 @@ how a run that started ends badly."""
 from __future__ import annotations
 
 import contextlib
+import signal
 from enum import Enum
 from pathlib import Path
 from typing import Annotated, Optional
@@ -152,10 +153,25 @@ def zenoh_config_file(path: Path | None) -> Path | None:
     return path
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where Ctrl-C would be: the command unwinds the same way, and every
+    process it started is stopped on the way out."""
+
+
+def terminate_as_interrupt() -> None:
+    """From now on SIGTERM (``kill``, ``timeout``, a batch scheduler) ends this command as
+    Ctrl-C does, instead of killing it before it can stop its children."""
+    def raise_terminated(*_):
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a second one must not cut the clean-up short
+        raise Terminated()
+
+    signal.signal(signal.SIGTERM, raise_terminated)
+
+
 @contextlib.contextmanager
 def run_errors():
-    """How a run that started ends badly: 1 if it failed, 2 if zenoh refused, 130 on Ctrl-C.
-    Every child process is already stopped when these reach here."""
+    """How a run that started ends badly: 1 if it failed, 2 if zenoh refused, 130 on Ctrl-C,
+    143 on SIGTERM. Every child process is already stopped when these reach here."""
     from orchestrator.supervision.host import RunFailed
 
     try:
@@ -168,6 +184,9 @@ def run_errors():
     except ConnectionError as exc:
         err.print(f"[bold red]error:[/] {escape(str(exc))}")
         raise typer.Exit(2) from None
+    except Terminated:
+        err.print("terminated: every process was stopped")
+        raise typer.Exit(143) from None
     except KeyboardInterrupt:
         err.print("interrupted: every process was stopped")
         raise typer.Exit(130) from None

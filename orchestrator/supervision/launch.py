@@ -199,8 +199,9 @@ def pid_alive(pid: int) -> bool:
         return False
 
 
-def module_processes(robot: str) -> list[int]:
-    """PIDs of module processes of this robot still running anywhere on the machine."""
+def processes_of(robot: str, program: str) -> list[int]:
+    """PIDs of ``python -m program`` processes (``module_node``, ``sim_bridge``) of this robot
+    still running anywhere on the machine."""
     out = []
     for entry in Path("/proc").iterdir():
         if not entry.name.isdigit():
@@ -209,6 +210,11 @@ def module_processes(robot: str) -> list[int]:
             cmd = (entry / "cmdline").read_bytes().split(b"\0")
         except OSError:
             continue
-        if b"module_node" in cmd and robot.encode() in cmd and pid_alive(int(entry.name)):
+        if program.encode() in cmd and robot.encode() in cmd and pid_alive(int(entry.name)):
             out.append(int(entry.name))
     return out
+
+
+def module_processes(robot: str) -> list[int]:
+    """PIDs of module processes of this robot still running anywhere on the machine."""
+    return processes_of(robot, "module_node")
