@@ -232,11 +232,13 @@ class ProcessOptions:
 
 # ---- built from text, as the CLI and scripts give it ---------------------------------------
 
-def shape_of(spec: str, parts: bool = False) -> Shape:
+def shape_of(spec: str, parts: bool = False, option: str = "--shape") -> Shape:
+    """The shape ``spec`` names; ConfigError naming ``option`` and what is wrong (a shape
+    file's line and column)."""
     try:
         return resolve_shape(spec, parts)
     except ShapeError as exc:
-        raise ConfigError(f"--shape {exc}") from None
+        raise ConfigError(f"{option} {exc}") from None
 
 
 def consensus_config(shape: str | Shape, mode: str = "sync", light: str = "east",

@@ -82,6 +82,19 @@ def test_bad_input_exits_2_and_writes_nothing(tmp_path, args, what):
     assert not out.exists()
 
 
+@pytest.mark.parametrize("args, what", [
+    (["run", "--shape", "L", "--light", "east", "--light-path", "1,1@0"], "--light and --light-path"),
+    (["run", "--shape", "L", "--light", "2,1", "--light-path", "1,1@0;3,1@20"], "give one of them"),
+    (["experiment", "phase-schemes", "--shapes", "L,nosuch"], "--shapes nosuch"),
+])
+def test_bad_input_of_run_and_experiments_exits_2_naming_the_option(tmp_path, args, what):
+    out = tmp_path / "out"
+    r = run(*args, "--out", out)
+    assert r.exit_code == 2, r.output
+    assert what in r.output
+    assert not out.exists()
+
+
 def test_more_module_processes_than_memory_is_refused_before_anything_starts(tmp_path):
     from orchestrator.config import ConfigError, available_memory_mb, check_processes_fit
 

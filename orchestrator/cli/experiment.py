@@ -39,7 +39,7 @@ def _shape_list(text: str) -> tuple[str, ...]:
         raise bad_input("--shapes: give at least one shape")
     with config_errors():
         for n in names:
-            shape_of(n)  # refused with line and column before anything runs
+            shape_of(n, option="--shapes")  # refused with line and column before anything runs
     return names
 
 

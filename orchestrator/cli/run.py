@@ -10,7 +10,7 @@ import typer
 
 from orchestrator.config import DEFAULT_ARRIVE_AT, RUN_TIMEOUT_S
 from orchestrator.cli.common import (
-    DEFAULT_MARGIN, DIRECTION_HELP, PHASE_RULE_HELP, AlphaOpt, Direction, EndpointsOpt, FaultOpt, LightOpt, MarginOpt, Mode, OutOpt, PhaseRule, RobotOpt,
+    DEFAULT_MARGIN, DIRECTION_HELP, LIGHT_HELP, PHASE_RULE_HELP, AlphaOpt, Direction, EndpointsOpt, FaultOpt, MarginOpt, Mode, OutOpt, PhaseRule, RobotOpt,
     SecureOpt, SeedOpt, ShapeOpt, bad_input, check_robot_id, config_errors, endpoints, out_dir,
     progress_bar, run_errors, say,
 )
@@ -35,7 +35,7 @@ class RunEngine(str, Enum):
 def run(
     shape: ShapeOpt,
     out: OutOpt,
-    light: LightOpt = "east",
+    light: Annotated[Optional[str], typer.Option(help=LIGHT_HELP + " Default east; not with --light-path.")] = None,
     light_path: Annotated[Optional[str], typer.Option(help="A light that moves: X,Y@T;X,Y@T;… (module units, sim seconds; piecewise linear between the points, held after the last). Instead of --light.")] = None,
     cycles: Annotated[int, typer.Option(min=1, max=10_000, help="Gait cycles to measure speed over.")] = 10,
     warmup: Annotated[int, typer.Option(min=0, max=1000, help="Gait cycles walked before measuring (agreement and coordination happen while walking).")] = 1,
@@ -67,8 +67,10 @@ def run(
     Writes OUT/summary.json, OUT/trajectory.csv, OUT/run.gif and OUT/final.png."""
     from orchestrator import api
 
+    if light is not None and light_path is not None:
+        raise bad_input("--light and --light-path: give one of them, a light that stays or a light that moves")
     with config_errors():
-        cc = api.consensus_config(shape, mode.value, light, fault or (), alpha, seed, outlier_margin,
+        cc = api.consensus_config(shape, mode.value, "east" if light is None else light, fault or (), alpha, seed, outlier_margin,
                                   direction.value, phase_rule.value, parts)
         rc = api.run_config(cc, cycles, warmup, phases.value, friction, params, gui, light_path,
                             None if arrive_at == 0 else arrive_at, event or (), arrival.value)
