@@ -1,5 +1,7 @@
 """The `amorph` CLI through its real entry point (typer's CliRunner)."""
 import json
+import signal
+from pathlib import Path
 
 import pytest
 from typer.testing import CliRunner
@@ -153,3 +155,34 @@ def test_a_shape_file_is_named_as_the_file(tmp_path):
     f.write_text("###\n#.x\n")
     r = run("shapes", f)
     assert r.exit_code == 2 and f"{f}:2:3" in r.output  # errors still cite the file
+
+
+def _children(pid: int) -> list[int]:
+    """The live processes whose parent is ``pid``."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            continue
+        if int(fields[1]) == pid and fields[0] != "Z":
+            out.append(int(stat.parent.name))
+    return out
+
+
+def test_an_experiment_ended_by_sigterm_exits_143_and_leaves_no_worker(tmp_path):
+    """SIGTERM ends every command as Ctrl-C does (its trial workers stopped), with 143."""
+    from orchestrator.supervision.launch import pid_alive
+    from tests.helpers import start_amorph, wait_for
+
+    p = start_amorph("experiment", "phase-schemes", "--shapes", "L,T", "--seeds", 1, "--cycles", 2,
+                     "--out", tmp_path)
+    try:
+        workers = wait_for(lambda: _children(p.pid), 60, "the trial workers")
+        p.send_signal(signal.SIGTERM)
+        p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 143
+    wait_for(lambda: not any(pid_alive(w) for w in workers), 30, "no trial worker left")

@@ -8,7 +8,7 @@ from __future__ import annotations
 import typer
 
 from orchestrator.cli.bench import bench_app
-from orchestrator.cli.common import terminate_as_interrupt
+from orchestrator.cli.common import Terminated, terminate_as_interrupt
 from orchestrator.cli.consensus import consensus
 from orchestrator.cli.experiment import experiment_app
 from orchestrator.cli.robot import inject, launch, status
@@ -29,4 +29,11 @@ app.add_typer(bench_app, name="bench")
 
 def main() -> None:
     terminate_as_interrupt()
-    app()
+    try:
+        app()
+    except SystemExit as exc:
+        # typer ends an interrupted command with 130; one ended by SIGTERM exits 143, as a
+        # shell reports a process that SIGTERM ended.
+        if exc.code == 130 and Terminated.received:
+            raise SystemExit(143) from None
+        raise

@@ -158,12 +158,15 @@ class Terminated(KeyboardInterrupt):
     """SIGTERM, raised where Ctrl-C would be: the command unwinds the same way, and every
     process it started is stopped on the way out."""
 
+    received = False  # whether this process got one (its exit code is then 143, not 130)
+
 
 def terminate_as_interrupt() -> None:
     """From now on SIGTERM (``kill``, ``timeout``, a batch scheduler) ends this command as
     Ctrl-C does, instead of killing it before it can stop its children."""
     def raise_terminated(*_):
         signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a second one must not cut the clean-up short
+        Terminated.received = True
         raise Terminated()
 
     signal.signal(signal.SIGTERM, raise_terminated)
