@@ -4,6 +4,8 @@ light jumps to its other side. The default suite runs one of each kind; the rest
 cases are marked slow (``scripts/test -m slow -k phototaxis``)."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -12,7 +14,7 @@ from orchestrator.experiments import phototaxis as ph
 from tests.helpers import read_json
 
 SIDE = 0.16
-RING = "#####\n#...#\n#...#\n#####\n"
+RING = Path(__file__).resolve().parents[1] / "docs" / "shapes" / "ring.txt"  # docs/phototaxis.md's
 
 
 def centroid_track(out) -> np.ndarray:
@@ -48,9 +50,8 @@ def test_the_ring_reaches_the_light_past_a_stuck_sensor_and_never_walks_west(tmp
     """The run that failed on the paper's rule: module 3 (top row) stuck at 1.0 toward
     west, an outlier at the start; as the robot nears the light, honest readings come
     close to it, and the paper's rule then followed it west for good. Real processes."""
-    f = tmp_path / "ring.txt"
-    f.write_text(RING)
-    s = walk(tmp_path / "run", str(f), "2,4", ["sensor:3:stuck:1.0:west"], engine="processes")
+    assert RING.read_text() == "#####\n#...#\n#...#\n#####\n"
+    s = walk(tmp_path / "run", str(RING), "2,4", ["sensor:3:stuck:1.0:west"], engine="processes")
     reached_and_rested(s)
     track = centroid_track(tmp_path / "run")
     assert track[:, 1].min() - track[0, 1] > -0.5, "it walked west"
