@@ -1,13 +1,15 @@
 """Probes behind docs/benchmarks.md's "what was tried" for a faster physics.
 
     .venv/bin/python -m bench.physics_probe walk SHAPE [--cycles 1] [--body '{"solver_iterations": 10}']
-                                                 [--engine '{"constraintSolverType": 3}']
+                                                 [--engine '{"constraintSolverType": 3}'] [--corners point]
     .venv/bin/python -m bench.physics_probe rigid [--k 8] [--steps 180]
 
 ``walk``: the World of ``SHAPE`` driven in-process by the gait (columns π apart, walking
 east), with body parameters and PyBullet engine parameters overridden; prints the real-time
 factor and the centroid's travel per cycle in module sides, so a cheaper setting can be
-judged by how the robot walks as well as by its speed.
+judged by how the robot walks as well as by its speed. ``--corners point`` replaces every
+tie (3 rows each instead of 6, the same force limit): the squares may then shear, so it
+bounds what any cheaper tie could save rather than being a body to use.
 
 ``rigid``: the bodies and ties of a square-K robot built as plain rigid bodies (PyBullet's
 maximal coordinates) with fixed ties, stepped with the same solver settings; then the two
@@ -31,7 +33,21 @@ from sim_bridge.params import BodyParams
 from sim_bridge.world import World, connect, disconnect
 
 
-def walk(shape_name: str, cycles: float, body: dict, engine: dict) -> dict:
+def point_ties(client: int) -> int:
+    """Replace every fixed tie in the world by a point-to-point tie with its force limit."""
+    ids = [pb.getConstraintUniqueId(i, physicsClientId=client)
+           for i in range(pb.getNumConstraints(physicsClientId=client))]
+    for cid in ids:
+        info = pb.getConstraintInfo(cid, physicsClientId=client)
+        parent, parent_link, child, child_link, force = info[0], info[1], info[2], info[3], info[10]
+        pb.removeConstraint(cid, physicsClientId=client)
+        new = pb.createConstraint(parent, parent_link, child, child_link, pb.JOINT_POINT2POINT,
+                                  [0, 0, 0], [0, 0, 0], [0, 0, 0], physicsClientId=client)
+        pb.changeConstraint(new, maxForce=force, physicsClientId=client)
+    return len(ids)
+
+
+def walk(shape_name: str, cycles: float, body: dict, engine: dict, corners: str = "fixed") -> dict:
     P = replace(BodyParams(), **body)
     shape = resolve_shape(shape_name)
     phases = np.array([math.pi * (c % 2) for _, c in shape.cells])
@@ -40,6 +56,8 @@ def walk(shape_name: str, cycles: float, body: dict, engine: dict) -> dict:
         w = World(client, shape, P)
         if engine:
             pb.setPhysicsEngineParameter(physicsClientId=client, **engine)
+        if corners == "point":
+            point_ties(client)
         c0 = w.centroid()
         seconds = cycles * P.cycle_seconds
         t0 = time.perf_counter()
@@ -48,7 +66,8 @@ def walk(shape_name: str, cycles: float, body: dict, engine: dict) -> dict:
             w.step(P.steps_per_tick)
         wall = time.perf_counter() - t0
         travel = (w.centroid() - c0)[0] / P.side / cycles
-        return {"shape": shape_name, "body": body, "engine": engine, "rtf": round(seconds / wall, 3),
+        return {"shape": shape_name, "body": body, "engine": engine, "corners": corners,
+                "rtf": round(seconds / wall, 3),
                 "modules_per_cycle": round(float(travel), 3)}
     finally:
         disconnect(client)
@@ -127,11 +146,12 @@ def main() -> None:
     w.add_argument("--cycles", type=float, default=1.0)
     w.add_argument("--body", type=json.loads, default={})
     w.add_argument("--engine", type=json.loads, default={})
+    w.add_argument("--corners", choices=("fixed", "point"), default="fixed")
     r = sub.add_parser("rigid")
     r.add_argument("--k", type=int, default=8)
     r.add_argument("--steps", type=int, default=180)
     a = ap.parse_args()
-    print(json.dumps(walk(a.shape, a.cycles, a.body, a.engine) if a.what == "walk" else rigid(a.k, a.steps)))
+    print(json.dumps(walk(a.shape, a.cycles, a.body, a.engine, a.corners) if a.what == "walk" else rigid(a.k, a.steps)))
 
 
 if __name__ == "__main__":
