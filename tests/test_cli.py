@@ -69,12 +69,16 @@ def test_consensus_is_reproducible(tmp_path):
     (["--shape", "nosuch"], "--shape nosuch"),
     (["--shape", "L", "--alpha", "0.6"], "--alpha"),
     (["--shape", "L", "--alpha", "-1"], "--alpha"),
+    (["--shape", "single", "--alpha", "5"], "--alpha"),
     (["--shape", "L", "--light", "up"], "--light"),
     (["--shape", "L", "--fault", "sensor:7:nan"], "--fault"),
     (["--shape", "L", "--fault", "sensor:1:stuck:x"], "--fault"),
     (["--shape", "L", "--mode", "sometimes"], "sometimes"),
     (["--shape", "L", "--outlier-margin", "0"], "--outlier-margin"),
     (["--shape", "L", "--seed", "-1"], "--seed"),
+    (["--shape", "L", "--spawn", "0-3"], "--spawn needs --engine processes"),
+    (["--shape", "L", "--loss", "0.3"], "--loss needs --engine processes"),
+    (["--shape", "L", "--period", "0.02"], "--period needs --engine processes"),
 ])
 def test_bad_input_exits_2_and_writes_nothing(tmp_path, args, what):
     out = tmp_path / "out"
@@ -88,6 +92,7 @@ def test_bad_input_exits_2_and_writes_nothing(tmp_path, args, what):
     (["run", "--shape", "L", "--light", "east", "--light-path", "1,1@0"], "--light and --light-path"),
     (["run", "--shape", "L", "--light", "2,1", "--light-path", "1,1@0;3,1@20"], "give one of them"),
     (["experiment", "phase-schemes", "--shapes", "L,nosuch"], "--shapes nosuch"),
+    (["run", "--engine", "inprocess", "--shape", "single", "--alpha", "5"], "--alpha"),
 ])
 def test_bad_input_of_run_and_experiments_exits_2_naming_the_option(tmp_path, args, what):
     out = tmp_path / "out"

@@ -25,12 +25,15 @@ class AlphaError(ValueError):
 
 
 def check_alpha(alpha: float, max_degree: int) -> float:
-    """Return α if 0 < α < 1/max_degree, else raise :class:`AlphaError` saying why."""
+    """Return α if 0 < α < 1/max_degree (0 < α ≤ 1 for a lone module), else raise
+    :class:`AlphaError` saying why."""
     if not (isinstance(alpha, (int, float)) and math.isfinite(alpha)) or alpha <= 0:
         raise AlphaError(f"alpha must be a number with 0 < alpha < 1/max_degree, got {alpha!r}")
     if max_degree > 0 and alpha >= 1.0 / max_degree:
         raise AlphaError(f"alpha must satisfy 0 < alpha < 1/max_degree = 1/{max_degree} "
                          f"= {1.0 / max_degree:.4g} for this shape, got {alpha:g}")
+    if max_degree == 0 and alpha > 1:  # a lone module: α multiplies nothing, but stays a gain
+        raise AlphaError(f"alpha must satisfy 0 < alpha ≤ 1 for a lone module, got {alpha:g}")
     return float(alpha)
 
 

@@ -14,6 +14,9 @@ from orchestrator.cli.common import (
 )
 
 
+TIMEOUT_S = 120.0  # processes: the default --timeout
+PERIOD_S = 0.05  # processes: the default --period
+
 def consensus(
     shape: ShapeOpt,
     out: OutOpt,
@@ -26,9 +29,9 @@ def consensus(
     outlier_margin: MarginOpt = DEFAULT_MARGIN,
     direction: Annotated[Direction, typer.Option(help=DIRECTION_HELP)] = Direction.paper,
     phase_rule: Annotated[PhaseRule, typer.Option(help=PHASE_RULE_HELP)] = PhaseRule.paper,
-    timeout: Annotated[float, typer.Option(min=0.1, help="processes: give up after this many seconds (agreed: false).")] = 120.0,
+    timeout: Annotated[float, typer.Option(min=0.1, help="processes: give up after this many seconds (agreed: false).")] = TIMEOUT_S,
     hold: Annotated[float, typer.Option(min=0.0, help="processes: keep the robot running this long after convergence.")] = 0.0,
-    period: Annotated[float, typer.Option(min=0.001, max=10.0, help="processes: seconds between a module's updates (async: mean; sync: at least).")] = 0.05,
+    period: Annotated[float, typer.Option(min=0.001, max=10.0, help="processes: seconds between a module's updates (async: mean; sync: at least).")] = PERIOD_S,
     robot: Annotated[Optional[str], typer.Option(help="processes: run id (default a fresh random one).")] = None,
     listen: EndpointsOpt = None,
     connect: ConnectOpt = None,
@@ -51,6 +54,14 @@ def consensus(
         raise bad_input(f"--fault {config.process_faults[0].spec()}: process faults need --engine processes")
     if engine is Engine.batch and secure:
         raise bad_input("--secure needs --engine processes (the batch engine has no network)")
+    if engine is Engine.batch:
+        for option, given in (("--robot", robot), ("--listen", listen), ("--connect", connect),
+                              ("--zenoh-config", zenoh_config), ("--spawn", spawn), ("--hold", hold),
+                              ("--timeout", timeout != TIMEOUT_S), ("--period", period != PERIOD_S),
+                              ("--loss", loss), ("--delay", delay), ("--reorder", reorder)):
+            if given:
+                raise bad_input(f"{option} needs --engine processes (the batch engine runs every "
+                                "module in this process, in rounds)")
     check_secure(secure, **{"--spawn": spawn, "--connect": connect, "--zenoh-config": zenoh_config})
     if engine is Engine.batch:
         summary = api.consensus(config, "batch", out_dir(out))
