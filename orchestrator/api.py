@@ -77,17 +77,23 @@ def run(config: RunConfig, out: Path, engine: str = "processes", options: Proces
             raise ConfigError(f"--engine inprocess: {exc}") from None
     else:
         raise ConfigError(f"--engine: expected one of {ENGINES['run']}, got {engine!r}")
+    for name in PICTURES:  # an earlier run's, beside this run's data now: they would mislead
+        (out / name).unlink(missing_ok=True)
     if pictures:
         draw(config, out)
     return summary
+
+
+#: The pictures of a run: the GIF, and its last frame.
+PICTURES = ("run.gif", "final.png")
 
 
 def draw(config: RunConfig, out: Path) -> None:
     """run.gif and final.png of a finished run in ``out`` (from its frames.npz)."""
     from orchestrator.render import render_run
 
-    render_run(Path(out) / "frames.npz", config.consensus.light, Path(out) / "run.gif",
-               Path(out) / "final.png", title=run_title(config))
+    gif, final = (Path(out) / name for name in PICTURES)
+    render_run(Path(out) / "frames.npz", config.consensus.light, gif, final, title=run_title(config))
 
 
 def run_title(config: RunConfig) -> str:

@@ -293,6 +293,11 @@ def test_in_process_engine_from_the_cli(tmp_path):
                    "--cycles", 1, "--warmup", 0, "--seed", 2)
     assert s["engine"] == "in-process+physics" and s["agreed_direction"] == 1 and s["efficiency"] > 0.5
     assert (tmp_path / "run.gif").is_file() and (tmp_path / "trajectory.csv").is_file()
+    # Another run into the same --out without pictures: the first run's are not left beside it.
+    s = amorph_run(tmp_path, "--engine", "inprocess", "--shape", "single", "--light", "west",
+                   "--cycles", 1, "--warmup", 0, "--no-pictures")
+    assert s["shape"] == "single" and (tmp_path / "trajectory.csv").is_file()
+    assert not (tmp_path / "run.gif").exists() and not (tmp_path / "final.png").exists()
 
 
 @pytest.mark.e2e
