@@ -23,6 +23,38 @@ def test_direction_scaling_small(tmp_path):
     assert (tmp_path / "direction_scaling.png").stat().st_size > 10_000
 
 
+def test_direction_scaling_over_processes_runs_again_what_another_seed_changed(tmp_path):
+    """Kept process trials are the robots of their own seed: with another --seed into the
+    same --out every trial runs again, on the robot the batch engine ran too."""
+    def scaling(seed: int) -> dict:
+        r = runner.invoke(app, ["experiment", "direction-scaling", "--engine", "processes", "--trials", "3",
+                                "--max-modules", "8", "--seed", str(seed), "--out", str(tmp_path)])
+        assert r.exit_code == 0, r.output
+        batch = {row["trial"]: row["modules"] for row in json.loads((tmp_path / "results.json").read_text())["rows"]
+                 if row["engine"] == "batch"}
+        ran = {}
+        for t, n in batch.items():
+            summary = tmp_path / "trials" / f"{t:05d}" / "summary.json"
+            assert len(json.loads(summary.read_text())["modules"]) == n, (seed, t)  # the same robot
+            ran[t] = summary.stat().st_mtime_ns
+        return ran
+
+    made = scaling(0)
+    remade = scaling(1)
+    assert set(remade) == set(made) and all(remade[t] != made[t] for t in made)
+    assert scaling(1) == remade  # the same seed again: every trial kept
+
+
+def test_direction_scaling_with_too_few_robots_for_a_line(tmp_path):
+    """One trial per mode has no line to fit: null in results.json (JSON has no NaN), said
+    in the report, no line in the plot; not a crash."""
+    r = runner.invoke(app, ["experiment", "direction-scaling", "--trials", "1", "--out", str(tmp_path)])
+    assert r.exit_code == 0, r.output
+    res = json.loads((tmp_path / "results.json").read_text())
+    assert res["fits"]["sync"] == {"slope": None, "intercept": None, "r2": None, "n": 1}
+    assert "no line" in r.output and (tmp_path / "direction_scaling.png").is_file()
+
+
 def test_phase_scaling_small(tmp_path):
     r = runner.invoke(app, ["experiment", "phase-scaling", "--inits", "8", "--max-modules", "40",
                             "--out", str(tmp_path)])
@@ -122,6 +154,21 @@ def test_all_quick_and_resume(tmp_path):
     assert all(t.stat().st_mtime_ns == stamp[t] for t in trials[1:])  # the others were reused
     again = json.loads((tmp_path / "phase-schemes" / "results.json").read_text())
     assert again["shapes"] == ps["shapes"]
+
+    # Another seed into the same --out: every reliability scenario runs again (its kept
+    # verdict was made with the other seed); the same seed once more: none does.
+    rel = tmp_path / "reliability"
+
+    def reliability(seed: int) -> dict:
+        r = runner.invoke(app, ["experiment", "reliability", "--quick", "--seed", str(seed), "--out", str(rel)])
+        assert r.exit_code == 0, r.output
+        return {f.name: f.stat().st_mtime_ns for f in (rel / "trials").glob("*.json")}
+
+    made = {f.name: f.stat().st_mtime_ns for f in (rel / "trials").glob("*.json")}
+    reseeded = reliability(1)
+    assert set(reseeded) == set(made) and all(reseeded[k] != made[k] for k in made)
+    assert json.loads((rel / "results.json").read_text())["seed"] == 1
+    assert reliability(1) == reseeded
 
 
 def test_experiment_bad_input(tmp_path):

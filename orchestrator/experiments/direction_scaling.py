@@ -104,10 +104,13 @@ def _row(t, trial, engine, mode, iterations, correct) -> dict:
 def _process_rows(made: list[Trial], params, seed: int, out, period: float, progress,
                   direction: str = "paper") -> list[dict]:
     """Each trial as real module processes (async), resumable: a trial whose summary is
-    already in ``out/trials`` is not run again."""
-    import json
+    already in ``out/trials``, made by the same code from the same robot, light and options,
+    is not run again."""
+    import shutil
 
     from module_node.faults import SensorFault
+    from orchestrator.experiments.trials import load_kept, stamp
+    from orchestrator.output import write_json
     from orchestrator.config import ConsensusConfig
     from orchestrator.config import ProcessOptions
     from orchestrator.engines.processes import run_processes
@@ -115,17 +118,20 @@ def _process_rows(made: list[Trial], params, seed: int, out, period: float, prog
     rows = []
     for t, trial in enumerate(made):
         tdir = out / "trials" / f"{t:05d}"
-        done = tdir / "summary.json"
-        if done.is_file():
-            summary = json.loads(done.read_text())
+        faults = ()
+        if trial.outlier is not None:
+            faults = (SensorFault(trial.outlier, "stuck", 1.0, int(trial.direction[trial.outlier])),)
+        cfg = ConsensusConfig(shape=trial.shape, mode="async", light=trial.light, faults=faults,
+                              seed=seed + t, params=params, direction=direction)
+        opts = ProcessOptions(period=period, until="direction", timeout=60.0)
+        made_by = stamp([cfg, opts])
+        kept = load_kept(tdir / "kept.json", made_by)  # the same robot and light, by the same code
+        if kept is not None:
+            summary = kept["summary"]
         else:
-            faults = ()
-            if trial.outlier is not None:
-                faults = (SensorFault(trial.outlier, "stuck", 1.0, int(trial.direction[trial.outlier])),)
-            cfg = ConsensusConfig(shape=trial.shape, mode="async", light=trial.light, faults=faults,
-                                  seed=seed + t, params=params, direction=direction)
-            summary = run_processes(cfg, ProcessOptions(period=period, until="direction",
-                                                        timeout=60.0), tdir).to_dict()
+            shutil.rmtree(tdir, ignore_errors=True)  # another trial's logs must not stay beside this one's
+            summary = run_processes(cfg, opts, tdir).to_dict()
+            write_json(tdir / "kept.json", {"stamp": made_by, "summary": summary})
         ok = bool(summary["agreed"]) and summary["agreed_direction"] in _expected(trial, params)
         rows.append(_row(t, trial, "processes", "async", summary["direction_iterations"], ok))
         if progress:
@@ -197,7 +203,7 @@ def run(trials: int, seed: int, params: DirectionParams | None = None,
 
 
 def plot(results: dict, path) -> None:
-    from orchestrator.experiments.common import line_label
+    from orchestrator.experiments.common import line_label, plot_fit
     from orchestrator.output import pyplot, save_figure
 
     plt = pyplot()
@@ -207,8 +213,8 @@ def plot(results: dict, path) -> None:
     engine = results.get("engine", "batch")
     if engine == "processes":
         bf = results["batch_fits"]["async"]
-        ax.plot([0, 40], [bf["intercept"], bf["slope"] * 40 + bf["intercept"]], color="tab:green",
-                lw=1.5, label=f"batch async, same trials: n = {line_label(bf['slope'], bf['intercept'], 'd')}")
+        plot_fit(ax, bf, [0, 40], color="tab:green", lw=1.5,
+                 label=f"batch async, same trials: n = {line_label(bf['slope'], bf['intercept'], 'd')}")
     for mode in results["modes"]:
         rows = [r for r in results["rows"] if r["mode"] == mode and r["iterations"] is not None
                 and r.get("engine", "batch") == engine]
@@ -217,11 +223,11 @@ def plot(results: dict, path) -> None:
         ax.scatter(d + jitter.uniform(-0.3, 0.3, len(d)), n, s=3, alpha=0.15, color=colours[mode])
         f = results["fits"][mode]
         xs = np.array([0, d.max() if len(d) else 1])
-        ax.plot(xs, f["slope"] * xs + f["intercept"], color=colours[mode], lw=2,
-                label=f"{mode}: n = {line_label(f['slope'], f['intercept'], 'd')}")
+        plot_fit(ax, f, xs, color=colours[mode], lw=2,
+                 label=f"{mode}: n = {line_label(f['slope'], f['intercept'], 'd')}")
         p = results["paper_fits"][mode]
-        ax.plot(xs, p["slope"] * xs + p["intercept"], color=colours[mode], lw=1, ls="--",
-                label=f"paper {mode}: n = {line_label(p['slope'], p['intercept'], 'd')}")
+        plot_fit(ax, p, xs, color=colours[mode], lw=1, ls="--",
+                 label=f"paper {mode}: n = {line_label(p['slope'], p['intercept'], 'd')}")
     ax.set_xlabel("diameter d of the module graph")
     ax.set_ylabel("iterations n to agree")
     ax.set_title(f"Direction agreement ({engine}), {results['trials']} random robots per mode "

@@ -105,7 +105,7 @@ def run(inits: int, seed: int, sizes=SIZES, mode: str = "sync",
 def plot(results: dict, path) -> None:
     """One panel per connectivity; each rule's points, mean t_min and fits against N and √N
     on the same axis."""
-    from orchestrator.experiments.common import line_label
+    from orchestrator.experiments.common import line_label, plot_fit, r2_text
     from orchestrator.output import pyplot, save_figure
 
     plt = pyplot()
@@ -126,10 +126,10 @@ def plot(results: dict, path) -> None:
             ax.plot(n, t, "o", ms=4, color=colour, label=f"{rule}: mean t_min")
             grid = np.linspace(n.min(), n.max(), 200) if n.size else n
             f, g = c["fit_means"], c["fit_sqrt_means"]
-            ax.plot(grid, f["slope"] * grid + f["intercept"], "-", color=colour, lw=1,
-                    label=f"{line_label(f['slope'], f['intercept'], 'N')} (R² = {f['r2']:.3f})")
-            ax.plot(grid, g["slope"] * np.sqrt(grid) + g["intercept"], "--", color=colour, lw=1,
-                    label=f"{line_label(g['slope'], g['intercept'], '√N')} (R² = {g['r2']:.3f})")
+            plot_fit(ax, f, grid, ls="-", color=colour, lw=1,
+                     label=f"{line_label(f['slope'], f['intercept'], 'N')} (R² = {r2_text(f['r2'])})")
+            plot_fit(ax, g, grid, np.sqrt, ls="--", color=colour, lw=1,
+                     label=f"{line_label(g['slope'], g['intercept'], '√N')} (R² = {r2_text(g['r2'])})")
         ax.set_title(f"{conn} connectivity ({results['inits']} initialisations per N, "
                      f"{results['mode']}{loss})")
         ax.set_ylabel("t_min (iterations to ε < 5 %)")

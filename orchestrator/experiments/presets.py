@@ -16,7 +16,7 @@ from typing import Callable, ClassVar
 from module_node.core import DirectionParams
 from module_node.core.direction import DEFAULT_OUTLIER_MARGIN
 from module_node.protocol import ProtocolConfig
-from orchestrator.experiments.common import line_label
+from orchestrator.experiments.common import line_label, r2_text
 from orchestrator.experiments.direction_scaling import OUTLIER_SHARE
 from orchestrator.output import write_json
 
@@ -105,7 +105,8 @@ class PhaseScaling(Experiment):
         for conn, c in results["connectivities"].items():
             f, g = c["fit_means"], c["fit_sqrt_means"]
             lines.append(f"{conn:>7} ({rule}): t_min = {line_label(f['slope'], f['intercept'], 'N')}, "
-                         f"R² = {f['r2']:.3f}; = {line_label(g['slope'], g['intercept'], '√N')}, R² = {g['r2']:.3f}")
+                         f"R² = {r2_text(f['r2'])}; = {line_label(g['slope'], g['intercept'], '√N')}, "
+                         f"R² = {r2_text(g['r2'])}")
         for conn, ratios in results.get("ratio", {}).items():
             shown = ", ".join(f"{n}: {r:.2f}" for n, r in ratios.items()
                               if int(n) in (16, 36, 100, 400, 900) or int(n) == results["sizes"][-1])

@@ -10,8 +10,8 @@ square-3 with ``--quick``), its summary kept under ``DIR/runs/<name>/`` and its 
 """
 from __future__ import annotations
 
-import json
 import math
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -24,6 +24,7 @@ from module_node.faults import parse_fault
 from module_node.link import LinkFaults
 from module_node.shapes import Shape, resolve_shape
 from module_node.transport import DEFAULT_LEASE_MS
+from orchestrator.experiments.trials import load_kept, stamp
 from orchestrator.output import write_json
 from module_node.shapes import components
 
@@ -150,18 +151,21 @@ def run(shape_name: str | None, quick: bool, out: Path, seed: int = 0,
         if progress:
             progress("reliability", k, len(todo))
         f = out / "trials" / f"{sc.name}.json"
-        try:
-            results[sc.name] = json.loads(f.read_text())
-            continue
-        except (OSError, ValueError):
-            pass
         cfg = ConsensusConfig(shape=shape, mode=sc.mode, light=light, seed=seed,
                               faults=tuple(parse_fault(x, shape.n) for x in sc.faults))
         opts = ProcessOptions(period=PERIOD, timeout=180.0,
                               link=LinkFaults(sc.loss, sc.delay_ticks * PERIOD, sc.reorder))
-        summary = run_processes(cfg, opts, out / "runs" / sc.name).to_dict()
+        made_by = stamp([sc, cfg, opts])
+        kept = load_kept(f, made_by)
+        if kept is not None:  # the same scenario on the same robot, by the same code
+            kept.pop("stamp")
+            results[sc.name] = kept
+            continue
+        run_dir = out / "runs" / sc.name
+        shutil.rmtree(run_dir, ignore_errors=True)  # another robot's logs must not stay beside this one's
+        summary = run_processes(cfg, opts, run_dir).to_dict()
         results[sc.name] = judge(sc, summary, shape, module_processes(summary["robot"]))
-        write_json(f, results[sc.name])
+        write_json(f, {**results[sc.name], "stamp": made_by})
     if progress:
         progress("reliability", len(todo), len(todo))
     return {"experiment": "reliability", "shape": shape.name, "light": light.describe(),

@@ -1,16 +1,78 @@
 """Independent physics trials of an experiment: run in parallel over the machine's cores,
 each written to ``OUT/trials/<key>.json`` as it finishes, so a repeated command with the
-same ``--out`` runs only what is missing."""
+same ``--out`` runs only what is missing.
+
+A kept result is used again only if it carries the same :func:`stamp`: the same code made it
+from the same parameters (a shape file's contents included). Anything else (an edited model,
+another seed, a shape file rewritten under the same name) runs again and replaces it."""
 from __future__ import annotations
 
+import dataclasses
+import functools
 import hashlib
 import json
 import multiprocessing as mp
 import os
+from importlib import metadata
 from pathlib import Path
 from typing import Callable
 
 from orchestrator.output import write_json
+
+#: The packages whose source decides what a trial gives.
+PACKAGES = ("module_node", "sim_bridge", "orchestrator")
+#: The libraries whose version does.
+LIBRARIES = ("pybullet", "numpy", "eclipse-zenoh", "msgpack")
+
+
+@functools.cache
+def code_fingerprint() -> str:
+    """16 hex digits of this checkout's source (every ``.py`` of :data:`PACKAGES`) and of the
+    versions of :data:`LIBRARIES`."""
+    h = hashlib.sha256()
+    root = Path(__file__).resolve().parents[2]
+    for package in PACKAGES:
+        for f in sorted((root / package).rglob("*.py")):
+            h.update(str(f.relative_to(root)).encode() + b"\0" + f.read_bytes() + b"\0")
+    for lib in LIBRARIES:
+        try:
+            h.update(f"{lib}={metadata.version(lib)}\0".encode())
+        except metadata.PackageNotFoundError:
+            h.update(f"{lib}=none\0".encode())
+    return h.hexdigest()[:16]
+
+
+def _plain(value):
+    """``value`` as JSON-able data: dataclasses as dicts, arrays as lists, and a string that
+    names a file together with a hash of what the file holds."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: _plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if hasattr(value, "tolist"):  # numpy arrays and scalars
+        return value.tolist()
+    if isinstance(value, str) and value and Path(value).is_file():
+        return [value, hashlib.sha256(Path(value).read_bytes()).hexdigest()]
+    return value if value is None or isinstance(value, (bool, int, float, str)) else repr(value)
+
+
+def stamp(what) -> str:
+    """What made a kept result: the code (:func:`code_fingerprint`) and ``what`` (a trial,
+    or the parameters of a run), as 16 hex digits."""
+    text = json.dumps([code_fingerprint(), _plain(what)], sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def load_kept(path: Path, want: str) -> dict | None:
+    """The result kept in ``path`` if it carries the stamp ``want``; None if there is none,
+    it is torn (a killed run) or something else made it."""
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return None
+    return data if isinstance(data, dict) and data.get("stamp") == want else None
 
 
 def body_fingerprint() -> str:
@@ -26,21 +88,20 @@ def body_fingerprint() -> str:
 def run_trials(trials: list, out: Path, run_one: Callable[[object], dict],
                progress: Callable[[str, int, int], None] | None = None, label: str = "trials",
                workers: int | None = None) -> dict:
-    """Run ``run_one`` on every trial (each with a ``key``) not already in ``out/trials``;
-    returns {key: result}. ``run_one`` must be a module-level function (it runs in a fresh
-    interpreter) and return a dict holding the trial's ``key``."""
+    """Run ``run_one`` on every trial (each with a ``key``) not already in ``out/trials``
+    with its :func:`stamp`; returns {key: result}. ``run_one`` must be a module-level
+    function (it runs in a fresh interpreter) and return a dict holding the trial's ``key``."""
     tdir = out / "trials"
     tdir.mkdir(parents=True, exist_ok=True)
+    stamps = {t.key: stamp(t) for t in trials}
     results, todo = {}, []
     for t in trials:
-        f = tdir / f"{t.key}.json"
-        if f.is_file():
-            try:
-                results[t.key] = json.loads(f.read_text())
-                continue
-            except ValueError:
-                pass  # a torn file from a killed run: run that trial again
-        todo.append(t)
+        kept = load_kept(tdir / f"{t.key}.json", stamps[t.key])
+        if kept is None:
+            todo.append(t)
+        else:
+            kept.pop("stamp")
+            results[t.key] = kept
     done = len(results)
     if progress:
         progress(label, done, len(trials))
@@ -49,7 +110,7 @@ def run_trials(trials: list, out: Path, run_one: Callable[[object], dict],
         ctx = mp.get_context("spawn")  # a clean interpreter per worker (PyBullet, zenoh threads)
         with ctx.Pool(workers) as pool:
             for res in pool.imap_unordered(run_one, todo):
-                write_json(tdir / f"{res['key']}.json", res)
+                write_json(tdir / f"{res['key']}.json", {**res, "stamp": stamps[res["key"]]})
                 results[res["key"]] = res
                 done += 1
                 if progress:

@@ -1,0 +1,66 @@
+"""Kept trials are used again only when the same code made them from the same parameters
+(orchestrator/experiments/trials.py): the file a trial names, its parameters and the code all
+count."""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+from orchestrator.experiments import trials
+
+
+@dataclass(frozen=True)
+class Probe:
+    """A trial that only reads the shape file it names (cheap; runs in a spawned worker)."""
+
+    shape: str
+    seed: int
+
+    @property
+    def key(self) -> str:
+        return f"{Path(self.shape).name}-s{self.seed}"
+
+
+def read_shape(t: Probe) -> dict:
+    return {"key": t.key, "text": Path(t.shape).read_text(), "seed": t.seed}
+
+
+def kept(out: Path) -> dict[str, float]:
+    return {f.name: f.stat().st_mtime_ns for f in (out / "trials").glob("*.json")}
+
+
+def test_a_kept_trial_is_used_again_only_if_the_same_code_made_it_from_the_same_file(tmp_path, monkeypatch):
+    shape = tmp_path / "s.txt"
+    shape.write_text("#\n")
+    out = tmp_path / "out"
+    first = trials.run_trials([Probe(str(shape), 0)], out, read_shape, workers=1)
+    assert first["s.txt-s0"] == {"key": "s.txt-s0", "text": "#\n", "seed": 0}
+    before = kept(out)
+    assert trials.run_trials([Probe(str(shape), 0)], out, read_shape, workers=1) == first
+    assert kept(out) == before  # the same: used again, not run
+
+    shape.write_text("##\n")  # the same name, another robot
+    again = trials.run_trials([Probe(str(shape), 0)], out, read_shape, workers=1)
+    assert again["s.txt-s0"]["text"] == "##\n"
+    stored = json.loads((out / "trials" / "s.txt-s0.json").read_text())
+    assert stored["text"] == "##\n" and stored["stamp"] == trials.stamp(Probe(str(shape), 0))
+
+    before = kept(out)
+    monkeypatch.setattr(trials, "code_fingerprint", lambda: "another checkout")
+    trials.run_trials([Probe(str(shape), 0)], out, read_shape, workers=1)
+    assert kept(out) != before  # other code: run again
+
+    (out / "trials" / "s.txt-s0.json").write_text('{"key": "s.txt-s0", "te')  # torn by a kill
+    assert trials.run_trials([Probe(str(shape), 0)], out, read_shape, workers=1)["s.txt-s0"]["text"] == "##\n"
+
+
+def test_the_stamp_sees_every_parameter_and_the_code():
+    a = trials.stamp(Probe("L", 0))
+    assert a == trials.stamp(Probe("L", 0))
+    assert a != trials.stamp(Probe("L", 1)) and a != trials.stamp(Probe("T", 0))
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(trials, "code_fingerprint", lambda: "0" * 16)
+        assert trials.stamp(Probe("L", 0)) != a
