@@ -17,6 +17,7 @@ from orchestrator.cli.common import (
 TIMEOUT_S = 120.0  # processes: the default --timeout
 PERIOD_S = 0.05  # processes: the default --period
 
+
 def consensus(
     shape: ShapeOpt,
     out: OutOpt,

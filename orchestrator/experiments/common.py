@@ -31,8 +31,8 @@ def r2_text(r2: float | None) -> str:
     return "undefined" if r2 is None else f"{r2:.3f}"
 
 
-def plot_fit(ax, fit: dict, xs, ys_of=lambda x: x, **style) -> None:
-    """Draw the line of :func:`linear_fit` ``fit`` over ``xs`` (of ``ys_of(xs)``, e.g. √N), if
-    it has one."""
+def plot_fit(ax, fit: dict, xs, variable=lambda x: x, **style) -> None:
+    """Draw the line of :func:`linear_fit` ``fit`` over ``xs``, if it has one; ``variable``
+    is what the fit was made against, as a function of ``xs`` (``np.sqrt`` for a fit on √N)."""
     if fit["slope"] is not None:
-        ax.plot(xs, fit["slope"] * ys_of(np.asarray(xs, float)) + fit["intercept"], **style)
+        ax.plot(xs, fit["slope"] * variable(np.asarray(xs, float)) + fit["intercept"], **style)

@@ -109,8 +109,7 @@ def _process_rows(made: list[Trial], params, seed: int, out, period: float, prog
     import shutil
 
     from module_node.faults import SensorFault
-    from orchestrator.experiments.trials import load_kept, stamp
-    from orchestrator.output import write_json
+    from orchestrator.experiments.trials import kept_or_made
     from orchestrator.config import ConsensusConfig
     from orchestrator.config import ProcessOptions
     from orchestrator.engines.processes import run_processes
@@ -124,14 +123,13 @@ def _process_rows(made: list[Trial], params, seed: int, out, period: float, prog
         cfg = ConsensusConfig(shape=trial.shape, mode="async", light=trial.light, faults=faults,
                               seed=seed + t, params=params, direction=direction)
         opts = ProcessOptions(period=period, until="direction", timeout=60.0)
-        made_by = stamp([cfg, opts])
-        kept = load_kept(tdir / "kept.json", made_by)  # the same robot and light, by the same code
-        if kept is not None:
-            summary = kept["summary"]
-        else:
+
+        def run_trial() -> dict:
             shutil.rmtree(tdir, ignore_errors=True)  # another trial's logs must not stay beside this one's
-            summary = run_processes(cfg, opts, tdir).to_dict()
-            write_json(tdir / "kept.json", {"stamp": made_by, "summary": summary})
+            return run_processes(cfg, opts, tdir).to_dict()
+
+        # kept: the same robot and light, by the same code
+        summary = kept_or_made(tdir / "kept.json", [cfg, opts], run_trial)
         ok = bool(summary["agreed"]) and summary["agreed_direction"] in _expected(trial, params)
         rows.append(_row(t, trial, "processes", "async", summary["direction_iterations"], ok))
         if progress:

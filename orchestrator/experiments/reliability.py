@@ -24,8 +24,7 @@ from module_node.faults import parse_fault
 from module_node.link import LinkFaults
 from module_node.shapes import Shape, resolve_shape
 from module_node.transport import DEFAULT_LEASE_MS
-from orchestrator.experiments.trials import load_kept, stamp
-from orchestrator.output import write_json
+from orchestrator.experiments.trials import kept_or_made
 from module_node.shapes import components
 
 PERIOD = 0.05  # a module's update period: one "tick" of link delay
@@ -155,17 +154,15 @@ def run(shape_name: str | None, quick: bool, out: Path, seed: int = 0,
                               faults=tuple(parse_fault(x, shape.n) for x in sc.faults))
         opts = ProcessOptions(period=PERIOD, timeout=180.0,
                               link=LinkFaults(sc.loss, sc.delay_ticks * PERIOD, sc.reorder))
-        made_by = stamp([sc, cfg, opts])
-        kept = load_kept(f, made_by)
-        if kept is not None:  # the same scenario on the same robot, by the same code
-            kept.pop("stamp")
-            results[sc.name] = kept
-            continue
-        run_dir = out / "runs" / sc.name
-        shutil.rmtree(run_dir, ignore_errors=True)  # another robot's logs must not stay beside this one's
-        summary = run_processes(cfg, opts, run_dir).to_dict()
-        results[sc.name] = judge(sc, summary, shape, module_processes(summary["robot"]))
-        write_json(f, {**results[sc.name], "stamp": made_by})
+
+        def run_scenario() -> dict:
+            run_dir = out / "runs" / sc.name
+            shutil.rmtree(run_dir, ignore_errors=True)  # another robot's logs must not stay beside this one's
+            summary = run_processes(cfg, opts, run_dir).to_dict()
+            return judge(sc, summary, shape, module_processes(summary["robot"]))
+
+        # kept: the same scenario on the same robot, by the same code
+        results[sc.name] = kept_or_made(f, [sc, cfg, opts], run_scenario)
     if progress:
         progress("reliability", len(todo), len(todo))
     return {"experiment": "reliability", "shape": shape.name, "light": light.describe(),

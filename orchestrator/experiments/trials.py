@@ -66,13 +66,31 @@ def stamp(what) -> str:
 
 
 def load_kept(path: Path, want: str) -> dict | None:
-    """The result kept in ``path`` if it carries the stamp ``want``; None if there is none,
-    it is torn (a killed run) or something else made it."""
+    """The result kept in ``path`` (without its stamp) if it carries the stamp ``want``; None
+    if there is none, it is torn (a killed run) or something else made it."""
     try:
         data = json.loads(Path(path).read_text())
     except (OSError, ValueError):
         return None
-    return data if isinstance(data, dict) and data.get("stamp") == want else None
+    if not isinstance(data, dict) or data.pop("stamp", None) != want:
+        return None
+    return data
+
+
+def keep(path: Path, result: dict, made_by: str) -> None:
+    """Keep ``result`` in ``path`` with the stamp ``made_by`` (:func:`load_kept` reads it)."""
+    write_json(path, {**result, "stamp": made_by})
+
+
+def kept_or_made(path: Path, what, make: Callable[[], dict]) -> dict:
+    """The result kept in ``path`` if the same code made it from ``what`` (see :func:`stamp`);
+    else ``make()``, kept there."""
+    made_by = stamp(what)
+    result = load_kept(path, made_by)
+    if result is None:
+        result = make()
+        keep(path, result, made_by)
+    return result
 
 
 def body_fingerprint() -> str:
@@ -100,7 +118,6 @@ def run_trials(trials: list, out: Path, run_one: Callable[[object], dict],
         if kept is None:
             todo.append(t)
         else:
-            kept.pop("stamp")
             results[t.key] = kept
     done = len(results)
     if progress:
@@ -110,7 +127,7 @@ def run_trials(trials: list, out: Path, run_one: Callable[[object], dict],
         ctx = mp.get_context("spawn")  # a clean interpreter per worker (PyBullet, zenoh threads)
         with ctx.Pool(workers) as pool:
             for res in pool.imap_unordered(run_one, todo):
-                write_json(tdir / f"{res['key']}.json", {**res, "stamp": stamps[res["key"]]})
+                keep(tdir / f"{res['key']}.json", res, stamps[res["key"]])
                 results[res["key"]] = res
                 done += 1
                 if progress:
