@@ -88,9 +88,12 @@ def parse_light(text: str) -> Light:
             raise ValueError(f"light X,Y must be finite, got {text!r}")
         return Light(x, y)
     try:
-        return Light(direction=parse_direction(t))
+        direction = parse_direction(t)
     except ValueError:
-        raise ValueError(f"light must be X,Y or east|west|north|south, got {text!r}") from None
+        direction = None
+    if direction is None or t.isdigit():  # a direction number 1-4 is not a compass name
+        raise ValueError(f"light must be X,Y or east|west|north|south, got {text!r}")
+    return Light(direction=direction)
 
 
 def parse_light_path(text: str) -> LightPath:

@@ -15,7 +15,7 @@ def test_parse_light():
     assert parse_light("3,-2.5") == Light(3.0, -2.5)
     assert parse_light("east") == Light(direction=1)
     assert parse_light("S") == Light(direction=4)
-    for bad in ["1,2,3", "a,b", "up", "nan,1", ""]:
+    for bad in ["1,2,3", "a,b", "up", "nan,1", "", "4", " 1"]:
         with pytest.raises(ValueError):
             parse_light(bad)
 
