@@ -93,6 +93,10 @@ def test_bad_input_exits_2_and_writes_nothing(tmp_path, args, what):
     (["run", "--shape", "L", "--light", "2,1", "--light-path", "1,1@0;3,1@20"], "give one of them"),
     (["experiment", "phase-schemes", "--shapes", "L,nosuch"], "--shapes nosuch"),
     (["run", "--engine", "inprocess", "--shape", "single", "--alpha", "5"], "--alpha"),
+    (["experiment", "phase-schemes", "--shapes", "pair-along", "--friction", "inf"], "--friction"),
+    (["experiment", "shapes", "--friction", "inf"], "--friction"),
+    (["experiment", "aggregation", "--frictions", "0.6,inf"], "--frictions"),
+    (["consensus", "--shape", "L", "--light", "4"], "--light"),
 ])
 def test_bad_input_of_run_and_experiments_exits_2_naming_the_option(tmp_path, args, what):
     out = tmp_path / "out"

@@ -3,6 +3,7 @@ how a run that started ends badly."""
 from __future__ import annotations
 
 import contextlib
+import math
 import signal
 from enum import Enum
 from pathlib import Path
@@ -65,6 +66,13 @@ def config_errors():
         yield
     except ConfigError as exc:
         raise bad_input(str(exc)) from None
+
+
+def finite(value: float | None) -> float | None:
+    """An option's callback: refuse inf (typer's bounds let it through) and NaN, exit 2."""
+    if value is not None and not math.isfinite(value):
+        raise typer.BadParameter(f"expected a finite number, got {value}")
+    return value
 
 
 def out_dir(path: Path) -> Path:

@@ -3,13 +3,14 @@ experiments. Every option's default is the full-size run of
 :data:`~orchestrator.experiments.presets.PRESETS`; ``all`` runs each preset."""
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
 
 from orchestrator.cli.common import (
-    DIRECTION_HELP, PHASE_RULE_HELP, Direction, Engine, PhaseRule, MarginOpt, Mode, OutOpt, QuickOpt, SeedOpt, bad_input, config_errors, out_dir,
+    DIRECTION_HELP, PHASE_RULE_HELP, Direction, Engine, PhaseRule, MarginOpt, Mode, OutOpt, QuickOpt, SeedOpt, bad_input, config_errors, finite, out_dir,
     progress_bar, say, tracked,
 )
 from orchestrator.config import shape_of
@@ -48,14 +49,14 @@ def _floats(text: str, option: str) -> tuple[float, ...]:
         vals = tuple(float(x) for x in text.split(",") if x.strip())
     except ValueError:
         raise bad_input(f"{option} {text!r}: expected numbers like 0.3,0.6,1.0") from None
-    if not vals or not all(v > 0 for v in vals):
-        raise bad_input(f"{option} {text!r}: expected positive numbers")
+    if not vals or not all(math.isfinite(v) and v > 0 for v in vals):
+        raise bad_input(f"{option} {text!r}: expected positive finite numbers")
     return vals
 
 
 CyclesOpt = Annotated[int, typer.Option(min=1, max=1000, help="Gait cycles measured per run.")]
 SeedsOpt = Annotated[int, typer.Option(min=1, max=1000, help="Runs per case (different seeds: initial phases).")]
-FrictionOpt = Annotated[float, typer.Option(min=0.01, help="Ground friction.")]
+FrictionOpt = Annotated[float, typer.Option(min=0.01, callback=finite, help="Ground friction.")]
 D = DirectionScaling()
 
 
