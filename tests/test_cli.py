@@ -137,6 +137,16 @@ def test_out_that_is_a_file_is_refused(tmp_path):
     assert f.read_text() == "keep me"
 
 
+def test_experiment_all_checks_every_folder_before_the_first_runs(tmp_path):
+    out = tmp_path / "all"
+    out.mkdir()
+    (out / "gathering").write_text("keep me")  # the last experiment's folder
+    r = run("experiment", "all", "--quick", "--out", out)
+    assert r.exit_code == 2 and "gathering: exists and is not a directory" in r.output, r.output
+    assert [p.name for p in out.iterdir()] == ["gathering"]
+    assert (out / "gathering").read_text() == "keep me"
+
+
 @pytest.mark.parametrize("command", ["consensus", "run", "inject"])
 def test_help_shows_fault_specs_as_typed(command):
     """Rich markup would print sensor:ID:stuck as 'sensor🆔stuck', which nobody can type."""

@@ -75,10 +75,15 @@ def finite(value: float | None) -> float | None:
     return value
 
 
-def out_dir(path: Path) -> Path:
-    """Make OUT (exit 2 if it cannot be a directory)."""
+def check_out(path: Path) -> None:
+    """Exit 2 if OUT exists and is not a directory (nothing is made)."""
     if path.exists() and not path.is_dir():
         raise bad_input(f"--out {path}: exists and is not a directory")
+
+
+def out_dir(path: Path) -> Path:
+    """Make OUT (exit 2 if it cannot be a directory)."""
+    check_out(path)
     try:
         path.mkdir(parents=True, exist_ok=True)
     except OSError as exc:

@@ -10,7 +10,7 @@ from typing import Annotated, Optional
 import typer
 
 from orchestrator.cli.common import (
-    DIRECTION_HELP, PHASE_RULE_HELP, Direction, Engine, PhaseRule, MarginOpt, Mode, OutOpt, QuickOpt, SeedOpt, bad_input, config_errors, finite, out_dir,
+    DIRECTION_HELP, PHASE_RULE_HELP, Direction, Engine, PhaseRule, MarginOpt, Mode, OutOpt, QuickOpt, SeedOpt, bad_input, check_out, config_errors, finite, out_dir,
     progress_bar, say, tracked,
 )
 from orchestrator.config import shape_of
@@ -193,6 +193,8 @@ def phototaxis(
 @experiment_app.command("all")
 def all_(out: OutOpt, quick: QuickOpt = False):
     """Every experiment, each into its own folder under OUT."""
+    for name in PRESETS:  # every folder checked before the first experiment runs
+        check_out(out / name)
     out_dir(out)
     failed = []
     for name, preset in PRESETS.items():
