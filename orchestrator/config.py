@@ -52,19 +52,22 @@ def available_memory_mb() -> float | None:
     return None
 
 
+FEWER_PROCESSES = ("run the consensus in the batch engine (`amorph consensus --engine batch`), or "
+                   "fewer modules on each host (--spawn here, `amorph launch` on the others)")
+
+
 def check_processes_fit(count: int, available_mb: float | None = None,
-                        option: str = "--engine processes") -> None:
+                        option: str = "--engine processes", advice: str = FEWER_PROCESSES) -> None:
     """Refuse, before anything starts, to run ``count`` module processes on this machine
     when their memory would not fit in what is available (``available_mb``: measured if
-    None; unknown means no check). ``option`` names what asked for them."""
+    None; unknown means no check). ``option`` names what asked for them, ``advice`` what
+    to do instead."""
     avail = available_memory_mb() if available_mb is None else available_mb
     need = count * MODULE_PROCESS_MB
     if avail is not None and need > avail:
         raise ConfigError(
             f"{option}: {count} module processes need about {need / 1024:.1f} GiB "
-            f"({MODULE_PROCESS_MB} MB each) and this machine has {avail / 1024:.1f} GiB available; "
-            "run the consensus in the batch engine (`amorph consensus --engine batch`), or "
-            "fewer modules on each host (--spawn here, `amorph launch` on the others)")
+            f"({MODULE_PROCESS_MB} MB each) and this machine has {avail / 1024:.1f} GiB available; {advice}")
 
 
 def check_physics_cpu(cpu: int | None, option: str = "--physics-cpu") -> None:

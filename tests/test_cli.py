@@ -122,6 +122,22 @@ def test_more_module_processes_than_memory_is_refused_before_anything_starts(tmp
         assert not out.exists()
 
 
+@pytest.mark.parametrize("args, count", [
+    (["reliability", "--quick", "--shape", "square-100"], 10_000),
+    (["direction-scaling", "--engine", "processes", "--trials", "1", "--max-modules", "2000"], 1605),
+])
+def test_an_experiment_on_more_module_processes_than_memory_is_refused_before_anything_starts(tmp_path, args, count):
+    from orchestrator.config import MODULE_PROCESS_MB, available_memory_mb
+
+    avail = available_memory_mb()
+    if avail is None or avail > count * MODULE_PROCESS_MB:
+        pytest.skip(f"this machine could hold {count} module processes")
+    out = tmp_path / "out"
+    r = run("experiment", *args, "--out", out)
+    assert r.exit_code == 2 and f"{count} module processes" in r.output, r.output
+    assert not out.exists()
+
+
 def test_bad_shape_file_names_line_and_column(tmp_path):
     f = tmp_path / "s.txt"
     f.write_text("##\n#.#\n")

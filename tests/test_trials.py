@@ -64,3 +64,30 @@ def test_the_stamp_sees_every_parameter_and_the_code():
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(trials, "code_fingerprint", lambda: "0" * 16)
         assert trials.stamp(Probe("L", 0)) != a
+
+
+@pytest.mark.parametrize("failure", [RuntimeError("the run failed"), KeyboardInterrupt()])
+def test_a_run_that_fails_gives_back_what_was_in_its_folder(tmp_path, failure):
+    run_dir = tmp_path / "runs" / "R0"
+    run_dir.mkdir(parents=True)
+    (run_dir / "summary.json").write_text("the earlier run")
+    with pytest.raises(type(failure)):
+        with trials.replacing(run_dir):
+            assert not run_dir.exists()  # the new run starts in an empty folder
+            run_dir.mkdir()
+            (run_dir / "half.log").write_text("half a run")
+            raise failure
+    assert [p.name for p in run_dir.iterdir()] == ["summary.json"]
+    assert (run_dir / "summary.json").read_text() == "the earlier run"
+    assert [p.name for p in run_dir.parent.iterdir()] == ["R0"]
+
+
+def test_a_run_that_succeeds_replaces_what_was_in_its_folder(tmp_path):
+    run_dir = tmp_path / "R0"
+    run_dir.mkdir()
+    (run_dir / "old.log").write_text("another robot's log")
+    with trials.replacing(run_dir):
+        run_dir.mkdir()
+        (run_dir / "summary.json").write_text("the new run")
+    assert [p.name for p in run_dir.iterdir()] == ["summary.json"]
+    assert [p.name for p in tmp_path.iterdir()] == ["R0"]

@@ -13,7 +13,7 @@ from orchestrator.cli.common import (
     DIRECTION_HELP, PHASE_RULE_HELP, Direction, Engine, PhaseRule, MarginOpt, Mode, OutOpt, QuickOpt, SeedOpt, bad_input, check_out, config_errors, finite, out_dir,
     progress_bar, say, tracked,
 )
-from orchestrator.config import shape_of
+from orchestrator.config import ConfigError, shape_of
 from orchestrator.experiments.presets import (
     PRESETS, Aggregation, DirectionScaling, Gathering, PhaseScaling, PhaseSchemes, Phototaxis, Reliability, Shapes,
     run_experiment,
@@ -24,10 +24,18 @@ experiment_app = typer.Typer(no_args_is_help=True, rich_markup_mode=None,
 
 
 def _run(config, out: Path) -> dict:
-    """Run ``config`` into OUT under a progress bar; print what it found."""
+    """Run ``config`` into OUT under a progress bar; print what it found. Bad input found
+    once the experiment has drawn its robots (one too large for this machine) exits 2, and
+    an OUT made for it is removed again."""
+    made = not out.exists()
     out_dir(out)
-    with progress_bar() as progress:
-        results = run_experiment(config, out, tracked(progress))
+    try:
+        with progress_bar() as progress:
+            results = run_experiment(config, out, tracked(progress))
+    except ConfigError as exc:
+        if made and not any(out.iterdir()):
+            out.rmdir()
+        raise bad_input(str(exc)) from None
     for line in config.report(results):
         say.print(line)
     say.print(f"wrote {out / 'results.json'} and {out / config.picture}")

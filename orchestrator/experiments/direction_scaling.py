@@ -19,7 +19,7 @@ from orchestrator.conformance import expected_directions
 from module_node.core import DirectionParams, Reading
 from module_node.sensing import Light, sense_grid
 from module_node.shapes import Shape, random_shape
-from orchestrator.config import direction_iteration_cap
+from orchestrator.config import check_processes_fit, direction_iteration_cap
 from module_node.core.rules import RULES
 from orchestrator.engines.batch import Fleet, run_direction
 from orchestrator.experiments.common import linear_fit
@@ -106,10 +106,8 @@ def _process_rows(made: list[Trial], params, seed: int, out, period: float, prog
     """Each trial as real module processes (async), resumable: a trial whose summary is
     already in ``out/trials``, made by the same code from the same robot, light and options,
     is not run again."""
-    import shutil
-
     from module_node.faults import SensorFault
-    from orchestrator.experiments.trials import kept_or_made
+    from orchestrator.experiments.trials import kept_or_made, replacing
     from orchestrator.config import ConsensusConfig
     from orchestrator.config import ProcessOptions
     from orchestrator.engines.processes import run_processes
@@ -125,8 +123,8 @@ def _process_rows(made: list[Trial], params, seed: int, out, period: float, prog
         opts = ProcessOptions(period=period, until="direction", timeout=60.0)
 
         def run_trial() -> dict:
-            shutil.rmtree(tdir, ignore_errors=True)  # another trial's logs must not stay beside this one's
-            return run_processes(cfg, opts, tdir).to_dict()
+            with replacing(tdir):
+                return run_processes(cfg, opts, tdir).to_dict()
 
         # kept: the same robot and light, by the same code
         summary = kept_or_made(tdir / "kept.json", [cfg, opts], run_trial)
@@ -163,6 +161,9 @@ def run(trials: int, seed: int, params: DirectionParams | None = None,
     if not 0.0 <= outlier_share <= 1.0:
         raise ValueError(f"outlier_share must be in [0, 1], got {outlier_share!r}")
     made = make_trials(trials, seed, params, sizes, progress, outlier_share)
+    if engine == "processes":  # the largest robot must fit before the first process starts
+        check_processes_fit(max(t.shape.n for t in made), option="--max-modules",
+                            advice="give a smaller --max-modules, or --engine batch")
     rows = _batch_rows(made, modes, params, seed, progress, direction)
     result = {"experiment": "direction-scaling", "engine": engine, "seed": seed, "trials": trials,
               "direction_rule": direction,

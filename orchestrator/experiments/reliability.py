@@ -11,7 +11,6 @@ square-3 with ``--quick``), its summary kept under ``DIR/runs/<name>/`` and its 
 from __future__ import annotations
 
 import math
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -24,7 +23,7 @@ from module_node.faults import parse_fault
 from module_node.link import LinkFaults
 from module_node.shapes import Shape, resolve_shape
 from module_node.transport import DEFAULT_LEASE_MS
-from orchestrator.experiments.trials import kept_or_made
+from orchestrator.experiments.trials import kept_or_made, replacing
 from module_node.shapes import components
 
 PERIOD = 0.05  # a module's update period: one "tick" of link delay
@@ -136,12 +135,13 @@ def judge(sc: Scenario, summary: dict, shape: Shape, leftover: list[int]) -> dic
 
 def run(shape_name: str | None, quick: bool, out: Path, seed: int = 0,
         progress: Callable[[str, int, int], None] | None = None) -> dict:
-    from orchestrator.config import ConsensusConfig
+    from orchestrator.config import ConsensusConfig, check_processes_fit
     from orchestrator.supervision.launch import module_processes
     from orchestrator.config import ProcessOptions
     from orchestrator.engines.processes import run_processes
 
     shape = resolve_shape(shape_name or ("square-3" if quick else "square-6"))
+    check_processes_fit(shape.n, option="--shape", advice="give a smaller square")
     light = unique_winner_light(shape)
     todo = scenarios(shape, quick)
     results = {}
@@ -156,9 +156,8 @@ def run(shape_name: str | None, quick: bool, out: Path, seed: int = 0,
                               link=LinkFaults(sc.loss, sc.delay_ticks * PERIOD, sc.reorder))
 
         def run_scenario() -> dict:
-            run_dir = out / "runs" / sc.name
-            shutil.rmtree(run_dir, ignore_errors=True)  # another robot's logs must not stay beside this one's
-            summary = run_processes(cfg, opts, run_dir).to_dict()
+            with replacing(out / "runs" / sc.name) as run_dir:
+                summary = run_processes(cfg, opts, run_dir).to_dict()
             return judge(sc, summary, shape, module_processes(summary["robot"]))
 
         # kept: the same scenario on the same robot, by the same code
