@@ -97,6 +97,9 @@ def test_bad_input_exits_2_and_writes_nothing(tmp_path, args, what):
     (["experiment", "shapes", "--friction", "inf"], "--friction"),
     (["experiment", "aggregation", "--frictions", "0.6,inf"], "--frictions"),
     (["consensus", "--shape", "L", "--light", "4"], "--light"),
+    (["experiment", "gathering", "--quick", "--layouts", "head-on"], "--layouts cannot be given with --quick"),
+    (["experiment", "phototaxis", "--quick", "--seeds", "3"], "--seeds cannot be given with --quick"),
+    (["experiment", "direction-scaling", "--trials", "2", "--period", "0.1"], "--period needs --engine processes"),
 ])
 def test_bad_input_of_run_and_experiments_exits_2_naming_the_option(tmp_path, args, what):
     out = tmp_path / "out"

@@ -30,8 +30,9 @@ def test_direction_scaling_over_processes_runs_again_what_another_seed_changed(t
         r = runner.invoke(app, ["experiment", "direction-scaling", "--engine", "processes", "--trials", "3",
                                 "--max-modules", "8", "--seed", str(seed), "--out", str(tmp_path)])
         assert r.exit_code == 0, r.output
-        batch = {row["trial"]: row["modules"] for row in json.loads((tmp_path / "results.json").read_text())["rows"]
-                 if row["engine"] == "batch"}
+        rows = json.loads((tmp_path / "results.json").read_text())["rows"]
+        assert {(row["engine"], row["rule"]) for row in rows} == {("batch", "paper"), ("processes", "paper")}
+        batch = {row["trial"]: row["modules"] for row in rows if row["engine"] == "batch"}
         ran = {}
         for t, n in batch.items():
             summary = tmp_path / "trials" / f"{t:05d}" / "summary.json"
@@ -178,6 +179,8 @@ def test_experiment_bad_input(tmp_path):
     assert r.exit_code == 2 and "--frictions" in r.output
     r = runner.invoke(app, ["experiment", "reliability", "--shape", "L", "--out", str(tmp_path)])
     assert r.exit_code == 2 and "square-N" in r.output
+    r = runner.invoke(app, ["experiment", "reliability", "--shape", "square-2", "--out", str(tmp_path)])
+    assert r.exit_code == 2 and "square-3 or larger" in r.output
     r = runner.invoke(app, ["experiment", "phototaxis", "--placements", "near,sideways", "--out", str(tmp_path)])
     assert r.exit_code == 2 and "--placements" in r.output and "off-axis" in r.output
     r = runner.invoke(app, ["experiment", "phototaxis", "--faults", "stuck", "--out", str(tmp_path)])

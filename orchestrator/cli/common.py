@@ -59,6 +59,22 @@ def bad_input(message: str) -> typer.Exit:
     return typer.Exit(2)
 
 
+def refuse_given(given, why: str) -> None:
+    """Exit 2 naming the first option of ``given`` ((option, given?) pairs) that was given:
+    "OPTION ``why``"."""
+    for option, was_given in given:
+        if was_given:
+            raise bad_input(f"{option} {why}")
+
+
+def on_command_line(ctx: typer.Context, *names: str) -> list[tuple[str, bool]]:
+    """(option, given on the command line?) for the command's parameters ``names`` (a
+    value equal to the default counts as given too)."""
+    sources = [ctx.get_parameter_source(n) for n in names]  # click's ParameterSource
+    return [("--" + n.replace("_", "-"), getattr(s, "name", None) == "COMMANDLINE")
+            for n, s in zip(names, sources)]
+
+
 @contextlib.contextmanager
 def config_errors():
     """Bad input found while building a config: exit 2 with what was wrong and where."""

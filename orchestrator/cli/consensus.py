@@ -10,7 +10,7 @@ import typer
 from orchestrator.cli.common import (
     DEFAULT_MARGIN, DIRECTION_HELP, PHASE_RULE_HELP, AlphaOpt, ConnectOpt, Direction, Engine, EndpointsOpt, FaultOpt, LightOpt, MarginOpt, Mode,
     OutOpt, PhaseRule, SecureOpt, SeedOpt, ShapeOpt, ZConfOpt, bad_input, check_robot_id, check_secure, config_errors,
-    endpoints, err, out_dir, parse_ids, run_errors, say, zenoh_config_file,
+    endpoints, err, out_dir, parse_ids, refuse_given, run_errors, say, zenoh_config_file,
 )
 
 
@@ -56,13 +56,11 @@ def consensus(
     if engine is Engine.batch and secure:
         raise bad_input("--secure needs --engine processes (the batch engine has no network)")
     if engine is Engine.batch:
-        for option, given in (("--robot", robot), ("--listen", listen), ("--connect", connect),
-                              ("--zenoh-config", zenoh_config), ("--spawn", spawn), ("--hold", hold),
-                              ("--timeout", timeout != TIMEOUT_S), ("--period", period != PERIOD_S),
-                              ("--loss", loss), ("--delay", delay), ("--reorder", reorder)):
-            if given:
-                raise bad_input(f"{option} needs --engine processes (the batch engine runs every "
-                                "module in this process, in rounds)")
+        refuse_given((("--robot", robot), ("--listen", listen), ("--connect", connect),
+                      ("--zenoh-config", zenoh_config), ("--spawn", spawn), ("--hold", hold),
+                      ("--timeout", timeout != TIMEOUT_S), ("--period", period != PERIOD_S),
+                      ("--loss", loss), ("--delay", delay), ("--reorder", reorder)),
+                     "needs --engine processes (the batch engine runs every module in this process, in rounds)")
     check_secure(secure, **{"--spawn": spawn, "--connect": connect, "--zenoh-config": zenoh_config})
     if engine is Engine.batch:
         summary = api.consensus(config, "batch", out_dir(out))

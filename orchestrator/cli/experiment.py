@@ -10,7 +10,7 @@ from typing import Annotated, Optional
 import typer
 
 from orchestrator.cli.common import (
-    DIRECTION_HELP, PHASE_RULE_HELP, Direction, Engine, PhaseRule, MarginOpt, Mode, OutOpt, QuickOpt, SeedOpt, bad_input, check_out, config_errors, finite, out_dir,
+    DIRECTION_HELP, PHASE_RULE_HELP, Direction, Engine, PhaseRule, MarginOpt, Mode, OutOpt, QuickOpt, SeedOpt, bad_input, check_out, config_errors, finite, on_command_line, out_dir, refuse_given,
     progress_bar, say, tracked,
 )
 from orchestrator.config import ConfigError, shape_of
@@ -85,6 +85,9 @@ def direction_scaling(
     With --engine processes, finished trials in OUT/trials are reused when repeated."""
     if not outlier_margin > 0:
         raise bad_input(f"--outlier-margin: must be a positive number, got {outlier_margin}")
+    if engine is Engine.batch:
+        refuse_given([("--period", period != D.period)],
+                     "needs --engine processes (the batch engine updates in rounds)")
     _run(DirectionScaling(trials, seed, outlier_margin, engine.value, max_modules, period, direction.value,
                           outlier_share), out)
 
@@ -131,13 +134,15 @@ def aggregation(out: OutOpt,
 
 
 @experiment_app.command("gathering")
-def gathering(out: OutOpt,
+def gathering(ctx: typer.Context, out: OutOpt,
               layouts: Annotated[str, typer.Option(help=f"Comma-separated, of: {', '.join(Gathering.layouts)}.")] = ",".join(Gathering.layouts),
               seeds: SeedsOpt = Gathering.seeds,
               split: Annotated[bool, typer.Option("--split/--no-split", help="Also cut a 2×4 robot in two under a far light.")] = Gathering.split,
               quick: QuickOpt = False):
     """Robots walk to a light, latch where they meet and walk on as one when it moves; a robot cut in two walks on as two."""
     if quick:
+        refuse_given(on_command_line(ctx, "layouts", "seeds", "split"),
+                     "cannot be given with --quick (it runs its own small preset)")
         _run(PRESETS["gathering"].quick, out)
         return
     from orchestrator.experiments.gathering import LAYOUTS
@@ -159,6 +164,9 @@ def reliability(out: OutOpt, quick: Annotated[bool, typer.Option(help="square-3 
             s = shape_of(shape)
         if not s.name.startswith("square-"):
             raise bad_input(f"--shape {shape}: the scenarios pick modules of a square (square-N)")
+        if s.n < 9:
+            raise bad_input(f"--shape {shape}: the scenarios need square-3 or larger (an inner module, "
+                            "and three to cut a corner off)")
     res = _run(Reliability(quick, shape, seed), out)
     if not res["all_pass"]:
         raise typer.Exit(1)
@@ -177,6 +185,7 @@ P = Phototaxis()
 
 @experiment_app.command("phototaxis")
 def phototaxis(
+    ctx: typer.Context,
     out: OutOpt,
     quick: Annotated[bool, typer.Option(help="L toward a near light, with and without a stuck front sensor, one seed (the test suite runs it).")] = False,
     shapes: Annotated[str, typer.Option(help="Comma-separated built-in names or shape files.")] = ",".join(P.shapes),
@@ -189,6 +198,8 @@ def phototaxis(
 
     Finished trials in OUT/trials are reused when repeated."""
     if quick:
+        refuse_given(on_command_line(ctx, "shapes", "placements", "faults", "seeds"),
+                     "cannot be given with --quick (it runs its own small preset)")
         config = PRESETS["phototaxis"].quick
     else:
         from orchestrator.experiments.phototaxis import FAULTS, PLACEMENTS

@@ -129,7 +129,7 @@ def _process_rows(made: list[Trial], params, seed: int, out, period: float, prog
         # kept: the same robot and light, by the same code
         summary = kept_or_made(tdir / "kept.json", [cfg, opts], run_trial)
         ok = bool(summary["agreed"]) and summary["agreed_direction"] in _expected(trial, params)
-        rows.append(_row(t, trial, "processes", "async", summary["direction_iterations"], ok))
+        rows.append({**_row(t, trial, "processes", "async", summary["direction_iterations"], ok), "rule": direction})
         if progress:
             progress("processes", t + 1, len(made))
     return rows
