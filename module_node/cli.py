@@ -138,7 +138,7 @@ def node_args(config: NodeConfig) -> list[str]:
     for e in z.listen:
         args += ["--listen", e]
     if z.config_file is not None:
-        args += ["--zenoh-config", str(z.config_file)]
+        args.append(f"--zenoh-config={z.config_file}")  # a path such as "-x" is not an option
     if p.initial_phase is not None:
         args += ["--initial-phase", repr(p.initial_phase)]
     for f in p.faults:

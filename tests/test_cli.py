@@ -224,3 +224,17 @@ def test_an_experiment_ended_by_sigterm_exits_143_and_leaves_no_worker(tmp_path)
             p.kill()
     assert p.returncode == 143
     wait_for(lambda: not any(pid_alive(w) for w in workers), 30, "no trial worker left")
+
+
+@pytest.mark.parametrize("args, code, said", [(["--help"], 0, "usage: scripts/demo [OUT]"),
+                                              (["-x"], 2, "unknown option -x"),
+                                              (["a", "b"], 2, "one output directory at most")])
+def test_the_demo_script_answers_help_and_refuses_options_before_setting_up(tmp_path, args, code, said):
+    import subprocess
+
+    from tests.helpers import ROOT
+
+    r = subprocess.run(["bash", str(ROOT / "scripts" / "demo"), *args], cwd=tmp_path, capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == code and said in r.stdout + r.stderr, r.stdout + r.stderr
+    assert list(tmp_path.iterdir()) == []  # no folder named after an option, nothing set up

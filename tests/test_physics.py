@@ -7,6 +7,7 @@ import math
 import os
 import signal
 import uuid
+from pathlib import Path
 
 import numpy as np
 import pybullet as pb
@@ -191,6 +192,14 @@ def test_run_crawls_toward_the_light_and_draws_it(tmp_path):
     assert png.size[0] > 300
     assert not any(pid_alive(p) for p in s["pids"] if p)
     assert module_processes(s["robot"]) == []
+
+
+@pytest.mark.e2e
+def test_a_relative_out_that_starts_with_a_dash_is_a_folder_to_every_process(tmp_path, monkeypatch):
+    """The bridge and the modules get paths as --option=PATH, so "-x" is not an option."""
+    monkeypatch.chdir(tmp_path)
+    s = amorph_run(Path("-x"), "--shape", "single", "--cycles", 1, "--warmup", 0, "--no-pictures")
+    assert s["cycles"] == 1 and (tmp_path / "-x" / "trajectory.csv").is_file()
 
 
 @pytest.mark.e2e

@@ -95,15 +95,16 @@ def run_robot(cfg: RunConfig, opts: ProcessOptions, out: Path, on_progress=None)
 
 
 def _bridge_command(cfg: RunConfig, host: Host, out: Path) -> list[str]:
-    cmd = [sys.executable, "-m", "sim_bridge", "--robot", host.robot, "--shape", str(out / "shape.txt"),
+    # Paths as --option=PATH: a relative --out such as "-x" is not taken for an option.
+    cmd = [sys.executable, "-m", "sim_bridge", "--robot", host.robot, f"--shape={out / 'shape.txt'}",
            f"--light={cfg.consensus.light.spec()}",
-           "--friction", repr(cfg.body.ground_friction), "--out", str(out), "--deadline", repr(cfg.deadline)]
+           "--friction", repr(cfg.body.ground_friction), f"--out={out}", "--deadline", repr(cfg.deadline)]
     for e in host.connect_for_children:
         cmd += ["--connect", e]
     if host.credentials is not None:
         cmd += host.credentials.args(BRIDGE_USER)
     if cfg.params_file is not None:
-        cmd += ["--params", str(cfg.params_file)]
+        cmd.append(f"--params={cfg.params_file}")
     if cfg.gui:
         cmd.append("--gui")
     for e in cfg.events:

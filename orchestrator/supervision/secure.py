@@ -73,7 +73,7 @@ class Credentials:
 
     def args(self, user: str) -> list[str]:
         """Command-line arguments giving a child process its credentials."""
-        return ["--user", user, "--password-file", str(self.password_file(user))]
+        return ["--user", user, f"--password-file={self.password_file(user)}"]
 
     def client(self, user: str, connect: tuple[str, ...], **kw) -> ZenohOptions:
         """Options of a client session logging in as ``user``."""
