@@ -133,6 +133,13 @@ class ConsensusConfig:
         return tuple(f for f in self.faults if isinstance(f, SensorFault))
 
     @property
+    def faulty_modules(self) -> frozenset[int]:
+        """The modules whose sensor starts faulty: the last sensor fault given for each is
+        not ``clear``."""
+        last = {f.module: f for f in self.sensor_faults}
+        return frozenset(m for m, f in last.items() if f.kind != "clear")
+
+    @property
     def process_faults(self) -> tuple[ProcessFault, ...]:
         return tuple(sorted((f for f in self.faults if isinstance(f, ProcessFault)), key=lambda f: f.at))
 

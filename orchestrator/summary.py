@@ -140,7 +140,8 @@ class Summary:
     faults at the start, process faults when carried out); ``direction_iterations`` the
     updates until every module (of every live component) held one direction;
     ``phase_t_min`` until ε(t)/ε(0) < 5 % (§V-E), None if never; ``phase_error_ratio``
-    ε/ε(0) of the final phases; ``phase_rule`` the phase rule the modules ran."""
+    ε/ε(0) of the final phases; ``phase_rule`` and ``direction_rule`` the rules the modules
+    ran."""
 
     engine: str
     mode: str
@@ -157,6 +158,7 @@ class Summary:
     phase_t_min: int | None
     phase_error_ratio: float | None
     phase_rule: str = "paper"
+    direction_rule: str = "paper"
     processes: ProcessReport | None = None
     crawl: CrawlReport | None = None
 
@@ -174,7 +176,7 @@ class Summary:
     @classmethod
     def from_dict(cls, d: dict) -> "Summary":
         own = {f.name for f in fields(cls)} - set(_PARTS)
-        kw = {k: d[k] for k in own if k in d or k != "phase_rule"}  # older files have no rule
+        kw = {k: d[k] for k in own if k in d or k not in ("phase_rule", "direction_rule")}  # older files have no rules
         kw["faults"] = [FaultRecord(**f) for f in d["faults"]]
         kw["modules"] = [ModuleRecord.from_dict(m) for m in d["modules"]]
         for name, part in _PARTS.items():
@@ -232,8 +234,7 @@ def observed_summary(config, obs, judge, engine: str, processes: ProcessReport |
                               last.confidence if last else None, last.phase if last else None,
                               last.seq if last else 0))
     alive = processes.alive if processes is not None else None
-    modules = module_records(shape, {f.module for f in config.sensor_faults if f.kind != "clear"},
-                             initial, final, alive)
+    modules = module_records(shape, config.faulty_modules, initial, final, alive)
     dirs = {m.final.direction for m in modules}
     agreed = len(dirs) == 1 and None not in dirs and judge.agree_iter is not None
     faults = [FaultRecord(f.spec()) for f in config.sensor_faults] + list(process_faults)
@@ -244,7 +245,8 @@ def observed_summary(config, obs, judge, engine: str, processes: ProcessReport |
         agreed=agreed, agreed_direction=next(iter(dirs)) if agreed else None,
         direction_iterations=int(round(judge.agree_iter)) if agreed else None,
         phase_t_min=int(round(judge.phase_iter)) if judge.phase_iter is not None else None,
-        phase_error_ratio=judge.current_ratio(obs), phase_rule=config.phase_rule, processes=processes)
+        phase_error_ratio=judge.current_ratio(obs), phase_rule=config.phase_rule, direction_rule=config.direction,
+        processes=processes)
 
 
 def crawl_metrics(centroids, direction: int | None, cycles: int, warmup: int, body) -> dict:

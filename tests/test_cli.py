@@ -57,6 +57,16 @@ def test_consensus_batch_writes_summary(tmp_path, mode):
     assert report.ok, report.problems
 
 
+@pytest.mark.parametrize("rule", ["paper", "adaptive"])
+def test_the_summary_names_the_rules_and_a_cleared_sensor_is_not_faulty(tmp_path, rule):
+    r = run("consensus", "--shape", "L", "--direction", rule, "--fault", "sensor:1:nan", "--fault", "sensor:1:clear",
+            "--fault", "sensor:2:nan", "--out", tmp_path)
+    assert r.exit_code == 0, r.output
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert s["direction_rule"] == rule and s["phase_rule"] == "paper"
+    assert [m["id"] for m in s["modules"] if m["faulty"]] == [2]
+
+
 def test_consensus_is_reproducible(tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
     for d in (a, b):

@@ -397,15 +397,14 @@ def run_batch(config) -> Summary:
                for i in range(shape.n)]
     final = [Snapshot(int(dres.state.direction[i]) or None, float(dres.state.confidence[i]),
                       float(pres.phase[i])) for i in range(shape.n)]
-    faulty = {f.module for f in config.sensor_faults if f.kind != "clear"}
     return Summary(
         engine="batch", mode=config.mode, shape=shape.name, seed=config.seed,
         alpha=config.effective_alpha, light=config.light.describe(),
         outlier_margin=config.params.outlier_margin,
         faults=[FaultRecord(f.spec()) for f in config.faults],
-        modules=module_records(shape, faulty, initial, final), agreed=agreed,
+        modules=module_records(shape, config.faulty_modules, initial, final), agreed=agreed,
         agreed_direction=int(dres.state.direction[0]) if agreed else None,
         direction_iterations=int(dres.iterations[0]) if agreed else None,
         phase_t_min=int(pres.t_min[0]) if pres.t_min[0] >= 0 else None,
         phase_error_ratio=float(pres.eps[0] / pres.eps0[0]) if pres.eps0[0] > 0 else 0.0,
-        phase_rule=config.phase_rule)
+        phase_rule=config.phase_rule, direction_rule=config.direction)
