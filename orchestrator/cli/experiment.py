@@ -13,7 +13,7 @@ from orchestrator.cli.common import (
     DIRECTION_HELP, PHASE_RULE_HELP, Direction, Engine, PhaseRule, MarginOpt, Mode, OutOpt, QuickOpt, SeedOpt, bad_input, check_out, config_errors, finite, on_command_line, out_dir, refuse_given,
     progress_bar, say, tracked,
 )
-from orchestrator.config import ConfigError, shape_of
+from orchestrator.config import shape_of
 from orchestrator.experiments.presets import (
     PRESETS, Aggregation, DirectionScaling, Gathering, PhaseScaling, PhaseSchemes, Phototaxis, Reliability, Shapes,
     run_experiment,
@@ -24,18 +24,11 @@ experiment_app = typer.Typer(no_args_is_help=True, rich_markup_mode=None,
 
 
 def _run(config, out: Path) -> dict:
-    """Run ``config`` into OUT under a progress bar; print what it found. Bad input found
-    once the experiment has drawn its robots (one too large for this machine) exits 2, and
-    an OUT made for it is removed again."""
-    made = not out.exists()
-    out_dir(out)
-    try:
-        with progress_bar() as progress:
-            results = run_experiment(config, out, tracked(progress))
-    except ConfigError as exc:
-        if made and not any(out.iterdir()):
-            out.rmdir()
-        raise bad_input(str(exc)) from None
+    """Run ``config`` into OUT under a progress bar; print what it found. Bad input (also
+    found once the experiment has drawn its robots) exits 2."""
+    check_out(out)
+    with config_errors(), progress_bar() as progress:
+        results = run_experiment(config, out, tracked(progress))
     for line in config.report(results):
         say.print(line)
     say.print(f"wrote {out / 'results.json'} and {out / config.picture}")
@@ -161,12 +154,7 @@ def reliability(out: OutOpt, quick: Annotated[bool, typer.Option(help="square-3 
     """Faults on real module processes: stuck/NaN sensors, SIGKILL, SIGSTOP, restart, loss, delay."""
     if shape is not None:
         with config_errors():
-            s = shape_of(shape)
-        if not s.name.startswith("square-"):
-            raise bad_input(f"--shape {shape}: the scenarios pick modules of a square (square-N)")
-        if s.n < 9:
-            raise bad_input(f"--shape {shape}: the scenarios need square-3 or larger (an inner module, "
-                            "and three to cut a corner off)")
+            shape_of(shape)  # a shape file's errors with line and column; the rest in the experiment
     res = _run(Reliability(quick, shape, seed), out)
     if not res["all_pass"]:
         raise typer.Exit(1)

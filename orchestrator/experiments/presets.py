@@ -9,13 +9,15 @@ A config knows how to run itself (``run(out, progress)`` → the results dict wr
 from __future__ import annotations
 
 import importlib
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Callable, ClassVar
 
 from module_node.core import DirectionParams
 from module_node.core.direction import DEFAULT_OUTLIER_MARGIN
 from module_node.protocol import ProtocolConfig
+from orchestrator.config import ConfigError
 from orchestrator.experiments.common import line_label, r2_text
 from orchestrator.experiments.direction_scaling import OUTLIER_SHARE
 from orchestrator.output import write_json
@@ -291,10 +293,70 @@ PRESETS: dict[str, Preset] = {p.full.name: p for p in (
 )}
 
 
+#: The options that take one of a few words.
+CHOICES = {"engine": ("batch", "processes"), "mode": ("sync", "async"), "direction": ("paper", "adaptive"),
+           "phase_rule": ("paper", "accelerated")}
+#: Number options with bounds other than "positive": (lowest, highest), None for none.
+BOUNDS = {"seed": (0, None), "loss": (0.0, 0.9), "outlier_share": (0.0, 1.0), "max_modules": (2, None)}
+
+
+def checked(config):
+    """``config`` with every option checked against the type and range of its default (a
+    list given for a tuple becomes a tuple); ConfigError naming the option otherwise, so a
+    config built in Python is refused as the CLI's options are."""
+    changes = {}
+    for f in fields(config):
+        value, default = getattr(config, f.name), f.default
+        what = f"experiment {config.name}: {f.name}={value!r}"
+        if default is None and value is None:
+            continue
+        if isinstance(default, tuple):
+            if not isinstance(value, (tuple, list)) or not value:
+                raise ConfigError(f"{what}: expected a non-empty list")
+            kind = type(default[0])
+            if not all(isinstance(v, kind) or (kind is float and isinstance(v, int) and not isinstance(v, bool))
+                       for v in value):
+                raise ConfigError(f"{what}: expected a list of {kind.__name__}")
+            if kind is float and not all(math.isfinite(v) and v > 0 for v in value):
+                raise ConfigError(f"{what}: expected positive finite numbers")
+            changes[f.name] = tuple(value)
+        elif isinstance(default, bool):
+            if not isinstance(value, bool):
+                raise ConfigError(f"{what}: expected True or False")
+        elif f.name in CHOICES:
+            if value not in CHOICES[f.name]:
+                raise ConfigError(f"{what}: expected one of {', '.join(CHOICES[f.name])}")
+        elif isinstance(default, (int, float)) or f.name in BOUNDS:
+            integer = isinstance(default, int) or f.name == "max_modules"
+            lo, hi = BOUNDS.get(f.name, (1 if integer else 0.0, None))
+            strict = f.name not in BOUNDS and not integer  # a plain number must be > 0
+            ok = (not isinstance(value, bool) and isinstance(value, int if integer else (int, float))
+                  and math.isfinite(value) and (value > lo if strict else value >= lo) and (hi is None or value <= hi))
+            if not ok:
+                limits = f"> {lo:g}" if strict else (f"≥ {lo}" if hi is None else f"in [{lo}, {hi}]")
+                raise ConfigError(f"{what}: expected {'a whole number' if integer else 'a number'} {limits}")
+        elif isinstance(default, str) or default is None:
+            if not isinstance(value, str):
+                raise ConfigError(f"{what}: expected a name")
+    return replace(config, **changes)
+
+
 def run_experiment(config, out: Path, progress: Progress | None = None) -> dict:
-    """Run an experiment config into ``out``: results.json and its figure; returns the results."""
-    out.mkdir(parents=True, exist_ok=True)
-    results = config.run(out, progress)
+    """Run an experiment config into ``out``: results.json and its figure; returns the results.
+    Bad input (ConfigError, naming the option) found before the experiment starts, or once
+    it has drawn its robots (one too large for this machine), leaves no ``out`` it made."""
+    config = checked(config)
+    made = not out.exists()
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"--out {out}: cannot create it ({exc.strerror})") from None
+    try:
+        results = config.run(out, progress)
+    except ConfigError:
+        if made and not any(out.iterdir()):
+            out.rmdir()
+        raise
     write_json(out / "results.json", results)
     config.plot(results, out / config.picture)
     return results

@@ -135,12 +135,17 @@ def judge(sc: Scenario, summary: dict, shape: Shape, leftover: list[int]) -> dic
 
 def run(shape_name: str | None, quick: bool, out: Path, seed: int = 0,
         progress: Callable[[str, int, int], None] | None = None) -> dict:
-    from orchestrator.config import ConsensusConfig, check_processes_fit
+    from orchestrator.config import ConfigError, ConsensusConfig, check_processes_fit
     from orchestrator.supervision.launch import module_processes
     from orchestrator.config import ProcessOptions
     from orchestrator.engines.processes import run_processes
 
     shape = resolve_shape(shape_name or ("square-3" if quick else "square-6"))
+    if not shape.name.startswith("square-"):
+        raise ConfigError(f"--shape {shape_name}: the scenarios pick modules of a square (square-N)")
+    if shape.n < 9:
+        raise ConfigError(f"--shape {shape_name}: the scenarios need square-3 or larger (an inner module, "
+                          "and three to cut a corner off)")
     check_processes_fit(shape.n, option="--shape", advice="give a smaller square")
     light = unique_winner_light(shape)
     todo = scenarios(shape, quick)
