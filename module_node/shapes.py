@@ -266,7 +266,8 @@ def resolve_shape(spec: str, parts: bool = False) -> Shape:
     if m:
         kind, num, seed = m.group(1), int(m.group(2)), m.group(3)
         if num < 1:
-            raise ShapeError(f"{kind}-N needs N ≥ 1", spec)
+            n = "K" if kind == "square" else "N"
+            raise ShapeError(f"{kind}-{n} needs {n} ≥ 1", spec)
         if seed is not None and kind != "random":
             raise ShapeError(f"only random-N takes a :SEED, got {spec!r}", spec)
         if kind == "square":

@@ -301,11 +301,11 @@ def run_config(consensus: ConsensusConfig, cycles: int = 10, warmup: int = 1,
             raise ConfigError(f"--light-path: {exc}") from None
     try:
         body = load_params(params)
-        if friction is not None and not (math.isfinite(friction) and friction > 0):
-            raise ValueError(f"friction must be > 0, got {friction}")
-        body = body.with_friction(friction)
     except ValueError as exc:
-        raise ConfigError(f"--params/--friction: {exc}") from None
+        raise ConfigError(f"--params: {exc}") from None
+    if friction is not None and not (math.isfinite(friction) and friction > 0):
+        raise ConfigError(f"--friction: must be a number > 0, got {friction}")
+    body = body.with_friction(friction)
     if phases not in PHASE_SCHEMES:
         raise ConfigError(f"--phases: expected one of {', '.join(PHASE_SCHEMES)}, got {phases!r}")
     if cycles < 1 or warmup < 0:

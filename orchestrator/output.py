@@ -38,3 +38,8 @@ def save_figure(fig, path: Path) -> None:
     tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
     fig.savefig(tmp, dpi=120, bbox_inches="tight")
     os.replace(tmp, path)
+
+
+def modules(n: int) -> str:
+    """"1 module", "5 modules": what the commands print of a count."""
+    return f"{n} module{'' if n == 1 else 's'}"

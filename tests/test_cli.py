@@ -23,9 +23,19 @@ def test_help_lists_commands():
         assert cmd in r.output
 
 
+def test_experiment_help_gives_each_command_its_first_sentence():
+    r = runner.invoke(app, ["experiment", "--help"], terminal_width=300)
+    assert r.exit_code == 0
+    assert "Fig. 10: iterations to agree on a direction against graph diameter, sync and async." in r.output
+    assert "Fig. 7B / 9: 1-4 modules along" in r.output
+
+
 def test_shapes_lists_and_draws():
     r = run("shapes")
     assert r.exit_code == 0 and "fig4" in r.output and "random-N" in r.output
+    assert "(1 module, diameter 0)" in r.output
+    r = run("shapes", "nosuch")
+    assert r.exit_code == 2 and "amorph shapes nosuch: no built-in shape" in r.output
     r = run("shapes", "L")
     assert r.exit_code == 0 and "5 modules" in r.output
     assert r.output.splitlines()[-1].split() == ["2", "3", "4"]
@@ -87,6 +97,8 @@ def test_consensus_is_reproducible(tmp_path):
     (["--shape", "L", "--outlier-margin", "0"], "--outlier-margin"),
     (["--shape", "L", "--seed", "-1"], "--seed"),
     (["--shape", "L", "--spawn", "0-3"], "--spawn needs --engine processes"),
+    (["--shape", "square-0"], "square-K needs K ≥ 1"),
+    (["--shape", "L", "--engine", "processes", "--spawn", "3-2"], "3-2 runs backwards"),
     (["--shape", "L", "--loss", "0.3"], "--loss needs --engine processes"),
     (["--shape", "L", "--period", "0.02"], "--period needs --engine processes"),
 ])

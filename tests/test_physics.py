@@ -214,7 +214,8 @@ def test_same_seed_same_trajectory_in_lockstep(tmp_path):
 
 
 @pytest.mark.parametrize("args, what", [
-    (["--friction", "-1"], "--params/--friction"),
+    (["--friction", "-1"], "--friction: must be a number > 0"),
+    (["--params", "nosuch.json"], "--params: nosuch.json: cannot read JSON"),
     (["--cycles", "0"], "--cycles"),
     (["--phases", "wild"], "wild"),
     (["--shape", "nosuch"], "--shape"),

@@ -154,6 +154,8 @@ def parse_ids(text: str | None, n: int, option: str = "--spawn") -> frozenset[in
             a, b = int(lo), int(hi or lo)
         except ValueError:
             raise bad_input(f"{option} {text!r}: expected ids like 0-7,9") from None
+        if a > b:
+            raise bad_input(f"{option} {text!r}: {part} runs backwards (give LOW-HIGH)")
         if not 0 <= a <= b < n:
             raise bad_input(f"{option} {text!r}: ids must lie in 0..{n - 1}")
         ids.update(range(a, b + 1))

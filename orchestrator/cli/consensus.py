@@ -12,6 +12,7 @@ from orchestrator.cli.common import (
     OutOpt, PhaseRule, SecureOpt, SeedOpt, ShapeOpt, ZConfOpt, bad_input, check_robot_id, check_secure, config_errors,
     endpoints, err, out_dir, parse_ids, refuse_given, run_errors, say, zenoh_config_file,
 )
+from orchestrator.output import modules
 
 
 TIMEOUT_S = 120.0  # processes: the default --timeout
@@ -78,7 +79,7 @@ def consensus(
     verdict = (f"agreed on {summary.agreed_direction} after {summary.direction_iterations} iterations"
                if summary.agreed else "no agreement")
     t = summary.phase_t_min
-    say.print(f"{config.shape.name}: {config.shape.n} modules, {verdict}; phase t_min = "
+    say.print(f"{config.shape.name}: {modules(config.shape.n)}, {verdict}; phase t_min = "
               f"{t if t is not None else 'not reached'}; wrote {out / 'summary.json'}")
 
 

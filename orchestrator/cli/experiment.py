@@ -23,6 +23,15 @@ experiment_app = typer.Typer(no_args_is_help=True, rich_markup_mode=None,
                              help="The paper's figures as seeded experiments.")
 
 
+def command(name: str):
+    """Register an experiment command; its line in `amorph experiment --help` is its
+    docstring's first sentence (click would cut "Fig. 10: …" at "Fig.")."""
+    def register(fn):
+        first = " ".join(fn.__doc__.strip().split("\n\n")[0].split())
+        return experiment_app.command(name, short_help=first)(fn)
+    return register
+
+
 def _run(config, out: Path) -> dict:
     """Run ``config`` into OUT under a progress bar; print what it found. Bad input (also
     found once the experiment has drawn its robots) exits 2."""
@@ -61,7 +70,7 @@ FrictionOpt = Annotated[float, typer.Option(min=0.01, callback=finite, help="Gro
 D = DirectionScaling()
 
 
-@experiment_app.command("direction-scaling")
+@command("direction-scaling")
 def direction_scaling(
     out: OutOpt,
     trials: Annotated[int, typer.Option(min=1, max=1_000_000, help="Random robots per mode.")] = D.trials,
@@ -85,7 +94,7 @@ def direction_scaling(
                           outlier_share), out)
 
 
-@experiment_app.command("phase-scaling")
+@command("phase-scaling")
 def phase_scaling(
     out: OutOpt,
     inits: Annotated[int, typer.Option(min=1, max=100_000, help="Initialisations per size and connectivity.")] = PhaseScaling.inits,
@@ -99,7 +108,7 @@ def phase_scaling(
     _run(PhaseScaling(inits, seed, mode.value, max_modules, phase_rule.value, loss), out)
 
 
-@experiment_app.command("phase-schemes")
+@command("phase-schemes")
 def phase_schemes(
     out: OutOpt,
     shapes: Annotated[str, typer.Option(help="Comma-separated built-in names or shape files.")] = ",".join(PhaseSchemes.shapes),
@@ -111,14 +120,14 @@ def phase_schemes(
     _run(PhaseSchemes(_shape_list(shapes), cycles, seeds, friction), out)
 
 
-@experiment_app.command("shapes")
+@command("shapes")
 def shapes(out: OutOpt, cycles: CyclesOpt = Shapes.cycles, seeds: SeedsOpt = Shapes.seeds,
            friction: FrictionOpt = Shapes.friction):
     """Fig. 8B: shapes and travel directions with the mass at the front or at the back."""
     _run(Shapes(cycles, seeds, friction), out)
 
 
-@experiment_app.command("aggregation")
+@command("aggregation")
 def aggregation(out: OutOpt,
                 frictions: Annotated[str, typer.Option(help="Ground frictions, comma-separated.")] = ",".join(f"{m:g}" for m in Aggregation.frictions),
                 cycles: CyclesOpt = Aggregation.cycles, seeds: SeedsOpt = Aggregation.seeds):
@@ -126,7 +135,7 @@ def aggregation(out: OutOpt,
     _run(Aggregation(_floats(frictions, "--frictions"), cycles, seeds), out)
 
 
-@experiment_app.command("gathering")
+@command("gathering")
 def gathering(ctx: typer.Context, out: OutOpt,
               layouts: Annotated[str, typer.Option(help=f"Comma-separated, of: {', '.join(Gathering.layouts)}.")] = ",".join(Gathering.layouts),
               seeds: SeedsOpt = Gathering.seeds,
@@ -147,7 +156,7 @@ def gathering(ctx: typer.Context, out: OutOpt,
     _run(Gathering(names, seeds, split), out)
 
 
-@experiment_app.command("reliability")
+@command("reliability")
 def reliability(out: OutOpt, quick: Annotated[bool, typer.Option(help="square-3 and seven scenarios (the test suite runs it).")] = False,
                 shape: Annotated[Optional[str], typer.Option("--shape", "-s", help="A square shape (default square-6; square-3 with --quick).")] = None,
                 seed: SeedOpt = Reliability.seed):
@@ -171,7 +180,7 @@ def _choices(text: str, option: str, allowed: tuple[str, ...]) -> tuple[str, ...
 P = Phototaxis()
 
 
-@experiment_app.command("phototaxis")
+@command("phototaxis")
 def phototaxis(
     ctx: typer.Context,
     out: OutOpt,
@@ -197,7 +206,7 @@ def phototaxis(
     _run(config, out)
 
 
-@experiment_app.command("all")
+@command("all")
 def all_(out: OutOpt, quick: QuickOpt = False):
     """Every experiment, each into its own folder under OUT."""
     for name in PRESETS:  # every folder checked before the first experiment runs

@@ -8,6 +8,7 @@ from typing import Annotated
 import typer
 
 from module_node.faults import FaultSpecError, parse_fault
+from orchestrator.output import modules
 from orchestrator.cli.common import (
     ConnectOpt, bad_input, check_robot_id, check_secure, endpoints, err, parse_ids, say,
 )
@@ -83,7 +84,7 @@ def inject(
         missing = sorted({f.module for f in specs} - set(present))
         if missing:
             raise bad_input(f"robot {robot} has no running module {missing} "
-                            f"(answering: {len(present)} modules)")
+                            f"(answering: {modules(len(present))})")
         for f in specs:
             put_reliably(session, keys.fault(f.module), FaultMsg(f.module, f.spec()).to_wire())
     for f in specs:
@@ -113,4 +114,4 @@ def launch(
     except LaunchFailed as exc:
         err.print(f"[bold red]error:[/] {exc}")
         raise typer.Exit(2) from None
-    say.print(f"{n} modules of robot {robot} ran here and stopped")
+    say.print(f"{modules(n)} of robot {robot} ran here and stopped")

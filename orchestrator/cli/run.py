@@ -8,6 +8,7 @@ from typing import Annotated, Optional
 
 import typer
 
+from orchestrator.output import modules
 from orchestrator.config import DEFAULT_ARRIVE_AT, RUN_TIMEOUT_S
 from orchestrator.cli.common import (
     DEFAULT_MARGIN, DIRECTION_HELP, LIGHT_HELP, PHASE_RULE_HELP, AlphaOpt, Direction, EndpointsOpt, FaultOpt, MarginOpt, Mode, OutOpt, PhaseRule, RobotOpt,
@@ -102,7 +103,7 @@ def run(
 
         summary = api.run(rc, out, engine.value, opts, on_progress, pictures=pictures)
     c = summary.crawl
-    say.print(f"{cc.shape.name}: {cc.shape.n} modules, direction {c.travel_direction}, "
+    say.print(f"{cc.shape.name}: {modules(cc.shape.n)}, direction {c.travel_direction}, "
               f"{c.speed_pct_body_per_cycle:.1f} % body length per cycle "
               f"(efficiency {c.efficiency:.2f}, drift {c.lateral_drift_m * 100:.1f} cm), "
               f"real-time factor {c.real_time_factor:.2f}; wrote {out}/summary.json"

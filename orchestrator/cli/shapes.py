@@ -7,6 +7,7 @@ import typer
 
 from module_node.shapes import builtin_catalogue, resolve_shape
 from orchestrator.cli.common import config_errors, say
+from orchestrator.output import modules
 from orchestrator.config import shape_of
 
 
@@ -20,12 +21,12 @@ def shapes(
                 say.print(f"  {key:<18} {desc}")
                 continue
             s = resolve_shape(key)
-            say.print(f"  {key:<18} {desc} ({s.n} modules, diameter {s.diameter})")
+            say.print(f"  {key:<18} {desc} ({modules(s.n)}, diameter {s.diameter})")
         say.print("Draw one with `amorph shapes NAME`; a shape file is a text grid: '#' a module, '.' empty.")
         return
     with config_errors():
-        s = shape_of(name)
-    say.print(f"{s.name}: {s.n} modules, diameter {s.diameter}, max degree {s.max_degree} (north up)")
+        s = shape_of(name, option="amorph shapes")
+    say.print(f"{s.name}: {modules(s.n)}, diameter {s.diameter}, max degree {s.max_degree} (north up)")
     index = {rc: i for i, rc in enumerate(s.cells)}
     rows = max(r for r, _ in s.cells) + 1
     cols = max(c for _, c in s.cells) + 1

@@ -199,8 +199,9 @@ class Reliability(Experiment):
         lines = []
         for name, r in results["scenarios"].items():
             det = f", detected in ≤ {r['detect_max_s'] * 1000:.0f} ms" if r["detect_max_s"] is not None else ""
+            ratio = "—" if r["phase_error_ratio"] is None else f"{r['phase_error_ratio']:.3g}"
             lines.append(f"{name:>22}: {'pass' if r['pass'] else 'FAIL'} — {r['status']}, components "
-                         f"{r['component_directions']}, ε ratio {r['phase_error_ratio']}{det}")
+                         f"{r['component_directions']}, ε ratio {ratio}{det}")
         return lines
 
 
@@ -264,7 +265,8 @@ class Gathering(Experiment):
             speed = r.get("speed_vs_one_module")
             rested = ", ".join("—" if t is None else f"{t:g}" for t in r["rested_s"])
             lines.append(f"{r['layout']:>12} s{r['seed']}: {'ok' if r['ok'] else 'FAIL'} — rested at {rested} s, "
-                         f"{r['latches']} latches at {r['merge_t']} s, {r['parts_at_end']} robot(s) at the end, "
+                         f"{r['latches']} latches, merged at {', '.join(f'{t:g}' for t in r['merge_t']) or '—'} s, "
+                         f"{r['parts_at_end']} robot(s) at the end, "
                          "rounds to ε < 5 % "
                          f"{r['rounds_to_coordinate']}, offset error ≤ {r['offset_error_rad_max']}, speed "
                          + ("—" if speed is None else f"{speed:.2f}× one module's"))
