@@ -204,19 +204,26 @@ def terminate_as_interrupt() -> None:
 
 
 @contextlib.contextmanager
-def run_errors():
+def run_errors(made: Path | None = None):
     """How a run that started ends badly: 1 if it failed, 2 if zenoh refused, 130 on Ctrl-C,
-    143 on SIGTERM. Every child process is already stopped when these reach here."""
+    143 on SIGTERM. Every child process is already stopped when these reach here. ``made``:
+    the OUT this command created, removed again on exit 2 if nothing was written to it."""
     from orchestrator.supervision.host import RunFailed
+
+    def drop_made():
+        if made is not None and made.is_dir() and not any(made.iterdir()):
+            made.rmdir()
 
     try:
         yield
     except ConfigError as exc:  # found before anything started
+        drop_made()
         raise bad_input(str(exc)) from None
     except RunFailed as exc:
         err.print(f"[bold red]run failed:[/] {escape(str(exc))}")
         raise typer.Exit(1) from None
     except ConnectionError as exc:
+        drop_made()
         err.print(f"[bold red]error:[/] {escape(str(exc))}")
         raise typer.Exit(2) from None
     except Terminated:

@@ -73,8 +73,9 @@ def consensus(
                                   link=LinkFaults(loss, delay / 1000.0, reorder), secure=secure)
         with config_errors():
             api.check_processes_fit(opts.local_modules(config.shape.n))
+        made = None if out.exists() else out
         out_dir(out)
-        with run_errors():
+        with run_errors(made):
             summary = _with_live_view(config, opts, out, err.is_terminal if live is None else live)
     verdict = (f"agreed on {summary.agreed_direction} after {summary.direction_iterations} iterations"
                if summary.agreed else "no agreement")

@@ -89,8 +89,9 @@ def run(
         with config_errors():
             api.check_processes_fit(opts.local_modules(cc.shape.n))
             api.check_physics_cpu(physics_cpu)
+    made = None if out.exists() else out
     out_dir(out)
-    with run_errors(), progress_bar() as progress:
+    with run_errors(made), progress_bar() as progress:
         task = progress.add_task("crawling", total=rc.ticks)
 
         def on_progress(st, obs, judge):
