@@ -39,7 +39,7 @@ def consensus(
     connect: ConnectOpt = None,
     zenoh_config: ZConfOpt = None,
     spawn: Annotated[Optional[str], typer.Option(help="processes: module ids to start here, e.g. 0-7 (others are started by `amorph launch` elsewhere).")] = None,
-    live: Annotated[Optional[bool], typer.Option("--live/--no-live", help="processes: live terminal view (default when stderr is a terminal).")] = None,
+    live: Annotated[Optional[bool], typer.Option("--live/--no-live", help="processes: live terminal view (default when stderr is a terminal); the batch engine shows none and accepts either.")] = None,
     loss: Annotated[float, typer.Option(min=0.0, max=0.99, help="processes: each module loses this share of the neighbour states it receives.")] = 0.0,
     delay: Annotated[float, typer.Option(min=0.0, max=10_000.0, help="processes: each module receives its neighbours' states this many ms late.")] = 0.0,
     reorder: Annotated[float, typer.Option(min=0.0, max=0.99, help="processes: share of received states overtaken by the next.")] = 0.0,
