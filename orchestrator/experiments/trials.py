@@ -124,6 +124,25 @@ def body_fingerprint() -> str:
     return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:8]
 
 
+def _import_pybullet_quietly() -> None:
+    """A worker's first step: import PyBullet with its "pybullet build time" line (printed
+    by its C code, once per worker, through the progress bar) silenced."""
+    import sys
+
+    sys.stdout.flush()
+    sys.stderr.flush()
+    saved = [os.dup(1), os.dup(2)]
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), 1)
+            os.dup2(null.fileno(), 2)
+            import pybullet  # noqa: F401
+    finally:
+        for fd, copy in zip((1, 2), saved):
+            os.dup2(copy, fd)
+            os.close(copy)
+
+
 def run_trials(trials: list, out: Path, run_one: Callable[[object], dict],
                progress: Callable[[str, int, int], None] | None = None, label: str = "trials",
                workers: int | None = None) -> dict:
@@ -146,7 +165,7 @@ def run_trials(trials: list, out: Path, run_one: Callable[[object], dict],
     if todo:
         workers = workers or max(1, min(len(todo), os.cpu_count() or 1))
         ctx = mp.get_context("spawn")  # a clean interpreter per worker (PyBullet, zenoh threads)
-        with ctx.Pool(workers) as pool:
+        with ctx.Pool(workers, initializer=_import_pybullet_quietly) as pool:
             for res in pool.imap_unordered(run_one, todo):
                 keep(tdir / f"{res['key']}.json", res, stamps[res["key"]])
                 results[res["key"]] = res
