@@ -22,6 +22,7 @@ from orchestrator.config import (  # noqa: F401  (the API's configs, re-exported
     consensus_config, run_config,
 )
 from orchestrator.experiments.presets import PRESETS, run_experiment
+from orchestrator.output import previous_run_kept
 from orchestrator.summary import Summary
 
 ENGINES = {"consensus": ("batch", "processes"), "run": ("processes", "inprocess")}
@@ -50,7 +51,8 @@ def consensus(config: ConsensusConfig, engine: str = "batch", out: Path | None =
 
         options = options or ProcessOptions()
         check_processes_fit(options.local_modules(config.shape.n))
-        return run_processes(config, options, Path(out), on_tick=on_tick)
+        with previous_run_kept(Path(out), RUN_FILES):
+            return run_processes(config, options, Path(out), on_tick=on_tick)
     raise ConfigError(f"--engine: expected one of {ENGINES['consensus']}, got {engine!r}")
 
 
@@ -61,24 +63,26 @@ def run(config: RunConfig, out: Path, engine: str = "processes", options: Proces
     process; sync only, no process faults). Writes summary.json, trajectory.csv, frames.npz
     and sim.json into ``out`` (and run.gif, final.png with ``pictures``)."""
     out = Path(out)
+    if engine not in ENGINES["run"]:
+        raise ConfigError(f"--engine: expected one of {ENGINES['run']}, got {engine!r}")
     if engine == "processes":
-        from orchestrator.engines.physics import run_robot
-
         options = options or ProcessOptions(timeout=RUN_TIMEOUT_S)
         check_processes_fit(options.local_modules(config.consensus.shape.n))
         check_physics_cpu(options.physics_cpu, "physics_cpu")
-        summary = run_robot(config, options, out, on_progress)
-    elif engine == "inprocess":
-        from orchestrator.engines.inprocess import run_in_process
+    # An earlier run in OUT stays whole until this one has written all of its data; its
+    # pictures go with it (they would mislead beside this run's data).
+    with previous_run_kept(out, RUN_FILES + PICTURES):
+        if engine == "processes":
+            from orchestrator.engines.physics import run_robot
 
-        try:
-            summary = run_in_process(config, out, on_progress)
-        except ValueError as exc:
-            raise ConfigError(f"--engine inprocess: {exc}") from None
-    else:
-        raise ConfigError(f"--engine: expected one of {ENGINES['run']}, got {engine!r}")
-    for name in PICTURES:  # an earlier run's, beside this run's data now: they would mislead
-        (out / name).unlink(missing_ok=True)
+            summary = run_robot(config, options, out, on_progress)
+        else:
+            from orchestrator.engines.inprocess import run_in_process
+
+            try:
+                summary = run_in_process(config, out, on_progress)
+            except ValueError as exc:
+                raise ConfigError(f"--engine inprocess: {exc}") from None
     if pictures:
         draw(config, out)
     return summary
@@ -86,6 +90,8 @@ def run(config: RunConfig, out: Path, engine: str = "processes", options: Proces
 
 #: The pictures of a run: the GIF, and its last frame.
 PICTURES = ("run.gif", "final.png")
+#: What a run writes into OUT besides its pictures (and a consensus over processes, a part of it).
+RUN_FILES = ("summary.json", "trajectory.csv", "frames.npz", "sim.json", "run.json", "shape.txt", "logs")
 
 
 def draw(config: RunConfig, out: Path) -> None:

@@ -2,8 +2,10 @@
 into place), so a crash or Ctrl-C never leaves half a file where a result belongs."""
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import shutil
 import tempfile
 from pathlib import Path
 
@@ -21,6 +23,51 @@ def write_json(path: Path, data) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+#: Where an earlier run's files wait in OUT while a new run writes there.
+PREVIOUS = ".previous-run"
+
+
+def _remove(path: Path) -> None:
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path)
+    else:
+        path.unlink(missing_ok=True)
+
+
+@contextlib.contextmanager
+def previous_run_kept(out: Path, names: tuple[str, ...]):
+    """A new run writing ``names`` (files or folders) into ``out``: an earlier run's are set
+    aside in ``out/.previous-run`` meanwhile, put back if the new run fails or is
+    interrupted, and dropped once it is done; anything else in ``out`` is left alone. A
+    ``.previous-run`` found at the start (the last run was killed outright) is put back
+    first, so ``out`` holds the last run that finished."""
+    out = Path(out)
+    keep = out / PREVIOUS
+
+    def put_back():
+        for name in names:
+            if (keep / name).exists():
+                _remove(out / name)
+                (keep / name).rename(out / name)
+        shutil.rmtree(keep, ignore_errors=True)
+
+    if keep.exists():
+        put_back()
+    present = [n for n in names if (out / n).exists()]
+    if present:
+        keep.mkdir(parents=True)
+        for name in present:
+            (out / name).rename(keep / name)
+    try:
+        yield out
+    except BaseException:
+        for name in names:
+            _remove(out / name)
+        put_back()
+        raise
+    shutil.rmtree(keep, ignore_errors=True)
 
 
 def pyplot():

@@ -350,6 +350,11 @@ def test_a_run_ended_by_a_signal_leaves_no_process(tmp_path, signum):
     from tests.helpers import start_amorph, wait_for
 
     robot = "k" + uuid.uuid4().hex[:10]
+    earlier = {"summary.json": "{}", "trajectory.csv": "t\n", "run.gif": "GIF", "logs/module-0.log": "log",
+               "notes.txt": "the user's own"}  # an earlier run's results in the same --out
+    for name, text in earlier.items():
+        (tmp_path / name).parent.mkdir(exist_ok=True)
+        (tmp_path / name).write_text(text)
     p = start_amorph("run", "--shape", "square-2", "--cycles", 50, "--warmup", 0, "--no-pictures",
                      "--robot", robot, "--out", tmp_path)
     try:
@@ -366,8 +371,13 @@ def test_a_run_ended_by_a_signal_leaves_no_process(tmp_path, signum):
             p.kill()
     if signum == signal.SIGTERM:
         assert p.returncode == 143 and "terminated: every process was stopped" in err, err
+        kept = tmp_path  # the earlier run is back, whole, and nothing of the stopped one
+        assert not (tmp_path / "frames.npz").exists() and not (tmp_path / ".previous-run").exists()
     else:
         assert p.returncode == -signal.SIGKILL
+        kept = tmp_path / ".previous-run"  # put back when the next run into this --out starts
+    assert (tmp_path / "notes.txt").read_text() == earlier.pop("notes.txt")
+    assert {name: (kept / name).read_text() for name in earlier} == earlier
     wait_for(lambda: not module_processes(robot) and not processes_of(robot, "sim_bridge"), 30,
              "no module process and no physics process left")
 

@@ -91,3 +91,44 @@ def test_a_run_that_succeeds_replaces_what_was_in_its_folder(tmp_path):
         (run_dir / "summary.json").write_text("the new run")
     assert [p.name for p in run_dir.iterdir()] == ["summary.json"]
     assert [p.name for p in tmp_path.iterdir()] == ["R0"]
+
+
+
+def _files(root: Path) -> dict[str, str]:
+    return {str(f.relative_to(root)): f.read_text() for f in sorted(root.rglob("*")) if f.is_file()}
+
+
+def test_an_interrupted_run_leaves_the_earlier_run_in_out_whole(tmp_path):
+    """orchestrator.output.previous_run_kept, as `amorph run` and `consensus` use it."""
+    from orchestrator.output import previous_run_kept
+
+    out = tmp_path
+    (out / "logs").mkdir()
+    earlier = {"summary.json": "earlier", "logs/module-0.log": "earlier log", "notes.txt": "not a run's"}
+    for name, text in earlier.items():
+        (out / name).write_text(text)
+    with pytest.raises(KeyboardInterrupt):
+        with previous_run_kept(out, ("summary.json", "trajectory.csv", "logs")):
+            assert _files(out) == {"notes.txt": "not a run's", ".previous-run/summary.json": "earlier",
+                                   ".previous-run/logs/module-0.log": "earlier log"}
+            (out / "logs").mkdir()
+            (out / "logs" / "bridge.log").write_text("new")
+            (out / "trajectory.csv").write_text("half")
+            raise KeyboardInterrupt
+    assert _files(out) == earlier
+    with previous_run_kept(out, ("summary.json", "trajectory.csv", "logs")):
+        (out / "summary.json").write_text("new")
+    assert _files(out) == {"summary.json": "new", "notes.txt": "not a run's"}
+
+
+def test_a_run_killed_outright_is_undone_when_the_next_starts(tmp_path):
+    from orchestrator.output import PREVIOUS, previous_run_kept
+
+    (tmp_path / PREVIOUS).mkdir()
+    (tmp_path / PREVIOUS / "summary.json").write_text("the last run that finished")
+    (tmp_path / "summary.json").write_text("half of a killed run's")
+    with pytest.raises(RuntimeError):
+        with previous_run_kept(tmp_path, ("summary.json",)):
+            assert _files(tmp_path) == {f"{PREVIOUS}/summary.json": "the last run that finished"}
+            raise RuntimeError("this one fails too")
+    assert _files(tmp_path) == {"summary.json": "the last run that finished"}
