@@ -192,3 +192,27 @@ def test_bad_endpoint_and_robot_id_exit_2(tmp_path):
     r = runner.invoke(app, ["consensus", "--engine", "processes", "--shape", "L", "--out",
                             str(tmp_path / "o"), "--zenoh-config", str(bad)])
     assert r.exit_code == 2 and "--zenoh-config" in r.output
+
+
+@pytest.mark.e2e
+def test_launch_refuses_modules_that_already_run(tmp_path):
+    """`amorph launch` of ids whose module processes are up (the orchestrator's own, or an
+    earlier launch's) exits 2 and starts nothing: two processes would speak as one module."""
+    robot = robot_id()
+    out = tmp_path / "run"
+    p = start_amorph("consensus", "--engine", "processes", "--shape", "square-3", "--robot", robot,
+                     "--spawn", "0-4", "--timeout", 60, "--no-live", "--out", out)
+    try:
+        run = wait_for(lambda: read_json(out / "run.json"), 60, "run.json")
+        wait_for(lambda: len(module_processes(robot)) == 5, 60, "the orchestrator's five modules")
+        r = amorph("launch", "--robot", robot, "--connect", run["endpoint"], "--ids", "3-6",
+                   "--logs", tmp_path / "b-logs", check=False)
+        assert r.returncode == 2 and "modules 3, 4 of robot" in r.stderr and "already run" in r.stderr, r.stderr
+        assert len(module_processes(robot)) == 5
+        r = amorph("launch", "--robot", robot, "--connect", run["endpoint"], "--ids", "7-5",
+                   "--logs", tmp_path / "b-logs", check=False)
+        assert r.returncode == 2 and "--ids '7-5'" in r.stderr, r.stderr
+    finally:
+        p.send_signal(signal.SIGINT)
+        p.communicate(timeout=60)
+    wait_for(lambda: not module_processes(robot), 30, "no module process left")
