@@ -321,6 +321,12 @@ def run_config(consensus: ConsensusConfig, cycles: int = 10, warmup: int = 1,
         evs = check_events([parse_event(e, consensus.shape) for e in events], consensus.shape)
     except EventSpecError as exc:
         raise ConfigError(f"--event: {exc}") from None
-    return RunConfig(consensus=consensus, cycles=cycles, warmup=warmup, phases=phases, body=body,
-                     params_file=params, gui=gui, arrive_at=arrive_at, events=evs,
-                     arrival=arrival)
+    rc = RunConfig(consensus=consensus, cycles=cycles, warmup=warmup, phases=phases, body=body,
+                   params_file=params, gui=gui, arrive_at=arrive_at, events=evs, arrival=arrival)
+    end = rc.ticks * body.tick  # sim seconds: a fault or event due later would never happen
+    for option, due in (("--fault", consensus.process_faults), ("--event", evs)):
+        for x in due:
+            if x.at > end:
+                raise ConfigError(f"{option} {x.spec()}: due at {x.at:g} s, after the run ends at "
+                                  f"{end:g} sim seconds (--warmup + --cycles gait cycles)")
+    return rc

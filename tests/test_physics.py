@@ -216,6 +216,8 @@ def test_same_seed_same_trajectory_in_lockstep(tmp_path):
 @pytest.mark.parametrize("args, what", [
     (["--friction", "-1"], "--friction: must be a number > 0"),
     (["--params", "nosuch.json"], "--params: nosuch.json: cannot read JSON"),
+    (["--shape", "line-3", "--fault", "kill:2@1000"], "--fault kill:2@1000: due at 1000 s, after the run ends"),
+    (["--shape", "line-3", "--event", "detach:0-1@1000"], "--event detach:0-1@1000: due at 1000 s"),
     (["--cycles", "0"], "--cycles"),
     (["--phases", "wild"], "wild"),
     (["--shape", "nosuch"], "--shape"),
