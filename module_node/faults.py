@@ -103,8 +103,8 @@ def parse_fault(text: str, n_modules: int | None = None) -> SensorFault | Proces
 
 def _check_id(text: str, module: int, n_modules: int | None) -> None:
     if module < 0 or (n_modules is not None and module >= n_modules):
-        bound = f"0..{n_modules - 1}" if n_modules else "≥ 0"
-        raise FaultSpecError(f"fault {text!r}: module id {module} is not in {bound}")
+        bound = f"is not in 0..{n_modules - 1}" if n_modules else "must be ≥ 0"
+        raise FaultSpecError(f"fault {text!r}: module id {module} {bound}")
 
 
 def _parse_process_fault(text: str, n_modules: int | None) -> ProcessFault:

@@ -88,7 +88,8 @@ class BodyParams:
                 continue
             v = getattr(self, f.name)
             vals = v if isinstance(v, tuple) else (v,)
-            if not all(isinstance(x, (int, float)) and math.isfinite(x) and x > 0 for x in vals):
+            if not all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and x > 0
+                       for x in vals):
                 raise ValueError(f"body parameter {f.name} must be positive and finite, got {v!r}")
         if self.max_extension >= self.side:
             raise ValueError("max_extension must be shorter than the link")

@@ -93,6 +93,7 @@ def test_consensus_is_reproducible(tmp_path):
     (["--shape", "L", "--light", "up"], "--light"),
     (["--shape", "L", "--fault", "sensor:7:nan"], "--fault"),
     (["--shape", "L", "--fault", "sensor:1:stuck:x"], "--fault"),
+    (["--shape", "L", "--fault", "sensor:-1:nan"], "module id -1 is not in 0..4"),
     (["--shape", "L", "--mode", "sometimes"], "sometimes"),
     (["--shape", "L", "--outlier-margin", "0"], "--outlier-margin"),
     (["--shape", "L", "--seed", "-1"], "--seed"),

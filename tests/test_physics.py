@@ -155,6 +155,9 @@ def test_params_file(tmp_path):
     f.write_text(json.dumps({"dt": -1}))
     with pytest.raises(ValueError, match="dt"):
         load_params(f)
+    f.write_text(json.dumps({"vmax": True}))  # JSON true is not the number 1
+    with pytest.raises(ValueError, match="vmax must be positive and finite, got True"):
+        load_params(f)
 
 
 # ---- amorph run: the bridge and module processes for real ----------------------------------
