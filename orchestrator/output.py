@@ -40,9 +40,9 @@ def _remove(path: Path) -> None:
 def previous_run_kept(out: Path, names: tuple[str, ...]):
     """A new run writing ``names`` (files or folders) into ``out``: an earlier run's are set
     aside in ``out/.previous-run`` meanwhile, put back if the new run fails or is
-    interrupted, and dropped once it is done; anything else in ``out`` is left alone. A
-    ``.previous-run`` found at the start (the last run was killed outright) is put back
-    first, so ``out`` holds the last run that finished."""
+    interrupted, and dropped once it is done; anything else in ``out`` is left alone. Any of
+    ``names`` found in ``.previous-run`` at the start (the last run was killed outright) is
+    put back first, so ``out`` holds the last run that finished."""
     out = Path(out)
     keep = out / PREVIOUS
 
@@ -51,13 +51,12 @@ def previous_run_kept(out: Path, names: tuple[str, ...]):
             if (keep / name).exists():
                 _remove(out / name)
                 (keep / name).rename(out / name)
-        shutil.rmtree(keep, ignore_errors=True)
+        remove_if_empty(keep)
 
-    if keep.exists():
-        put_back()
+    put_back()
     present = [n for n in names if (out / n).exists()]
     if present:
-        keep.mkdir(parents=True)
+        keep.mkdir(parents=True, exist_ok=True)
         for name in present:
             (out / name).rename(keep / name)
     try:
@@ -67,7 +66,25 @@ def previous_run_kept(out: Path, names: tuple[str, ...]):
             _remove(out / name)
         put_back()
         raise
-    shutil.rmtree(keep, ignore_errors=True)
+    for name in present:
+        _remove(keep / name)
+    remove_if_empty(keep)
+
+
+@contextlib.contextmanager
+def replacing(folder: Path):
+    """:func:`previous_run_kept` for a whole folder (an experiment's run of one trial): the
+    new run starts in no ``folder`` at all, and what was there comes back if it fails."""
+    folder = Path(folder)
+    with previous_run_kept(folder.parent, (folder.name,)):
+        yield folder
+
+
+def remove_if_empty(path: Path) -> None:
+    """Remove folder ``path`` if it exists and holds nothing (one a command made and then
+    wrote nothing to)."""
+    if path.is_dir() and not any(path.iterdir()):
+        path.rmdir()
 
 
 def pyplot():

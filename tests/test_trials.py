@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 
 from orchestrator.experiments import trials
+from orchestrator.output import replacing
 
 
 @dataclass(frozen=True)
@@ -72,7 +73,7 @@ def test_a_run_that_fails_gives_back_what_was_in_its_folder(tmp_path, failure):
     run_dir.mkdir(parents=True)
     (run_dir / "summary.json").write_text("the earlier run")
     with pytest.raises(type(failure)):
-        with trials.replacing(run_dir):
+        with replacing(run_dir):
             assert not run_dir.exists()  # the new run starts in an empty folder
             run_dir.mkdir()
             (run_dir / "half.log").write_text("half a run")
@@ -86,7 +87,7 @@ def test_a_run_that_succeeds_replaces_what_was_in_its_folder(tmp_path):
     run_dir = tmp_path / "R0"
     run_dir.mkdir()
     (run_dir / "old.log").write_text("another robot's log")
-    with trials.replacing(run_dir):
+    with replacing(run_dir):
         run_dir.mkdir()
         (run_dir / "summary.json").write_text("the new run")
     assert [p.name for p in run_dir.iterdir()] == ["summary.json"]
@@ -132,3 +133,19 @@ def test_a_run_killed_outright_is_undone_when_the_next_starts(tmp_path):
             assert _files(tmp_path) == {f"{PREVIOUS}/summary.json": "the last run that finished"}
             raise RuntimeError("this one fails too")
     assert _files(tmp_path) == {"summary.json": "the last run that finished"}
+
+
+def test_what_a_killed_trial_left_aside_waits_for_that_trial_only(tmp_path):
+    """Trials share their parent's .previous-run: one trial run puts back and drops only its own."""
+    from orchestrator.output import PREVIOUS
+
+    (tmp_path / PREVIOUS / "R3").mkdir(parents=True)
+    (tmp_path / PREVIOUS / "R3" / "summary.json").write_text("R3's last finished run")
+    with replacing(tmp_path / "R0") as r0:
+        r0.mkdir()
+        (r0 / "summary.json").write_text("R0")
+    assert _files(tmp_path) == {"R0/summary.json": "R0", f"{PREVIOUS}/R3/summary.json": "R3's last finished run"}
+    with pytest.raises(RuntimeError):
+        with replacing(tmp_path / "R3"):
+            raise RuntimeError("R3 fails again")
+    assert _files(tmp_path) == {"R0/summary.json": "R0", "R3/summary.json": "R3's last finished run"}

@@ -15,6 +15,7 @@ from rich.markup import escape
 
 from module_node.core.direction import DEFAULT_OUTLIER_MARGIN
 from orchestrator.config import ConfigError
+from orchestrator.output import remove_if_empty
 
 # No emoji codes (":ID:" would print as 🆔) and no highlighting: what is printed is what a
 # user copies.
@@ -211,8 +212,8 @@ def run_errors(made: Path | None = None):
     from orchestrator.supervision.host import RunFailed
 
     def drop_made():
-        if made is not None and made.is_dir() and not any(made.iterdir()):
-            made.rmdir()
+        if made is not None:
+            remove_if_empty(made)
 
     try:
         yield

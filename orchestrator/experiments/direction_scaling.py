@@ -107,7 +107,8 @@ def _process_rows(made: list[Trial], params, seed: int, out, period: float, prog
     already in ``out/trials``, made by the same code from the same robot, light and options,
     is not run again."""
     from module_node.faults import SensorFault
-    from orchestrator.experiments.trials import kept_or_made, replacing
+    from orchestrator.experiments.trials import kept_or_made
+    from orchestrator.output import replacing
     from orchestrator.config import ConsensusConfig
     from orchestrator.config import ProcessOptions
     from orchestrator.engines.processes import run_processes

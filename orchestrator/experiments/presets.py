@@ -20,7 +20,7 @@ from module_node.protocol import ProtocolConfig
 from orchestrator.config import ConfigError
 from orchestrator.experiments.common import line_label, r2_text
 from orchestrator.experiments.direction_scaling import OUTLIER_SHARE
-from orchestrator.output import write_json
+from orchestrator.output import remove_if_empty, write_json
 
 Progress = Callable[[str, int, int], None]
 
@@ -356,8 +356,8 @@ def run_experiment(config, out: Path, progress: Progress | None = None) -> dict:
     try:
         results = config.run(out, progress)
     except ConfigError:
-        if made and not any(out.iterdir()):
-            out.rmdir()
+        if made:
+            remove_if_empty(out)
         raise
     write_json(out / "results.json", results)
     config.plot(results, out / config.picture)

@@ -23,7 +23,8 @@ from module_node.faults import parse_fault
 from module_node.link import LinkFaults
 from module_node.shapes import Shape, resolve_shape
 from module_node.transport import DEFAULT_LEASE_MS
-from orchestrator.experiments.trials import kept_or_made, replacing
+from orchestrator.experiments.trials import kept_or_made
+from orchestrator.output import replacing
 from module_node.shapes import components
 
 PERIOD = 0.05  # a module's update period: one "tick" of link delay

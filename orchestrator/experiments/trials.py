@@ -7,14 +7,12 @@ from the same parameters (a shape file's contents included). Anything else (an e
 another seed, a shape file rewritten under the same name) runs again and replaces it."""
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import functools
 import hashlib
 import json
 import multiprocessing as mp
 import os
-import shutil
 from importlib import metadata
 from pathlib import Path
 from typing import Callable
@@ -93,25 +91,6 @@ def kept_or_made(path: Path, what, make: Callable[[], dict]) -> dict:
         result = make()
         keep(path, result, made_by)
     return result
-
-
-@contextlib.contextmanager
-def replacing(run_dir: Path):
-    """Room for a new run in ``run_dir``: what was there is set aside (another run's logs
-    must not stay beside the new one's), and comes back if the new run fails or is
-    interrupted; it is removed once the new run is done."""
-    old = run_dir.with_name(run_dir.name + ".replaced")
-    shutil.rmtree(old, ignore_errors=True)
-    if run_dir.exists():
-        run_dir.rename(old)
-    try:
-        yield run_dir
-    except BaseException:
-        shutil.rmtree(run_dir, ignore_errors=True)
-        if old.exists():
-            old.rename(run_dir)
-        raise
-    shutil.rmtree(old, ignore_errors=True)
 
 
 def body_fingerprint() -> str:

@@ -42,16 +42,10 @@ def fetch_run(session, keys: Keys, wait: float) -> RunMsg:
     raise LaunchFailed(f"no orchestrator of robot {keys.robot} answered within {wait:g} s")
 
 
-def _running_modules(session, keys: Keys, timeout: float = 1.0) -> set[int]:
-    """The module ids whose liveliness token is up now (a module process running anywhere)."""
-    prefix = keys.alive("x")[:-1]
-    found = set()
-    for reply in session.liveliness().get(keys.all_alive(), timeout=timeout):
-        if reply.ok is not None:
-            name = str(reply.ok.key_expr)[len(prefix):]
-            if name.isdigit():
-                found.add(int(name))
-    return found
+def _alive_keys(session, keys: Keys, timeout: float = 1.0) -> set[str]:
+    """The robot's liveliness tokens up now (every module process declares its own)."""
+    return {str(reply.ok.key_expr) for reply in session.liveliness().get(keys.all_alive(), timeout=timeout)
+            if reply.ok is not None}
 
 
 def launch_remote(robot: str, endpoints: tuple[str, ...], ids: str, logs: Path, wait: float,
@@ -75,7 +69,8 @@ def launch_remote(robot: str, endpoints: tuple[str, ...], ids: str, logs: Path, 
         except ShapeError as exc:
             raise LaunchFailed(f"the orchestrator's shape is invalid: {exc}") from None
         chosen = parse_ids(ids, shape.n, option="--ids")
-        running = sorted(i for i in chosen if i in _running_modules(session, keys))
+        alive = _alive_keys(session, keys)
+        running = sorted(i for i in chosen if keys.alive(i) in alive)
         if running:
             raise LaunchFailed(f"--ids {ids}: module{'s' * (len(running) > 1)} "
                                f"{', '.join(map(str, running))} of robot {robot} already run (on this host "
