@@ -214,8 +214,10 @@ class ProcessOptions:
 
     ``listen``: endpoints of the hosting session (default a free loopback port);
     ``spawn``: which module ids to start here (None: all; others are started elsewhere,
-    e.g. by `amorph launch` on another host); ``prefix``: command prefix for spawned
-    modules.
+    e.g. by `amorph launch` on another host); ``external``: module ids this command does
+    not start but waits for (a module in another language, or on hardware, that takes its
+    place in the robot; ``--external``), up to ``external_wait`` seconds; ``prefix``:
+    command prefix for spawned modules.
     """
 
     robot: str | None = None
@@ -226,6 +228,8 @@ class ProcessOptions:
     hold: float = 0.0
     period: float = ProtocolConfig.period
     spawn: frozenset[int] | None = None
+    external: frozenset[int] = frozenset()
+    external_wait: float = 60.0
     prefix: tuple[str, ...] = ()
     ready_timeout: float | None = None
     sense_interval: float = 0.5
@@ -235,9 +239,14 @@ class ProcessOptions:
     secure: bool = False  # per-run credentials and access control (supervision/secure.py)
     physics_cpu: int | None = None  # amorph run: the CPU the physics has to itself (check_physics_cpu)
 
+    def local_ids(self, n: int) -> list[int]:
+        """The module ids of a robot of ``n`` whose processes this host starts: ``spawn``
+        (None: all), less the ``external`` ones."""
+        return [i for i in (range(n) if self.spawn is None else sorted(self.spawn)) if i not in self.external]
+
     def local_modules(self, n: int) -> int:
-        """How many of a robot's ``n`` module processes this host starts (``spawn`` picks some)."""
-        return n if self.spawn is None else len(self.spawn)
+        """How many of a robot's ``n`` module processes this host starts."""
+        return len(self.local_ids(n))
 
 
 # ---- built from text, as the CLI and scripts give it ---------------------------------------

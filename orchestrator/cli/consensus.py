@@ -12,6 +12,7 @@ from orchestrator.cli.common import (
     OutOpt, PhaseRule, SecureOpt, SeedOpt, ShapeOpt, ZConfOpt, bad_input, check_robot_id, check_secure, config_errors,
     endpoints, err, out_dir, parse_ids, refuse_given, run_errors, say, zenoh_config_file,
 )
+from orchestrator.cli.run import EXTERNAL_HELP, EXTERNAL_WAIT_HELP, EXTERNAL_WAIT_S, external_ids
 from orchestrator.output import modules
 
 
@@ -39,6 +40,8 @@ def consensus(
     connect: ConnectOpt = None,
     zenoh_config: ZConfOpt = None,
     spawn: Annotated[Optional[str], typer.Option(help="processes: module ids to start here, e.g. 0-7 (others are started by `amorph launch` elsewhere).")] = None,
+    external: Annotated[Optional[str], typer.Option(help=EXTERNAL_HELP)] = None,
+    external_wait: Annotated[float, typer.Option(min=0.1, help=EXTERNAL_WAIT_HELP)] = EXTERNAL_WAIT_S,
     live: Annotated[Optional[bool], typer.Option("--live/--no-live", help="processes: live terminal view (default when stderr is a terminal); the batch engine shows none and accepts either.")] = None,
     loss: Annotated[float, typer.Option(min=0.0, max=0.99, help="processes: each module loses this share of the neighbour states it receives.")] = 0.0,
     delay: Annotated[float, typer.Option(min=0.0, max=10_000.0, help="processes: each module receives its neighbours' states this many ms late.")] = 0.0,
@@ -58,11 +61,17 @@ def consensus(
         raise bad_input("--secure needs --engine processes (the batch engine has no network)")
     if engine is Engine.batch:
         refuse_given((("--robot", robot), ("--listen", listen), ("--connect", connect),
-                      ("--zenoh-config", zenoh_config), ("--spawn", spawn), ("--hold", hold),
+                      ("--zenoh-config", zenoh_config), ("--spawn", spawn), ("--external", external),
+                      ("--external-wait", external_wait != EXTERNAL_WAIT_S), ("--hold", hold),
                       ("--timeout", timeout != TIMEOUT_S), ("--period", period != PERIOD_S),
                       ("--loss", loss), ("--delay", delay), ("--reorder", reorder)),
                      "needs --engine processes (the batch engine runs every module in this process, in rounds)")
-    check_secure(secure, **{"--spawn": spawn, "--connect": connect, "--zenoh-config": zenoh_config})
+    check_secure(secure, **{"--spawn": spawn, "--connect": connect, "--zenoh-config": zenoh_config,
+                            "--external": external})
+    if spawn is not None and external is not None:
+        raise bad_input("--spawn and --external: give one of them (--spawn names the modules started here, "
+                        "--external the ones started by something else)")
+    ext = external_ids(external, config.shape.n, config.process_faults, external_wait)
     if engine is Engine.batch:
         summary = api.consensus(config, "batch", out_dir(out))
     else:
@@ -70,7 +79,8 @@ def consensus(
                                   connect=endpoints(connect, "--connect"),
                                   zenoh_config=zenoh_config_file(zenoh_config), timeout=timeout,
                                   hold=hold, period=period, spawn=parse_ids(spawn, config.shape.n),
-                                  link=LinkFaults(loss, delay / 1000.0, reorder), secure=secure)
+                                  link=LinkFaults(loss, delay / 1000.0, reorder), secure=secure,
+                                  external=ext, external_wait=external_wait)
         with config_errors():
             api.check_processes_fit(opts.local_modules(config.shape.n))
         made = None if out.exists() else out

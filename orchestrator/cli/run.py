@@ -12,8 +12,8 @@ from orchestrator.output import modules
 from orchestrator.config import DEFAULT_ARRIVE_AT, RUN_TIMEOUT_S
 from orchestrator.cli.common import (
     DEFAULT_MARGIN, DIRECTION_HELP, LIGHT_HELP, PHASE_RULE_HELP, AlphaOpt, Direction, EndpointsOpt, FaultOpt, MarginOpt, Mode, OutOpt, PhaseRule, RobotOpt,
-    SecureOpt, SeedOpt, ShapeOpt, bad_input, check_robot_id, config_errors, endpoints, out_dir,
-    progress_bar, run_errors, say,
+    SecureOpt, SeedOpt, ShapeOpt, bad_input, check_robot_id, check_secure, config_errors, endpoints, out_dir,
+    parse_ids, progress_bar, run_errors, say,
 )
 
 
@@ -26,6 +26,28 @@ class Phases(str, Enum):
 class Arrival(str, Enum):
     near = "near"
     under = "under"
+
+
+EXTERNAL_HELP = ("processes: module ids this command does not start, e.g. 4 or 0-2,7, but waits for: a "
+                 "module in another language, or on hardware, takes each one's place (docs/protocol.md §13); "
+                 "the arguments each would be started with are in OUT/run.json (external).")
+EXTERNAL_WAIT_HELP = "processes: how long to wait for the --external modules' liveliness tokens once the others are up (seconds)."
+EXTERNAL_WAIT_S = 60.0
+
+
+def external_ids(text: str | None, n: int, process_faults, wait: float) -> frozenset[int]:
+    """``--external``'s ids (exit 2 for ids that are not the shape's, and for a process
+    fault on one: this command cannot signal a process it did not start)."""
+    if text is None:
+        if wait != EXTERNAL_WAIT_S:
+            raise bad_input("--external-wait needs --external")
+        return frozenset()
+    ids = parse_ids(text, n, "--external")
+    for f in process_faults:
+        if f.module in ids:
+            raise bad_input(f"--fault {f.spec()}: module {f.module} is --external (started elsewhere, "
+                            "so this command cannot signal it)")
+    return ids
 
 
 class RunEngine(str, Enum):
@@ -61,6 +83,8 @@ def run(
     pictures: Annotated[bool, typer.Option("--pictures/--no-pictures", help="Write run.gif and final.png.")] = True,
     secure: SecureOpt = False,
     physics_cpu: Annotated[Optional[int], typer.Option(min=0, help="Give the physics process this CPU to itself (Linux); the module processes and this command use the others. Pays with pipelined control steps (\"pipelined\": true in --params): the modules then answer the next step on their CPUs while the physics runs on its own.")] = None,
+    external: Annotated[Optional[str], typer.Option(help=EXTERNAL_HELP)] = None,
+    external_wait: Annotated[float, typer.Option(min=0.1, help=EXTERNAL_WAIT_HELP)] = EXTERNAL_WAIT_S,
     parts: Annotated[bool, typer.Option("--parts", help="The shape may hold several robots apart (no two touching, not even at a corner): each is its own robot from the start, and robots that meet face to face latch and go on as one.")] = False,
 ):
     """The main job: the physics and N module processes agree, coordinate and crawl.
@@ -80,11 +104,14 @@ def run(
     if engine is RunEngine.inprocess:
         for option, given in (("--mode async", mode is Mode.async_), ("--secure", secure),
                               ("--robot", robot), ("--listen", listen), ("--physics-cpu", physics_cpu is not None),
-                              ("a process fault", cc.process_faults)):
+                              ("a process fault", cc.process_faults), ("--external", external)):
             if given:
                 raise bad_input(f"--engine inprocess: {option} needs module processes")
+    ext = external_ids(external, cc.shape.n, cc.process_faults, external_wait)
+    check_secure(secure, **{"--external": external})
     opts = api.ProcessOptions(robot=check_robot_id(robot), listen=endpoints(listen, "--listen"),
-                              timeout=timeout, secure=secure, physics_cpu=physics_cpu)
+                              timeout=timeout, secure=secure, physics_cpu=physics_cpu,
+                              external=ext, external_wait=external_wait)
     if engine is RunEngine.processes:
         with config_errors():
             api.check_processes_fit(opts.local_modules(cc.shape.n))

@@ -24,7 +24,7 @@ from orchestrator.summary import ProcessReport, Summary, observed_summary, with_
 from orchestrator.supervision.faults import Carried, carry_out, fault_report, restarter
 from orchestrator.supervision.host import Host, RunFailed
 from orchestrator.supervision.judge import Judge
-from orchestrator.supervision.launch import ModuleLaunch, cpus_of, physics_on_own_cpu
+from orchestrator.supervision.launch import ModuleLaunch, cpus_of, physics_on_own_cpu, wait_for_modules
 from orchestrator.supervision.secure import BRIDGE_USER
 
 
@@ -44,19 +44,22 @@ def run_robot(cfg: RunConfig, opts: ProcessOptions, out: Path, on_progress=None)
     with physics_on_own_cpu(opts.physics_cpu) as place, \
             Host(opts.robot, opts.listen, opts.connect, opts.zenoh_config, out, shape,
                  cc.mode == "sync", opts.secure) as host:
-        host.announce({"shape": shape.name, "modules": shape.n, "mode": cc.mode, "physics": True})
+        launch = ModuleLaunch(robot=host.robot, connect=host.connect_for_children,
+                              template=cfg.module_template(), credentials=host.credentials)
+        external = {"external": launch.external_args(shape, opts.external, cc.sensor_faults)} \
+            if opts.external else {}
+        host.announce({"shape": shape.name, "modules": shape.n, "mode": cc.mode, "physics": True, **external})
         status_q: queue.SimpleQueue = queue.SimpleQueue()
         host.subscribe(host.keys.sim_status(), lambda s: status_q.put(s.payload.to_bytes()))
         bridge = host.group.start(BRIDGE, _bridge_command(cfg, host, out))
         place(bridge.proc.pid)
-        launch = ModuleLaunch(robot=host.robot, connect=host.connect_for_children,
-                              template=cfg.module_template(), credentials=host.credentials)
-        for i in range(shape.n):
+        for i in opts.local_ids(shape.n):
             host.group.start(i, launch.command(shape, i, cc.sensor_faults))
         pids = host.pids()
         cpus = None if opts.physics_cpu is None else {
             "physics": cpus_of([bridge.proc.pid]), "modules": cpus_of(p for p in pids if p is not None)}
-        ready = host.wait_ready(set(range(shape.n)) | {BRIDGE}, opts.ready_timeout or 30.0 + 0.5 * shape.n)
+        ready = wait_for_modules(host, (set(range(shape.n)) - opts.external) | {BRIDGE},
+                                 opts.ready_timeout or 30.0 + 0.5 * shape.n, opts.external, opts.external_wait)
         put_reliably(host.session, host.keys.sim_control(), SimControlMsg(ticks).to_wire())
         t0 = time.monotonic()
         last = None

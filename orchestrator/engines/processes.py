@@ -20,7 +20,7 @@ from orchestrator.summary import ProcessReport, Summary, observed_summary
 from orchestrator.supervision.faults import SETTLE_AFTER, Carried, carry_out, fault_report, restarter
 from orchestrator.supervision.host import Host
 from orchestrator.supervision.judge import Judge
-from orchestrator.supervision.launch import ModuleLaunch
+from orchestrator.supervision.launch import ModuleLaunch, wait_for_modules
 
 
 def run_processes(config: ConsensusConfig, opts: ProcessOptions, out: Path,
@@ -36,19 +36,22 @@ def run_processes(config: ConsensusConfig, opts: ProcessOptions, out: Path,
     log: list[Carried] = []
     with Host(opts.robot, opts.listen, opts.connect, opts.zenoh_config, out, shape,
               config.mode == "sync", opts.secure) as host:
-        host.announce({"shape": shape.name, "modules": shape.n, "mode": config.mode},
+        launch = ModuleLaunch(robot=host.robot, connect=host.connect_for_children,
+                              template=config.module_template(opts.period), prefix=opts.prefix,
+                              link=opts.link, credentials=host.credentials)
+        external = {"external": launch.external_args(shape, opts.external, config.sensor_faults)} \
+            if opts.external else {}
+        host.announce({"shape": shape.name, "modules": shape.n, "mode": config.mode, **external},
                       RunMsg(shape.to_text(), shape.name, config.mode, opts.period, config.seed,
                              config.effective_alpha, config.params.outlier_margin, "coordinated",
                              tuple(f.spec() for f in config.sensor_faults), DEFAULT_LEASE_MS,
                              config.direction, config.phase_rule))
-        launch = ModuleLaunch(robot=host.robot, connect=host.connect_for_children,
-                              template=config.module_template(opts.period), prefix=opts.prefix,
-                              link=opts.link, credentials=host.credentials)
-        for i in (range(shape.n) if opts.spawn is None else sorted(opts.spawn)):
+        for i in opts.local_ids(shape.n):
             host.group.start(i, launch.command(shape, i, config.sensor_faults))
         pids = host.pids()
-        # Ready = every module's liveliness token seen, within a deadline.
-        ready = host.wait_ready(set(range(shape.n)), opts.ready_timeout or 20.0 + 0.5 * shape.n)
+        # Ready = every module's liveliness token seen, within a deadline (external ones after).
+        ready = wait_for_modules(host, set(range(shape.n)) - opts.external,
+                                 opts.ready_timeout or 20.0 + 0.5 * shape.n, opts.external, opts.external_wait)
         publish_inputs = host.inputs_publisher(face_readings(config.light, *grid_faces(shape.positions)))
         publish_inputs()
         obs = host.obs

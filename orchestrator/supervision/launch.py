@@ -50,6 +50,34 @@ class ModuleLaunch:
             cmd += self.credentials.args(module_user(module))
         return cmd
 
+    def external_args(self, shape: Shape, modules, faults: tuple[SensorFault, ...] = ()) -> dict[str, list[str]]:
+        """For each module id of ``modules`` (started by someone else: ``--external``), the
+        arguments ``python -m module_node`` would be started with in its place, by id as a
+        string (``run.json``'s ``external``): whoever starts a foreign module reads what to
+        tell it there, written by the same encoder as every local module's command line."""
+        return {str(m): node_args(self.node(shape, m, faults)) for m in sorted(modules)}
+
+
+def wait_for_modules(host, expected: set, timeout: float, external=frozenset(), external_wait: float = 60.0) -> float:
+    """Block until every liveliness name of ``expected`` (the processes this command started)
+    is up within ``timeout`` s, then every ``external`` module's within ``external_wait`` s
+    more; seconds taken (:meth:`Host.wait_ready`). A missing external module is named as
+    such, with where its arguments are (:class:`RunFailed`)."""
+    from orchestrator.supervision.host import RunFailed  # (host imports this module)
+
+    ready = host.wait_ready(set(expected), timeout)
+    if not external:
+        return ready
+    try:
+        return host.wait_ready(set(external), external_wait)
+    except RunFailed:
+        missing = sorted(set(external) - host.live_modules())
+        raise RunFailed(f"external module{'s' if len(missing) > 1 else ''} {', '.join(map(str, missing))} "
+                        f"did not come up within {external_wait:g} s of the others (--external-wait): "
+                        f"start {'each' if len(missing) > 1 else 'it'} with robot {host.robot}, endpoint "
+                        f"{host.connect_for_children[0]} and the arguments in "
+                        f"{host.out / 'run.json'} → external") from None
+
 
 @dataclass
 class Child:
