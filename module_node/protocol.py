@@ -42,6 +42,8 @@ from module_node.core import (
 from module_node.core.rules import DIRECTION_RULES, RULES
 from module_node.core.gait import CYCLE_SECONDS, MAX_EXTENSION
 from module_node.faults import FaultSpecError, SensorFault, apply_sensor_fault, parse_fault
+from module_node.core.direction import GRID_EPS
+from module_node.core.phase import HOP_LIMIT
 from module_node.sensing import STEP, UNDER_READING, covers, perceive
 from module_node.wire.messages import (
     ActMsg, ClockMsg, FacesMsg, FaultMsg, SenseMsg, StateMsg, WireError,
@@ -64,7 +66,7 @@ MAX_DETECTIONS = 32  # the latest neighbour losses and returns kept for the info
 #: retracts its actuators slides back a little, and it started and stopped in turn. Two
 #: steps put about 0.3 module between resting and walking again at ``arrive_at`` = 1.0
 #: (a face within 0.4 module of the light rests; one 0.71 module away walks).
-ARRIVE_HYSTERESIS = 2 * STEP
+ARRIVE_BAND_STEPS = 2  # the band is this many steps of the module's own ``sensor_step``
 #: Where a clocked robot rests (``arrive_at`` set): "near" — its best reading reaches
 #: ``arrive_at`` (a face within 0.4 module of the light at 1.0); "under" — the light is under
 #: one of its modules (:func:`~module_node.sensing.covers`). "under" lets robots gather: a
@@ -75,43 +77,65 @@ ARRIVALS = ("near", "under")
 #: count past this is none, which is how a count that climbs once the light is gone (the
 #: modules echo each other's hops) ends; robots wider than this many hops rest only as far
 #: out as it reaches.
-UNDER_HOP_CAP = 64
+UNDER_HOP_CAP = 64  # the default of ProtocolConfig.under_hop_cap
+#: Seeds are whole numbers 0 ≤ seed < SEED_LIMIT: a signed 64-bit int, which msgpack's and
+#: JSON's readers, numpy and typer all hold (2^64 would not fit a signed int64).
+SEED_LIMIT = 2**63
+#: Async: how soon a module that has not heard every neighbour yet looks again (seconds;
+#: at most its period).
+FIRST_HEAR_RETRY = 0.01
+#: The mean time between a module's own updates (async lags) follows each new gap by this
+#: share: interval ← (1 − s)·interval + s·gap.
+INTERVAL_SMOOTHING = 0.25
 
 
-def under_hops(own: bool, heard) -> int:
+def under_hops(own: bool, heard, cap: int = UNDER_HOP_CAP) -> int:
     """This round's hops to a module with the light under it: 0 if this one has it, else
-    one more than the fewest a neighbour reports (``heard``, −1 for none), −1 past the cap."""
+    one more than the fewest a neighbour reports (``heard``, −1 for none), −1 past ``cap``."""
     if own:
         return 0
     known = [h for h in heard if h >= 0]
     hops = min(known) + 1 if known else -1
-    return hops if 0 <= hops <= UNDER_HOP_CAP else -1
+    return hops if 0 <= hops <= cap else -1
 
 
-def rests(resting: bool, held: float, arrive_at: float) -> bool:
+def rests(resting: bool, held: float, arrive_at: float, step: float = STEP) -> bool:
     """Whether a module rests this control step: it starts once the held confidence reaches
-    ``arrive_at`` and goes on until it falls :data:`ARRIVE_HYSTERESIS` below it."""
+    ``arrive_at`` and goes on until it falls :data:`ARRIVE_BAND_STEPS` steps of its sensor
+    grid (``step``) below it."""
     if held >= arrive_at:
         return True
-    return resting and held > arrive_at - ARRIVE_HYSTERESIS + 1e-9  # grid values are not exact floats
+    return resting and held > arrive_at - ARRIVE_BAND_STEPS * step + GRID_EPS
+
+
+def params_class(direction: str) -> type:
+    """The class of the params that direction rule ``direction`` runs with."""
+    return type(RULES[direction].params(DirectionParams()))
+
+
+def _one_of(default: str, choices: tuple[str, ...]):
+    """A setting that takes one of ``choices`` (the one list of them: the module's command
+    line, the orchestrator's checks and its CLI read it from the field)."""
+    return field(default=default, metadata={"choices": choices})
 
 
 @dataclass(frozen=True)
 class ProtocolConfig:
     """Everything a module may know besides what it hears. ``alpha`` defaults to 1/(4+1),
     safe for any square grid (a module cannot know the robot's largest degree; the
-    orchestrator passes the shape's own default)."""
+    orchestrator passes the shape's own default). A field crosses process boundaries
+    through one codec (:mod:`module_node.wire.config`) and needs no change there."""
 
     module: int
-    mode: str = "sync"
+    mode: str = _one_of("sync", MODES)
     period: float = 0.05
     jitter: float = 0.2
     seed: int = 0
     alpha: float = field(default_factory=lambda: default_alpha(4))
-    direction: str = "paper"
-    phase_rule: str = "paper"  # Alg. 1, or the accelerated rule (module_node.core.phase)
+    direction: str = _one_of("paper", DIRECTION_RULES)
+    phase_rule: str = _one_of("paper", PHASE_RULES)  # Alg. 1, or the accelerated rule (module_node.core.phase)
     params: DirectionParams = field(default_factory=DirectionParams)  # AdaptiveParams for "adaptive"
-    phases: str = "coordinated"
+    phases: str = _one_of("coordinated", PHASE_SCHEMES)
     initial_phase: float | None = None
     faults: tuple[SensorFault, ...] = ()
     sensor_step: float = STEP
@@ -122,22 +146,37 @@ class ProtocolConfig:
     gait_L: float = MAX_EXTENSION  # maximal actuator extension L (m)
     cycle_seconds: float = CYCLE_SECONDS  # gait period 2π/ω
     arrive_at: float | None = None  # clocked: rest once the held confidence reaches this
-    arrival: str = "near"  # where it rests: near the light, or where one of its modules covers it
+    arrival: str = _one_of("near", ARRIVALS)  # where it rests: near the light, or where one of its modules covers it
+    under_hop_cap: int = UNDER_HOP_CAP  # arrival "under": hop counts past this are none (the robot's reach)
 
     def __post_init__(self):
         if isinstance(self.module, bool) or not isinstance(self.module, int) or self.module < 0:
             raise ValueError(f"module id must be a whole number ≥ 0, got {self.module!r}")
-        if self.mode not in MODES:
-            raise ValueError(f"mode must be sync or async, got {self.mode!r}")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed < 2**64:
-            raise ValueError(f"seed must be a whole number 0 ≤ seed < 2^64, got {self.seed!r}")
-        if self.phases not in PHASE_SCHEMES:
-            raise ValueError(f"phases must be one of {PHASE_SCHEMES}, got {self.phases!r}")
-        if self.direction not in DIRECTION_RULES:
-            raise ValueError(f"direction must be one of {DIRECTION_RULES}, got {self.direction!r}")
-        if self.phase_rule not in PHASE_RULES:
-            raise ValueError(f"phase_rule must be one of {PHASE_RULES}, got {self.phase_rule!r}")
-        object.__setattr__(self, "params", RULES[self.direction].params(self.params))
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed < SEED_LIMIT:
+            raise ValueError(f"seed must be a whole number 0 ≤ seed < 2^63, got {self.seed!r}")
+        for f in dataclasses.fields(self):
+            choices = f.metadata.get("choices")
+            if choices is not None and getattr(self, f.name) not in choices:
+                raise ValueError(f"{f.name} must be one of {choices}, got {getattr(self, f.name)!r}")
+        params = RULES[self.direction].params(self.params)
+        if type(params) is not params_class(self.direction):
+            raise ValueError(f"params: {type(params).__name__} are not the params of direction rule "
+                             f"{self.direction!r} ({params_class(self.direction).__name__})")
+        object.__setattr__(self, "params", params)
+        for name in ("sensor_step", "republish"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a number > 0, got {v!r}")
+        if not (math.isfinite(self.neighbour_grace) and self.neighbour_grace >= 0):
+            raise ValueError(f"neighbour_grace must be a number of seconds ≥ 0, got {self.neighbour_grace!r}")
+        if self.sensor_step > 1:
+            raise ValueError(f"sensor_step must be at most 1 (readings lie in [0, 1]), got {self.sensor_step!r}")
+        if isinstance(self.under_hop_cap, bool) or not isinstance(self.under_hop_cap, int) \
+                or not 1 <= self.under_hop_cap < HOP_LIMIT:
+            raise ValueError(f"under_hop_cap must be a whole number in 1 … {HOP_LIMIT - 1}, "
+                             f"got {self.under_hop_cap!r}")
+        if self.initial_phase is not None and not math.isfinite(self.initial_phase):
+            raise ValueError(f"initial_phase must be finite, got {self.initial_phase!r}")
         if not (self.period > 0 and math.isfinite(self.period)):
             raise ValueError(f"period must be > 0 seconds, got {self.period!r}")
         if not 0 <= self.jitter < 1:
@@ -150,8 +189,6 @@ class ProtocolConfig:
             raise ValueError("gait_L and cycle_seconds must be > 0")
         if self.arrive_at is not None and not 0 < self.arrive_at <= 1:
             raise ValueError(f"arrive_at must be in (0, 1], got {self.arrive_at!r}")
-        if self.arrival not in ARRIVALS:
-            raise ValueError(f"arrival must be one of {ARRIVALS}, got {self.arrival!r}")
         for f in self.faults:
             if f.module != self.module:
                 raise FaultSpecError(f"fault {f.spec()} is not for module {self.module}")
@@ -381,7 +418,7 @@ class ModuleProtocol:
             if self._async_step(now):
                 self._next_async = now + cfg.period * (1.0 + cfg.jitter * self.rng.uniform(-1, 1))
             else:  # not every neighbour heard yet: look again shortly
-                self._next_async = now + min(cfg.period, 0.01)
+                self._next_async = now + min(cfg.period, FIRST_HEAR_RETRY)
         if self.state is not None and now - self._last_publish >= cfg.republish and self._may_repeat():
             # A neighbour that lost it, or restarted, hears it again. Clocked modules while
             # they wait for a step: a restarted one that heard nobody would start at round 0
@@ -509,10 +546,11 @@ class ModuleProtocol:
             self.phase_prev, self.phase = self.phase, float(new[0])
         if self.cfg.arrival == "under":
             self.covers = covers(self.raw, self.cfg.sensor_step, held=self.covers and self.resting)
-            self.under = under_hops(self.covers, [m.under for m in msgs.values()])
+            self.under = under_hops(self.covers, [m.under for m in msgs.values()], self.cfg.under_hop_cap)
         if self._updated_at is not None:
             gap = now - self._updated_at
-            self._interval = gap if self._interval is None else 0.75 * self._interval + 0.25 * gap
+            s = INTERVAL_SMOOTHING
+            self._interval = gap if self._interval is None else (1.0 - s) * self._interval + s * gap
         self._updated_at = now
         self.seq += 1
 
@@ -614,9 +652,9 @@ class ModuleProtocol:
             return
         held = float(self.state.confidence[0])
         if self.cfg.arrival == "under":  # the light is under the robot, and still there
-            self.resting = self.under >= 0 and held >= UNDER_READING - 1e-9
+            self.resting = self.under >= 0 and held >= UNDER_READING - GRID_EPS
         else:
-            self.resting = rests(self.resting, held, self.cfg.arrive_at)
+            self.resting = rests(self.resting, held, self.cfg.arrive_at, self.cfg.sensor_step)
 
     def _publish(self, now: float) -> None:
         s = self.state

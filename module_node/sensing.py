@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from module_node.core.compass import DIRECTIONS, FACE_VECTORS, NONE, direction_name, parse_direction
+from module_node.core.direction import GRID_EPS
 
 LIGHT_SCALE = 2.5
 STEP = 0.05
@@ -169,13 +170,13 @@ def covers(readings, step: float = STEP, held: bool = False) -> bool:
     """Whether the light is under this module, from its per-face readings (4,) on the
     sensor grid; ``held``: it was, so the lower mark applies."""
     least = float(np.min(_on_grid(np.asarray(readings, float), step)))
-    return least >= UNDER_READING - (step if held else 0.0) - 1e-9
+    return least >= UNDER_READING - (step if held else 0.0) - GRID_EPS
 
 
 def _on_grid(x, step: float):
     """To the nearest grid value (half up), so that 1.0 is a reading a sensor near the
     light gives (≥ 0.975: within 0.4 module of it), not only one exactly on it."""
-    return np.clip(np.floor(x / step + 0.5 + 1e-9) * step, 0.0, 1.0)
+    return np.clip(np.floor(x / step + 0.5 + GRID_EPS) * step, 0.0, 1.0)
 
 
 def sense_grid(light: Light, positions: np.ndarray, step: float = STEP):

@@ -107,10 +107,13 @@ def run_title(config: RunConfig) -> str:
     return f"{config.consensus.shape.name} ({config.phases})"
 
 
-def experiment(name: str, out: Path, quick: bool = False, progress=None, **changes) -> dict:
+def experiment(name: str, out: Path, quick: bool = False, progress=None, cluster: str | None = None,
+               **changes) -> dict:
     """Run experiment ``name`` (see :data:`~orchestrator.experiments.presets.PRESETS`) into
     ``out``, full-size or ``quick``, with any of its options changed (``trials=500``);
-    writes results.json and its figure, returns the results."""
+    writes results.json and its figure, returns the results. ``cluster``: the address of a
+    Dask scheduler whose workers run the physics trials (docs/cluster.md); without it, the
+    environment variable AMORPH_CLUSTER's, else this machine's cores."""
     from dataclasses import replace
 
     if name not in PRESETS:
@@ -120,7 +123,7 @@ def experiment(name: str, out: Path, quick: bool = False, progress=None, **chang
         config = replace(preset.quick if quick else preset.full, **changes)
     except TypeError as exc:
         raise ConfigError(f"experiment {name}: {exc}") from None
-    return run_experiment(config, Path(out), progress)
+    return run_experiment(config, Path(out), progress, cluster)
 
 
 TRAJECTORY = np.dtype([("t", float), ("module", int), ("x", float), ("y", float), ("yaw", float)])

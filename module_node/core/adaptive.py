@@ -117,7 +117,7 @@ import numpy as np
 
 from module_node.core.compass import NONE
 from module_node.core.direction import (
-    BatchState, DirectionParams, Reading, best_candidates, max_of_others, own_outlier,
+    GRID_EPS, BatchState, DirectionParams, Reading, best_candidates, max_of_others, own_outlier,
 )
 
 #: K: updates without news before a held copy expires (see the module docstring).
@@ -319,7 +319,7 @@ def adaptive_update(state: AdaptiveState, reading: Reading, offers: AdaptiveOffe
     with np.errstate(invalid="ignore"):
         moved = r_ok & rep_ok & ((reading.direction != state.rep_direction) | (r_conf != state.rep_confidence))
         steady = (reading.direction == state.last_direction) & (r_conf == state.last_confidence)
-        big = np.abs(r_conf - state.rep_confidence) >= params.band - 1e-9
+        big = np.abs(r_conf - state.rep_confidence) >= params.band - GRID_EPS
     dwelt = np.where(moved, np.where(steady, state.dwelt + 1, 1), 0)
     take = r_ok & (~rep_ok | ~moved | big | (dwelt >= params.dwell) | suspect)
     rep_dir = np.where(take, reading.direction, np.where(r_ok, state.rep_direction, NONE)).astype(np.int64)

@@ -30,6 +30,9 @@ from module_node.core.compass import NONE
 #: Default "much higher" margin. Adjacent modules' readings of the light field
 #: (module_node.sensing) differ by at most 0.30, steps included; 0.4 leaves room.
 DEFAULT_OUTLIER_MARGIN = 0.4
+#: Readings and bands lie on the sensor's grid (module_node.sensing.STEP), whose values floats
+#: do not hold exactly (0.9 is not 18 × 0.05): a comparison with a grid value allows this much.
+GRID_EPS = 1e-9
 
 
 @dataclass(frozen=True)

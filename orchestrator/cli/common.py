@@ -243,12 +243,14 @@ def progress_bar():
 
 
 def tracked(progress):
-    """A ``progress(label, done, total)`` callback drawing one bar per label."""
+    """A ``progress(label, done, total, note="")`` callback drawing one bar per label, the
+    note (a cluster's trials running and waiting) after the label."""
     tasks = {}
 
-    def update(label: str, done: int, total: int):
+    def update(label: str, done: int, total: int, note: str = ""):
         if label not in tasks:
             tasks[label] = progress.add_task(label, total=total)
-        progress.update(tasks[label], completed=done, total=total)
+        progress.update(tasks[label], completed=done, total=total,
+                        description=f"{label} ({note})" if note else label)
 
     return update

@@ -8,12 +8,14 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
+from rich.markup import escape
 
 from orchestrator.cli.common import (
     DIRECTION_HELP, PHASE_RULE_HELP, Direction, Engine, PhaseRule, MarginOpt, Mode, OutOpt, QuickOpt, SeedOpt, bad_input, check_out, config_errors, finite, on_command_line, out_dir, refuse_given,
-    progress_bar, say, tracked,
+    err, progress_bar, say, tracked,
 )
 from orchestrator.config import shape_of
+from orchestrator.experiments.trials import CLUSTER_ENV, ClusterError
 from orchestrator.experiments.presets import (
     PRESETS, Aggregation, DirectionScaling, Gathering, PhaseScaling, PhaseSchemes, Phototaxis, Reliability, Shapes,
     run_experiment,
@@ -32,12 +34,17 @@ def command(name: str):
     return register
 
 
-def _run(config, out: Path) -> dict:
-    """Run ``config`` into OUT under a progress bar; print what it found. Bad input (also
-    found once the experiment has drawn its robots) exits 2."""
+def _run(config, out: Path, cluster: str | None = None) -> dict:
+    """Run ``config`` into OUT under a progress bar (its trials on the Dask scheduler at
+    ``cluster``, if given); print what it found. Bad input (also found once the experiment
+    has drawn its robots, or a worker of other code) exits 2; a scheduler lost midway, 1."""
     check_out(out)
-    with config_errors(), progress_bar() as progress:
-        results = run_experiment(config, out, tracked(progress))
+    try:
+        with config_errors(), progress_bar() as progress:
+            results = run_experiment(config, out, tracked(progress), cluster)
+    except ClusterError as exc:
+        err.print(f"[bold red]error:[/] {escape(str(exc))}")
+        raise typer.Exit(1) from None
     for line in config.report(results):
         say.print(line)
     say.print(f"wrote {out / 'results.json'} and {out / config.picture}")
@@ -67,6 +74,11 @@ def _floats(text: str, option: str) -> tuple[float, ...]:
 CyclesOpt = Annotated[int, typer.Option(min=1, max=1000, help="Gait cycles measured per run.")]
 SeedsOpt = Annotated[int, typer.Option(min=1, max=1000, help="Runs per case (different seeds: initial phases).")]
 FrictionOpt = Annotated[float, typer.Option(min=0.01, callback=finite, help="Ground friction.")]
+ClusterOpt = Annotated[Optional[str], typer.Option(
+    metavar="ADDRESS", show_default=False,
+    help=f"Run the physics trials not yet kept on the workers of the Dask scheduler at ADDRESS "
+         f"(like tcp://host:8786; docs/cluster.md); each result is kept in OUT/trials as it arrives. "
+         f"Default: ${CLUSTER_ENV} if set, else this machine's cores.")]
 D = DirectionScaling()
 
 
@@ -115,24 +127,26 @@ def phase_schemes(
     cycles: CyclesOpt = PhaseSchemes.cycles,
     seeds: SeedsOpt = PhaseSchemes.seeds,
     friction: FrictionOpt = PhaseSchemes.friction,
+    cluster: ClusterOpt = None,
 ):
     """Fig. 7A / 8A: speed with coordinated (Alg. 1), synchronized and random phases."""
-    _run(PhaseSchemes(_shape_list(shapes), cycles, seeds, friction), out)
+    _run(PhaseSchemes(_shape_list(shapes), cycles, seeds, friction), out, cluster)
 
 
 @command("shapes")
 def shapes(out: OutOpt, cycles: CyclesOpt = Shapes.cycles, seeds: SeedsOpt = Shapes.seeds,
-           friction: FrictionOpt = Shapes.friction):
+           friction: FrictionOpt = Shapes.friction, cluster: ClusterOpt = None):
     """Fig. 8B: shapes and travel directions with the mass at the front or at the back."""
-    _run(Shapes(cycles, seeds, friction), out)
+    _run(Shapes(cycles, seeds, friction), out, cluster)
 
 
 @command("aggregation")
 def aggregation(out: OutOpt,
                 frictions: Annotated[str, typer.Option(help="Ground frictions, comma-separated.")] = ",".join(f"{m:g}" for m in Aggregation.frictions),
-                cycles: CyclesOpt = Aggregation.cycles, seeds: SeedsOpt = Aggregation.seeds):
+                cycles: CyclesOpt = Aggregation.cycles, seeds: SeedsOpt = Aggregation.seeds,
+                cluster: ClusterOpt = None):
     """Fig. 7B / 9: 1-4 modules along and across the travel direction, at several frictions."""
-    _run(Aggregation(_floats(frictions, "--frictions"), cycles, seeds), out)
+    _run(Aggregation(_floats(frictions, "--frictions"), cycles, seeds), out, cluster)
 
 
 @command("gathering")
@@ -140,12 +154,12 @@ def gathering(ctx: typer.Context, out: OutOpt,
               layouts: Annotated[str, typer.Option(help=f"Comma-separated, of: {', '.join(Gathering.layouts)}.")] = ",".join(Gathering.layouts),
               seeds: SeedsOpt = Gathering.seeds,
               split: Annotated[bool, typer.Option("--split/--no-split", help="Also cut a 2×4 robot in two under a far light.")] = Gathering.split,
-              quick: QuickOpt = False):
+              quick: QuickOpt = False, cluster: ClusterOpt = None):
     """Robots walk to a light, latch where they meet and walk on as one when it moves; a robot cut in two walks on as two."""
     if quick:
         refuse_given(on_command_line(ctx, "layouts", "seeds", "split"),
                      "cannot be given with --quick (it runs its own small preset)")
-        _run(PRESETS["gathering"].quick, out)
+        _run(PRESETS["gathering"].quick, out, cluster)
         return
     from orchestrator.experiments.gathering import LAYOUTS
 
@@ -153,7 +167,7 @@ def gathering(ctx: typer.Context, out: OutOpt,
     unknown = [x for x in names if x not in LAYOUTS]
     if not names or unknown:
         raise bad_input(f"--layouts {layouts!r}: expected some of {', '.join(LAYOUTS)}")
-    _run(Gathering(names, seeds, split), out)
+    _run(Gathering(names, seeds, split), out, cluster)
 
 
 @command("reliability")
@@ -189,6 +203,7 @@ def phototaxis(
     placements: Annotated[str, typer.Option(help="Where the light is: near (3 modules east of the robot), far (8), off-axis (4 east and 4 north of its north-east corner), behind (3 west), moving (from near, north at half a module's speed).")] = ",".join(P.placements),
     faults: Annotated[str, typer.Option(help="none; stuck-front, stuck-middle, stuck-back (a sensor stuck at 1.0 toward the wrong way on the module nearest the light, nearest the centre, farthest); nan (a NaN sensor on the front module).")] = ",".join(P.faults),
     seeds: SeedsOpt = P.seeds,
+    cluster: ClusterOpt = None,
 ):
     """Walking to a light on the adaptive direction rule: arrival, time over the ideal,
     steps spent following a faulty sensor, tracking a moving light.
@@ -203,19 +218,22 @@ def phototaxis(
 
         config = Phototaxis(_shape_list(shapes), _choices(placements, "--placements", PLACEMENTS + ("moving",)),
                             _choices(faults, "--faults", FAULTS), seeds)
-    _run(config, out)
+    _run(config, out, cluster)
 
 
 @command("all")
-def all_(out: OutOpt, quick: QuickOpt = False):
-    """Every experiment, each into its own folder under OUT."""
+def all_(out: OutOpt, quick: QuickOpt = False, cluster: ClusterOpt = None):
+    """Every experiment, each into its own folder under OUT.
+
+    With --cluster, the experiments that run physics trials send them there."""
     for name in PRESETS:  # every folder checked before the first experiment runs
         check_out(out / name)
     out_dir(out)
     failed = []
     for name, preset in PRESETS.items():
         say.print(f"— {name}")
-        res = _run(preset.quick if quick else preset.full, out / name)
+        res = _run(preset.quick if quick else preset.full, out / name,
+                   cluster if preset.full.runs_trials else None)
         if res.get("all_pass") is False:
             failed.append(name)
     if failed:

@@ -20,6 +20,7 @@ from module_node.protocol import ProtocolConfig
 from orchestrator.config import ConfigError
 from orchestrator.experiments.common import line_label, r2_text
 from orchestrator.experiments.direction_scaling import OUTLIER_SHARE
+from orchestrator.experiments.trials import sent_to
 from orchestrator.output import remove_if_empty, write_json
 
 Progress = Callable[[str, int, int], None]
@@ -34,6 +35,9 @@ class Experiment:
     picture: ClassVar[str]
     module: ClassVar[str]
     plotter: ClassVar[str] = "plot"
+    #: Whether it runs physics trials (:mod:`orchestrator.experiments.trials`): those alone
+    #: can go to a cluster.
+    runs_trials: ClassVar[bool] = False
 
     def impl(self):
         return importlib.import_module(f"orchestrator.experiments.{self.module}")
@@ -122,6 +126,7 @@ class PhaseSchemes(Experiment):
     """Fig. 7A / 8A: speed with coordinated (Alg. 1), synchronized and random phases."""
 
     name: ClassVar[str] = "phase-schemes"
+    runs_trials: ClassVar[bool] = True
     picture: ClassVar[str] = "phase_schemes.png"
     module: ClassVar[str] = "locomotion"
     plotter: ClassVar[str] = "plot_phase_schemes"
@@ -145,6 +150,7 @@ class Shapes(Experiment):
     """Fig. 8B: shapes and travel directions with the mass at the front or at the back."""
 
     name: ClassVar[str] = "shapes"
+    runs_trials: ClassVar[bool] = True
     picture: ClassVar[str] = "shapes.png"
     module: ClassVar[str] = "locomotion"
     plotter: ClassVar[str] = "plot_shapes"
@@ -166,6 +172,7 @@ class Aggregation(Experiment):
     """Fig. 7B / 9: 1-4 modules along and across the travel direction, at several frictions."""
 
     name: ClassVar[str] = "aggregation"
+    runs_trials: ClassVar[bool] = True
     picture: ClassVar[str] = "aggregation.png"
     module: ClassVar[str] = "locomotion"
     plotter: ClassVar[str] = "plot_aggregation"
@@ -211,6 +218,7 @@ class Phototaxis(Experiment):
     in-process physics (see :mod:`orchestrator.experiments.phototaxis`)."""
 
     name: ClassVar[str] = "phototaxis"
+    runs_trials: ClassVar[bool] = True
     picture: ClassVar[str] = "phototaxis.png"
     module: ClassVar[str] = "phototaxis"
     shapes: tuple[str, ...] = ("single", "L", "fig4", "comb", "square-4")
@@ -245,6 +253,7 @@ class Gathering(Experiment):
     """Robots that walk to a light, latch where they meet and walk on as one; robots cut in two."""
 
     name: ClassVar[str] = "gathering"
+    runs_trials: ClassVar[bool] = True
     picture: ClassVar[str] = "gathering.png"
     module: ClassVar[str] = "gathering"
     layouts: tuple[str, ...] = ("behind", "behind-gap3", "behind-L", "head-on", "side-by-side", "side-offset")
@@ -343,18 +352,26 @@ def checked(config):
     return replace(config, **changes)
 
 
-def run_experiment(config, out: Path, progress: Progress | None = None) -> dict:
+def run_experiment(config, out: Path, progress: Progress | None = None, cluster: str | None = None) -> dict:
     """Run an experiment config into ``out``: results.json and its figure; returns the results.
     Bad input (ConfigError, naming the option) found before the experiment starts, or once
-    it has drawn its robots (one too large for this machine), leaves no ``out`` it made."""
+    it has drawn its robots (one too large for this machine), leaves no ``out`` it made.
+    ``cluster``: a Dask scheduler's address for the physics trials (see
+    :mod:`orchestrator.experiments.cluster`); refused for an experiment that runs none."""
     config = checked(config)
+    if cluster is not None and not (isinstance(cluster, str) and cluster.strip()):
+        raise ConfigError(f"--cluster {cluster!r}: expected a Dask scheduler's address, like tcp://host:8786")
+    if cluster is not None and not config.runs_trials:
+        raise ConfigError(f"--cluster: experiment {config.name} runs no physics trials to send (only "
+                          f"{', '.join(n for n, p in PRESETS.items() if p.full.runs_trials)} do)")
     made = not out.exists()
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise ConfigError(f"--out {out}: cannot create it ({exc.strerror})") from None
     try:
-        results = config.run(out, progress)
+        with sent_to(cluster):
+            results = config.run(out, progress)
     except ConfigError:
         if made:
             remove_if_empty(out)

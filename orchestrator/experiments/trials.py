@@ -4,15 +4,22 @@ same ``--out`` runs only what is missing.
 
 A kept result is used again only if it carries the same :func:`stamp`: the same code made it
 from the same parameters (a shape file's contents included). Anything else (an edited model,
-another seed, a shape file rewritten under the same name) runs again and replaces it."""
+another seed, a shape file rewritten under the same name) runs again and replaces it.
+
+Trials run on this machine's cores, or, given a Dask scheduler's address (``cluster=``,
+:func:`sent_to`, or the environment variable :data:`CLUSTER_ENV`), on its workers
+(:mod:`orchestrator.experiments.cluster`, which alone imports Dask)."""
 from __future__ import annotations
 
 import dataclasses
 import functools
 import hashlib
+import inspect
 import json
 import multiprocessing as mp
 import os
+from contextlib import contextmanager
+from contextvars import ContextVar
 from importlib import metadata
 from pathlib import Path
 from typing import Callable
@@ -23,6 +30,19 @@ from orchestrator.output import write_json
 PACKAGES = ("module_node", "sim_bridge", "orchestrator")
 #: The libraries whose version does.
 LIBRARIES = ("pybullet", "numpy", "eclipse-zenoh", "msgpack")
+#: The environment variable that stands in for ``--cluster`` (a Dask scheduler's address).
+CLUSTER_ENV = "AMORPH_CLUSTER"
+
+
+def library_versions() -> dict[str, str]:
+    """The installed version of each of :data:`LIBRARIES` ("none" where one is missing)."""
+    versions = {}
+    for lib in LIBRARIES:
+        try:
+            versions[lib] = metadata.version(lib)
+        except metadata.PackageNotFoundError:
+            versions[lib] = "none"
+    return versions
 
 
 @functools.cache
@@ -34,11 +54,8 @@ def code_fingerprint() -> str:
     for package in PACKAGES:
         for f in sorted((root / package).rglob("*.py")):
             h.update(str(f.relative_to(root)).encode() + b"\0" + f.read_bytes() + b"\0")
-    for lib in LIBRARIES:
-        try:
-            h.update(f"{lib}={metadata.version(lib)}\0".encode())
-        except metadata.PackageNotFoundError:
-            h.update(f"{lib}=none\0".encode())
+    for lib, version in library_versions().items():
+        h.update(f"{lib}={version}\0".encode())
     return h.hexdigest()[:16]
 
 
@@ -122,12 +139,38 @@ def _import_pybullet_quietly() -> None:
             os.close(copy)
 
 
+_cluster: ContextVar[str | None] = ContextVar("cluster", default=None)
+
+
+@contextmanager
+def sent_to(address: str | None):
+    """Within it, :func:`run_trials` sends its trials to the Dask scheduler at ``address``
+    (None: this machine, unless :data:`CLUSTER_ENV` names a scheduler)."""
+    token = _cluster.set(address)
+    try:
+        yield
+    finally:
+        _cluster.reset(token)
+
+
+def cluster_address(given: str | None = None) -> str | None:
+    """Where trials go: ``given``, else the address :func:`sent_to` set, else
+    :data:`CLUSTER_ENV`'s; None (or empty) for this machine's cores."""
+    return given or _cluster.get() or os.environ.get(CLUSTER_ENV) or None
+
+
+class ClusterError(RuntimeError):
+    """The cluster stopped answering mid-experiment; what finished is kept."""
+
+
 def run_trials(trials: list, out: Path, run_one: Callable[[object], dict],
                progress: Callable[[str, int, int], None] | None = None, label: str = "trials",
-               workers: int | None = None) -> dict:
+               workers: int | None = None, cluster: str | None = None) -> dict:
     """Run ``run_one`` on every trial (each with a ``key``) not already in ``out/trials``
     with its :func:`stamp`; returns {key: result}. ``run_one`` must be a module-level
-    function (it runs in a fresh interpreter) and return a dict holding the trial's ``key``."""
+    function (it runs in a fresh interpreter, or on a cluster's worker) and return a dict
+    holding the trial's ``key``. ``cluster``: see :func:`cluster_address`; ``workers`` is
+    the local pool's size."""
     tdir = out / "trials"
     tdir.mkdir(parents=True, exist_ok=True)
     stamps = {t.key: stamp(t) for t in trials}
@@ -138,17 +181,52 @@ def run_trials(trials: list, out: Path, run_one: Callable[[object], dict],
             todo.append(t)
         else:
             results[t.key] = kept
-    done = len(results)
-    if progress:
-        progress(label, done, len(trials))
-    if todo:
-        workers = workers or max(1, min(len(todo), os.cpu_count() or 1))
-        ctx = mp.get_context("spawn")  # a clean interpreter per worker (PyBullet, zenoh threads)
-        with ctx.Pool(workers, initializer=_import_pybullet_quietly) as pool:
-            for res in pool.imap_unordered(run_one, todo):
-                keep(tdir / f"{res['key']}.json", res, stamps[res["key"]])
-                results[res["key"]] = res
-                done += 1
-                if progress:
-                    progress(label, done, len(trials))
+    note = ""
+
+    def show(new_note: str | None = None) -> None:
+        nonlocal note
+        note = note if new_note is None else new_note
+        if progress:
+            _report(progress, label, len(results), len(trials), note)
+
+    show()
+    if not todo:
+        return results
+    address = cluster_address(cluster)
+    if address:
+        from orchestrator.experiments.cluster import run_on_cluster
+
+        arriving = run_on_cluster(address, todo, run_one, stamps, show)
+    else:
+        arriving = _on_this_machine(todo, run_one, workers)
+    try:
+        for res in arriving:
+            keep(tdir / f"{res['key']}.json", res, stamps[res["key"]])
+            results[res["key"]] = res
+            show()
+    except ClusterError as exc:
+        raise ClusterError(f"{exc}; every finished trial is kept in {tdir}, and the same command "
+                           "resumes from them") from None
     return results
+
+
+def _on_this_machine(todo: list, run_one: Callable[[object], dict], workers: int | None):
+    """``run_one`` of each trial in a pool of fresh interpreters; the results as they finish."""
+    workers = workers or max(1, min(len(todo), os.cpu_count() or 1))
+    ctx = mp.get_context("spawn")  # a clean interpreter per worker (PyBullet, zenoh threads)
+    with ctx.Pool(workers, initializer=_import_pybullet_quietly) as pool:
+        yield from pool.imap_unordered(run_one, todo)
+
+
+def _report(progress: Callable, label: str, done: int, total: int, note: str) -> None:
+    """``progress(label, done, total)``, and ``note`` (a cluster's trials running and
+    waiting, its workers) as a fourth argument to a callback that takes one."""
+    if note:
+        try:
+            inspect.signature(progress).bind(label, done, total, note)
+        except (TypeError, ValueError):
+            pass
+        else:
+            progress(label, done, total, note)
+            return
+    progress(label, done, total)

@@ -1,0 +1,211 @@
+"""An experiment's trials on a Dask distributed cluster (``amorph experiment … --cluster
+ADDRESS``): the trials not yet kept go to the scheduler at ADDRESS, its workers run them,
+and :func:`~orchestrator.experiments.trials.run_trials` keeps each result on this machine
+as it arrives, as it keeps the local pool's. Only this module imports Dask.
+
+Before any work is sent, every worker is asked what would decide a trial's result there
+(:func:`identity`: the code fingerprint that stamps kept trials, the libraries' versions,
+Python's); one that differs from this client is refused by name. A worker that joins later
+checks itself before its first trial. A worker lost mid-trial costs only that trial's
+time: the scheduler runs it again on another worker, and its result arrives once."""
+from __future__ import annotations
+
+import platform
+import queue
+import time
+from typing import Callable, Iterator
+
+from distributed import Client, get_worker
+from distributed.client import FuturesCancelledError
+
+from orchestrator.config import ConfigError
+from orchestrator.experiments import trials as trials_common
+
+#: The Dask event topic on which a worker says it started a trial.
+TOPIC = "amorph-trial"
+#: How long to wait for the scheduler to answer, and for its first worker to join.
+CONNECT_S = 20.0
+WORKER_WAIT_S = 120.0
+#: How often the progress line is brought up to date while no trial finishes.
+REFRESH_S = 0.5
+
+
+class WorkerMismatch(RuntimeError):
+    """A worker whose code or libraries differ from the client's (raised on the worker)."""
+
+
+def identity() -> dict:
+    """What decides a trial's result on this interpreter: the code fingerprint of every
+    kept trial's stamp, the versions of the libraries it covers, and Python's."""
+    return {"fingerprint": trials_common.code_fingerprint(), "libraries": trials_common.library_versions(),
+            "python": platform.python_version()}
+
+
+def differences(theirs: dict, ours: dict) -> list[str]:
+    """What differs between a worker's :func:`identity` and the client's, in words."""
+    said = []
+    for lib, mine in ours["libraries"].items():
+        other = theirs.get("libraries", {}).get(lib, "none")
+        if other != mine:
+            said.append(f"{lib} {other} (here {mine})")
+    if theirs.get("python") != ours["python"]:
+        said.append(f"Python {theirs.get('python')} (here {ours['python']})")
+    if theirs.get("fingerprint") != ours["fingerprint"] and not said:
+        said.append(f"code fingerprint {theirs.get('fingerprint')} (here {ours['fingerprint']}): "
+                    "its amorph source differs from this checkout's")
+    return said
+
+
+def refusal(worker: str, said: list[str]) -> str:
+    return (f"--cluster: worker {worker} runs other code than this client: {'; '.join(said)}. "
+            "Install the same amorph checkout and libraries on it, or stop it")
+
+
+def _worker_name(address: str, name) -> str:
+    return address if name in (None, "", address) else f"{name!r} ({address})"
+
+
+def check_workers(client: Client, ours: dict) -> int:
+    """Refuse (ConfigError naming each one) the workers whose :func:`identity` differs from
+    ``ours``; the number of workers checked."""
+    found = client.run(identity, on_error="return")
+    names = {a: w.get("name") for a, w in client.scheduler_info(n_workers=-1)["workers"].items()}
+    wrong = []
+    for address, theirs in sorted(found.items()):
+        who = _worker_name(address, names.get(address))
+        if isinstance(theirs, BaseException):
+            wrong.append(refusal(who, [f"it cannot import amorph ({theirs!r})"]))
+        elif said := differences(theirs, ours):
+            wrong.append(refusal(who, said))
+    if wrong:
+        raise ConfigError("\n".join(wrong))
+    return len(found)
+
+
+def run_checked(run_one: Callable[[object], dict], trial, ours: dict):
+    """On a worker: ``run_one(trial)`` once this worker's :func:`identity` is ``ours`` (a
+    worker that joined after the client's check); says on :data:`TOPIC` that it started.
+    Returns the result and the seconds the trial took."""
+    worker = get_worker()
+    said = differences(identity(), ours)
+    if said:
+        raise WorkerMismatch(refusal(_worker_name(worker.address, worker.name), said))
+    worker.log_event(TOPIC, {"key": trial.key, "worker": worker.address})
+    t0 = time.perf_counter()
+    result = run_one(trial)
+    return result, time.perf_counter() - t0
+
+
+def connect(address: str) -> Client:
+    """A client of the scheduler at ``address``; ConfigError if none answers there."""
+    try:
+        return Client(address, timeout=CONNECT_S, set_as_default=False)
+    except (OSError, TimeoutError, ValueError) as exc:
+        raise ConfigError(f"--cluster {address}: no Dask scheduler answers there ({exc})") from None
+
+
+class Tally:
+    """Which trials have started where (from the workers' events) and which have finished:
+    the progress line's running and waiting counts, and how many ran again."""
+
+    def __init__(self, keys):
+        self.keys = set(keys)
+        self.running: dict[str, str] = {}  # trial key → worker address
+        self.starts: dict[str, int] = {}
+        self.finished: set[str] = set()
+
+    def started(self, key: str, worker: str) -> None:
+        if key in self.keys and key not in self.finished:
+            self.running[key] = worker
+            self.starts[key] = self.starts.get(key, 0) + 1
+
+    def finish(self, key: str) -> None:
+        self.finished.add(key)
+        self.running.pop(key, None)
+
+    def note(self, workers: set[str]) -> str:
+        running = sum(1 for w in self.running.values() if w in workers)
+        waiting = len(self.keys) - len(self.finished) - running
+        return f"{running} running, {waiting} waiting, {len(workers)} worker{'s' * (len(workers) != 1)}"
+
+    @property
+    def rerun(self) -> int:
+        """Trials started more than once (their worker was lost mid-trial)."""
+        return sum(1 for n in self.starts.values() if n > 1)
+
+
+def run_on_cluster(address: str, todo: list, run_one: Callable[[object], dict], stamps: dict[str, str],
+                   show: Callable[[str], None], timings: list | None = None) -> Iterator[dict]:
+    """Run ``run_one`` on each of ``todo`` on the cluster at ``address``; yields each result
+    as it arrives, once per trial. ``show(note)`` is told the trials running and waiting and
+    the workers; ``timings`` (if given) gets each trial's seconds on its worker."""
+    ours = identity()
+    with connect(address) as client:
+        show(f"waiting for a worker at {address}")
+        try:
+            client.wait_for_workers(1, timeout=WORKER_WAIT_S)
+        except TimeoutError:
+            raise ConfigError(f"--cluster {address}: no worker joined the scheduler within "
+                              f"{WORKER_WAIT_S:g} s") from None
+        check_workers(client, ours)
+        # One inbox for both: a worker saying it started a trial, and a trial's future done.
+        inbox: queue.SimpleQueue = queue.SimpleQueue()
+        client.subscribe_topic(TOPIC, lambda event: inbox.put(("started", event[1])))
+        tally = Tally(t.key for t in todo)
+        futures = {}
+        for t in todo:
+            # The Dask key names the code and parameters (the stamp): two clients asking for
+            # the same trial of the same code share one run.
+            f = client.submit(run_checked, run_one, t, ours, pure=False, key=f"amorph-{t.key}-{stamps[t.key]}")
+            futures[f.key] = t.key
+            f.add_done_callback(lambda f: inbox.put(("done", f)))
+        kept, last = 0, 0.0
+        while kept < len(futures):
+            try:
+                what, item = inbox.get(timeout=REFRESH_S)
+            except queue.Empty:
+                what = None
+            if what == "started":
+                tally.started(item["key"], item["worker"])
+            elif what == "done":
+                result, seconds = _result(item, address, kept, len(futures))
+                tally.finish(futures[item.key])
+                if timings is not None:
+                    timings.append(seconds)
+                yield result
+                kept += 1
+            now = time.monotonic()
+            if what == "done" or now - last >= REFRESH_S:
+                last = now
+                show(tally.note(_workers(client, address, kept, len(futures))))
+        if tally.rerun:
+            show(f"done; {tally.rerun} trial{'s' * (tally.rerun != 1)} ran again (a worker was lost)")
+
+
+def _result(future, address: str, kept: int, total: int):
+    """A finished future's (result, seconds); a worker of other code is refused by name, a
+    lost scheduler said as such."""
+    try:
+        return future.result()
+    except WorkerMismatch as exc:
+        raise ConfigError(str(exc)) from None
+    except (FuturesCancelledError, OSError, TimeoutError) as exc:
+        raise _lost(address, kept, total, exc) from None
+    except Exception as exc:
+        if type(exc).__name__ == "CancelledError":  # asyncio's or concurrent.futures'
+            raise _lost(address, kept, total, exc) from None
+        raise
+
+
+def _workers(client: Client, address: str, kept: int, total: int) -> set[str]:
+    """The addresses of the scheduler's workers now."""
+    try:
+        return set(client.scheduler_info(n_workers=-1)["workers"])
+    except (OSError, TimeoutError) as exc:
+        raise _lost(address, kept, total, exc) from None
+
+
+def _lost(address: str, kept: int, total: int, exc: BaseException) -> trials_common.ClusterError:
+    return trials_common.ClusterError(
+        f"the Dask scheduler at {address} went away ({type(exc).__name__}) after {kept} of the {total} "
+        "trials sent had come back")
