@@ -110,12 +110,24 @@ def render_run(frames_path: Path, light: Light | LightPath, gif_path: Path, png_
 
 
 def _final_png(outline, phases, dirs, centroid, track, view: _View, path: Path, title: str, t_end) -> None:
-    from matplotlib.patches import Polygon
-
     from orchestrator.output import pyplot, save_figure
 
+    fig = final_figure(outline, phases, dirs, centroid, track, view, title, t_end)
+    save_figure(fig, path)
+    pyplot().close(fig)
+
+
+def final_figure(outline, phases, dirs, centroid, track, view: _View, title: str, t_end):
+    """The final PNG's figure: the modules at the end coloured by phase, the centroid's path,
+    the light, a colour bar. The title is the figure's, above the axes and the colour bar
+    (an axes title is centred on the axes alone and runs under the colour bar when the
+    robot is wide), on two lines, wrapped to the figure's width if still too long."""
+    from matplotlib.patches import Polygon
+
+    from orchestrator.output import pyplot
+
     plt = pyplot()
-    fig, ax = plt.subplots(figsize=(6, 6))
+    fig, ax = plt.subplots(figsize=(6, 6), layout="constrained")
     cmap = plt.get_cmap("hsv")
     for quad, phi, di in zip(outline, phases, dirs):
         colour = (0.6, 0.6, 0.6) if di == 0 else cmap((phi % (2 * math.pi)) / (2 * math.pi))
@@ -133,12 +145,14 @@ def _final_png(outline, phases, dirs, centroid, track, view: _View, path: Path, 
                 label="light")
     ax.set_aspect("equal")
     ax.autoscale_view()
+    (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+    # the figure takes the robot's proportions, so a long robot is not a strip in a square
+    fig.set_size_inches(6, float(np.clip(4.6 * (y1 - y0) / max(x1 - x0, 1e-9), 2.2, 4.6)) + 1.4)
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
-    ax.set_title(f"{title} at t = {t_end:.1f} s (colour: phase φ mod 2π)")
+    fig.suptitle(f"{title} at t = {t_end:.1f} s\n(colour: phase φ mod 2π)", wrap=True)
     ax.legend(loc="best", fontsize=8)
     ax.grid(alpha=0.3)
     sm = plt.cm.ScalarMappable(cmap=cmap, norm=plt.Normalize(0, 2 * math.pi))
     fig.colorbar(sm, ax=ax, fraction=0.04, label="φ mod 2π")
-    save_figure(fig, path)
-    plt.close(fig)
+    return fig
