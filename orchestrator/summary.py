@@ -97,6 +97,7 @@ class ProcessReport:
     status: str = "converged"  # converged | timeout (consensus), done (physics)
     dropped_messages: int = 0
     detections: list[Detection] = field(default_factory=list)
+    # per process fault: updates from it until agreement (ε < 5 %) again; 0 if it broke nothing
     reagreement_iterations: list[float] = field(default_factory=list)
     rephase_iterations: list[float] = field(default_factory=list)
     alive: list[int] = field(default_factory=list)
@@ -138,8 +139,11 @@ _PARTS = {"processes": ProcessReport, "crawl": CrawlReport}
 class Summary:
     """The result of one run, whatever the engine. ``faults`` are those given (sensor
     faults at the start, process faults when carried out); ``direction_iterations`` the
-    updates until every module (of every live component) held one direction;
-    ``phase_t_min`` until ε(t)/ε(0) < 5 % (§V-E), None if never; ``phase_error_ratio``
+    updates from the start until every module (of every live component) first held one
+    direction; ``phase_t_min`` until ε(t)/ε(0) first fell below 5 % (§V-E), None if never.
+    Both are counted from the start whatever faults came: a process fault moves neither
+    once reached (what it cost is in :class:`ProcessReport`'s ``reagreement_iterations``
+    and ``rephase_iterations``, 0 for a fault that broke nothing); ``phase_error_ratio``
     ε/ε(0) of the final phases; ``phase_rule`` and ``direction_rule`` the rules the modules
     ran."""
 
@@ -243,8 +247,8 @@ def observed_summary(config, obs, judge, engine: str, processes: ProcessReport |
         alpha=config.effective_alpha, light=config.light.describe(),
         outlier_margin=config.params.outlier_margin, faults=faults, modules=modules,
         agreed=agreed, agreed_direction=next(iter(dirs)) if agreed else None,
-        direction_iterations=int(round(judge.agree_iter)) if agreed else None,
-        phase_t_min=int(round(judge.phase_iter)) if judge.phase_iter is not None else None,
+        direction_iterations=int(round(judge.direction_iterations)) if agreed else None,
+        phase_t_min=int(round(judge.phase_t_min)) if judge.phase_t_min is not None else None,
         phase_error_ratio=judge.current_ratio(obs), phase_rule=config.phase_rule, direction_rule=config.direction,
         processes=processes)
 

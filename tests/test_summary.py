@@ -62,3 +62,84 @@ def test_missing_fields_are_an_error():
     del s["agreed"]
     with pytest.raises(KeyError):
         Summary.from_dict(s)
+
+
+PI = 3.141592653589793
+
+
+def feed(obs, sync, rounds):
+    """Each (seq, (dir0, dir1), (φ0, φ1)) as both modules of pair-along report it."""
+    for seq, dirs, phases in rounds:
+        for m in (0, 1):
+            obs.add(state(m, seq, dirs[m], phases[m]), sync=sync)
+
+
+AGREED = ((1, 1), (0.0, PI))  # agreed on east, and in phase (module 1 is east of 0)
+BEFORE = [(0, (2, 1), (0.0, 0.0)), (1, (1, 1), (0.0, 0.0))] + [(r, *AGREED) for r in (2, 3, 4)]
+
+
+def judged(mode, before, after):
+    """The summary of a pair-along run fed ``before``, a process fault, then ``after``
+    (judging as often as the engines do: after each state, or each round)."""
+    from orchestrator.summary import observed_summary
+
+    cfg = ConsensusConfig(shape=resolve_shape("pair-along"), mode=mode)
+    obs, judge = Observation(2), Judge(cfg)
+    sync = mode == "sync"
+    for part in (before, after):
+        for row in part:
+            feed(obs, sync, [row])
+            judge.update(obs)
+        if part is before:
+            judge.rearm(obs)
+    return observed_summary(cfg, obs, judge, "processes"), judge
+
+
+@pytest.mark.parametrize("mode", ["sync", "async"])
+def test_a_fault_that_breaks_nothing_leaves_the_figures_and_costs_nothing(mode):
+    """Agreed at update 1 and in phase at 2; a process fault at 4 that leaves both
+    standing: the figures stay those of the start, and no re-agreement is counted."""
+    s, judge = judged(mode, BEFORE, [(r, *AGREED) for r in (5, 6, 7)])
+    assert (s.direction_iterations, s.phase_t_min) == (1, 2)
+    assert s.agreed and s.agreed_direction == 1
+    assert (judge.reagreement, judge.rephase) == ([0.0], [0.0])
+
+
+@pytest.mark.parametrize("mode", ["sync", "async"])
+def test_a_fault_that_breaks_agreement_is_counted_from_the_fault(mode):
+    """Module 1 restarts on its own reading (west) and a new phase: agreement and phase
+    come back, and what that took is counted from the first update after the fault."""
+    after = [(5, (1, 2), (0.0, 5.0)), (6, (1, 1), (0.0, 5.0)), (7, *AGREED), (8, *AGREED)]
+    s, judge = judged(mode, BEFORE, after)
+    assert (s.direction_iterations, s.phase_t_min) == (1, 2)
+    if mode == "sync":  # rounds: the first after the fault is 5
+        assert (judge.reagreement, judge.rephase) == ([1.0], [2.0])
+    else:  # the mean update count when judged, from 4 at the fault
+        assert (judge.reagreement, judge.rephase) == ([2.0], [3.0])
+
+
+def test_a_fault_before_agreement_counts_both_from_the_start_and_from_the_fault():
+    before = [(0, (2, 1), (0.0, 0.0))]
+    after = [(1, (2, 1), (0.0, 0.0)), (2, (1, 1), (0.0, 0.0)), (3, *AGREED), (4, *AGREED)]
+    s, judge = judged("sync", before, after)
+    assert (s.direction_iterations, s.phase_t_min) == (2, 3)
+    assert (judge.reagreement, judge.rephase) == ([1.0], [2.0])
+
+
+def test_a_fault_in_the_hold_counts_from_the_modules_round_not_the_last_judged():
+    """Once a sync run has converged the processes keep only the latest states, not the
+    rounds (the judge has stopped at round 2); a fault at round 9 that breaks agreement is
+    counted from round 10, the first after it, not from the last round judged."""
+    from orchestrator.summary import observed_summary
+
+    cfg = ConsensusConfig(shape=resolve_shape("pair-along"))
+    obs, judge = Observation(2), Judge(cfg)
+    feed(obs, True, BEFORE[:3])
+    assert judge.update(obs)
+    feed(obs, False, [(r, *AGREED) for r in range(3, 10)])
+    judge.rearm(obs)
+    feed(obs, True, [(10, (1, 2), (0.0, 5.0)), (11, (1, 1), (0.0, 5.0)), (12, *AGREED)])
+    judge.update(obs)
+    assert (judge.reagreement, judge.rephase) == ([1.0], [2.0])
+    s = observed_summary(cfg, obs, judge, "processes")
+    assert (s.direction_iterations, s.phase_t_min) == (1, 2)

@@ -38,6 +38,15 @@ class Judge:
     them must hold one direction, and ε over the edges between live modules (each module's
     offsets from its own direction) must be below 5 % of ε over the same edges at the start.
     After a fault, :meth:`rearm` makes it judge afresh and count the updates it takes.
+
+    ``agree_iter`` and ``phase_iter`` are the current verdicts (since the last fault);
+    ``direction_iterations`` and ``phase_t_min`` the run's figures, counted from the start:
+    the first update from which every live component held one direction (held until the
+    end, or until a process fault found it standing), and the first with ε/ε(0) < 5 %. A
+    fault does not move them once reached. Per fault, ``reagreement`` and ``rephase`` hold
+    the updates from the fault until agreement (ε < 5 %) again: 0 when the fault found it
+    standing and the first judged state after it still shows it (the fault broke nothing);
+    from the fault otherwise, also when it was not yet reached at the fault.
     """
 
     def __init__(self, config, until: str = "phase"):
@@ -53,6 +62,10 @@ class Judge:
         self._since: float = 0.0  # updates at the last rearm
         self._rearmed = False  # a fault happened and re-agreement is not counted yet
         self._rephase = False  # … and the return of ε below 5 % is not counted yet
+        self._agree_held = self._phase_held = False  # … and nothing judged since broke it
+        self._first_agree: float | None = None  # fixed once a fault finds agreement standing
+        self._first_phase: float | None = None
+        self._agree_fixed = self._phase_fixed = False
         self.reagreement: list[float] = []  # updates from each fault to agreement again
         self.rephase: list[float] = []  # … and to ε < 5 % again
 
@@ -65,14 +78,30 @@ class Judge:
                            [latches[k:k + 4] for k in range(0, len(latches), 4)])
 
     def rearm(self, obs: Observation) -> None:
-        """Judge afresh from now on (after a fault); rounds before now are let go."""
-        if self.sync and obs.rounds:
-            self._next_round = max(self._next_round, max(obs.rounds))
+        """Judge afresh from now on (after a fault). Sync: from the first round no module
+        had published yet (the latest states are kept in every mode, the rounds not always:
+        the processes stop keeping them once a run has converged); earlier ones are let go."""
+        if self.sync:
+            seen = [m.seq for m in obs.latest.values()] + list(obs.rounds)
+            self._next_round = max([self._next_round] + [r + 1 for r in seen])
             for r in [r for r in obs.rounds if r < self._next_round]:
                 del obs.rounds[r]
+        self._agree_held, self._phase_held = self.agree_iter is not None, self.phase_iter is not None
+        self._agree_fixed |= self._agree_held
+        self._phase_fixed |= self._phase_held
         self.agree_iter = self.phase_iter = None
         self._since = self.now_iter(obs)
         self._rearmed = self._rephase = True
+
+    @property
+    def direction_iterations(self) -> float | None:
+        """Updates from the start to the first agreement (see the class docstring)."""
+        return self._first_agree if self._agree_fixed else self.agree_iter
+
+    @property
+    def phase_t_min(self) -> float | None:
+        """Updates from the start to the first ε/ε(0) < 5 % (see the class docstring)."""
+        return self._first_phase if self._phase_fixed else self.phase_iter
 
     def _judge(self, obs: Observation, msgs: dict) -> tuple[bool, float | None]:
         """(agreed within every live component, ε ratio) of one snapshot of live modules."""
@@ -102,19 +131,26 @@ class Judge:
     def _record(self, agreed: bool, ratio: float | None, at: float) -> bool:
         if not agreed:
             self.agree_iter = None  # agreement must hold to count
+            self._agree_held = self._phase_held = False  # the fault broke it
             return False
         if self.agree_iter is None:
             self.agree_iter = at
+            if not self._agree_fixed:
+                self._first_agree = at
             if self._rearmed:
-                self.reagreement.append(at - self._since)
+                self.reagreement.append(0.0 if self._agree_held else at - self._since)
                 self._rearmed = False
         if self.until == "direction":
             return True
         self.ratio = ratio
-        if ratio is not None and ratio < TARGET_RATIO and self.phase_iter is None:
+        if ratio is None or ratio >= TARGET_RATIO:
+            self._phase_held = False
+        elif self.phase_iter is None:
             self.phase_iter = at
+            if not self._phase_fixed:
+                self._first_phase = at
             if self._rephase:
-                self.rephase.append(at - self._since)
+                self.rephase.append(0.0 if self._phase_held else at - self._since)
                 self._rephase = False
         return self.phase_iter is not None
 
