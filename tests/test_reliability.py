@@ -61,6 +61,9 @@ def test_r1_killed_module_is_detected_and_the_rest_agree(tmp_path, mode, when):
     assert len(survivors_agree(s)) == 1 and survivors_agree(s) <= sensed_expected("square-4", light)
     assert s["phase_error_ratio"] < 0.05
     assert len(s["reagreement_iterations"]) == 1
+    if when > 0:  # agreed before the kill: the figure is the first agreement's, and the kill broke nothing
+        assert s["direction_iterations"] <= s["modules"][5]["final"]["updates"]
+        assert s["reagreement_iterations"] == [0.0]
 
 
 def test_r1_three_kills_split_the_robot_and_each_part_agrees(tmp_path):
