@@ -21,6 +21,7 @@ from module_node.sensing import Light, LightPath, parse_light, parse_light_path
 from module_node.shapes import Shape, ShapeError, resolve_shape
 from sim_bridge.events import EventSpecError, TopologyEvent, check_events, parse_event
 from sim_bridge.params import MAX_PARTS, BodyParams, load_params
+from sim_bridge.task import LoopSettings
 
 
 class ConfigError(ValueError):
@@ -179,7 +180,7 @@ class RunConfig:
     body: BodyParams = field(default_factory=BodyParams)
     params_file: Path | None = None  # where ``body`` came from, handed to the bridge process
     gui: bool = False
-    deadline: float = 2.0  # seconds the bridge waits for a step's setpoints
+    deadline: float = LoopSettings.deadline  # wall seconds a control step waits for setpoints
     arrive_at: float | None = DEFAULT_ARRIVE_AT  # point lights: rest once the best reading is this
     events: tuple[TopologyEvent, ...] = ()  # connectors that open at a sim time
     arrival: str = "near"  # where a point light is reached (module_node.protocol.ARRIVALS)

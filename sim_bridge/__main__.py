@@ -16,6 +16,7 @@ from module_node.wire.keys import WireKeyError, check_robot
 from sim_bridge.bridge import BridgeConfig, run_bridge
 from sim_bridge.events import check_events, parse_event
 from sim_bridge.params import load_params
+from sim_bridge.task import LoopSettings
 
 
 def main(argv=None) -> int:
@@ -31,8 +32,10 @@ def main(argv=None) -> int:
     ap.add_argument("--friction", type=float, help="ground friction (overrides --params)")
     ap.add_argument("--params", type=Path, help="JSON file overriding body parameters")
     ap.add_argument("--out", type=Path, default=Path("."))
-    ap.add_argument("--deadline", type=float, default=2.0, help="seconds to wait for a tick's setpoints")
-    ap.add_argument("--record-every", type=int, default=10)
+    ap.add_argument("--deadline", type=float, default=LoopSettings.deadline,
+                    help="wall seconds a control step waits for every live module's setpoints")
+    ap.add_argument("--record-every", type=int, default=LoopSettings.record_every,
+                    help="ticks between recorded frames and trajectory rows")
     ap.add_argument("--gui", action="store_true", help="open PyBullet's window (needs a display)")
     ap.add_argument("--event", action="append", default=[], help="topology event detach:A-B@T (repeatable)")
     ap.add_argument("--parts", action="store_true", help="the shape may hold several robots, which latch where they meet")
@@ -51,7 +54,8 @@ def main(argv=None) -> int:
                                               config_file=args.zenoh_config, user=args.user,
                                               password_file=args.password_file),
                            light=parse_light_spec(args.light), params=params, out=args.out,
-                           deadline=args.deadline, record_every=args.record_every, gui=args.gui)
+                           loop=LoopSettings(deadline=args.deadline, record_every=args.record_every),
+                           gui=args.gui)
     except (ValueError, ShapeError, WireKeyError, EndpointError) as exc:
         ap.error(str(exc))
     return serve(lambda stop: run_bridge(cfg, stop), "bridge")

@@ -2,18 +2,19 @@
 
 It tells each module what it touches (faces) and what its sensors read (from the module's
 actual pose, light in the world), ticks the clock, and drives the actuators with the
-setpoints the modules publish. It does this once per *control step* of
-``params.control_ticks`` ticks: the sensors, the clock and one setpoint message per module
-(with setpoints for each tick of the step) go over the wire once per step, and the actuators
-take each tick's setpoints as the physics reaches it. **Lockstep**: a step is simulated once
-every live module's setpoints for it are in; after ``deadline`` seconds the last setpoints
-are used and the step is counted late. So results do not depend on how fast the machine
-is. A module whose liveliness token is gone gives no setpoints: its body stays in the
-world as passive weight, its actuators holding where they are.
+setpoints the modules publish, as the carrier of the control-step loop
+(:meth:`~sim_bridge.task.PhysicsTask.run`): once per *control step* of
+``params.control_ticks`` ticks the sensors, the clock and one setpoint message per module
+(with setpoints for each tick of the step) go over the wire, and the actuators take each
+tick's setpoints as the physics reaches it. **Lockstep**: a step is simulated once every
+live module's setpoints for it are in; after the loop's ``deadline`` the last setpoints are
+used and the step is counted late. So results do not depend on how fast the machine is. A
+module whose liveliness token is gone gives no setpoints: its body stays in the world as
+passive weight, its actuators holding where they are.
 
-Outputs (in ``out``): ``trajectory.csv`` (t, module, x, y, yaw), ``frames.npz`` (node
-positions, phases and directions over time, for pictures), ``sim.json`` (centroid at each
-cycle, counts, timing).
+Outputs (in ``out``, :mod:`sim_bridge.record`): ``trajectory.csv`` (t, module, x, y,
+yaw), ``frames.npz`` (node positions, phases and directions over time, for pictures),
+``sim.json`` (the physics' account: centroid after every tick, counts, timing).
 """
 from __future__ import annotations
 
@@ -32,7 +33,8 @@ from module_node.transport import ZenohOptions, open_session
 from module_node.wire.keys import BRIDGE, Keys, WireKeyError, parse_key
 from module_node.wire.messages import ActMsg, SimControlMsg, WireError
 from sim_bridge.params import BodyParams
-from sim_bridge.task import PhysicsTask
+from sim_bridge.record import write_record
+from sim_bridge.task import LoopSettings, PhysicsTask
 from sim_bridge.world import World, connect, disconnect
 
 
@@ -44,9 +46,7 @@ class BridgeConfig:
     light: Light | LightPath
     params: BodyParams = field(default_factory=BodyParams)
     out: Path = Path(".")
-    deadline: float = 2.0  # seconds to wait for a tick's setpoints before using the last
-    record_every: int = 10  # ticks between recorded frames
-    settle: float = 0.5  # seconds of physics before the first tick (the robot comes to rest)
+    loop: LoopSettings = field(default_factory=LoopSettings)  # settle, deadline, recording interval
     gui: bool = False
     events: tuple = ()  # TopologyEvents (sim_bridge.events)
 
@@ -56,18 +56,19 @@ def _rel(reliable=True):
 
 
 class Bridge:
-    """Carries a :class:`~sim_bridge.task.PhysicsTask`'s messages over zenoh, in lockstep."""
+    """Carries a :class:`~sim_bridge.task.PhysicsTask`'s messages over zenoh (the loop's
+    :class:`~sim_bridge.task.Carrier`)."""
 
-    def __init__(self, cfg: BridgeConfig, session: zenoh.Session, world: World):
-        self.cfg, self.session = cfg, session
-        self.task = PhysicsTask(world, cfg.light, cfg.params, cfg.record_every, cfg.events)
+    def __init__(self, cfg: BridgeConfig, session: zenoh.Session, task: PhysicsTask):
+        self.cfg, self.session, self.task = cfg, session, task
         self.keys = Keys(cfg.robot)
         self.n = cfg.shape.n
         self.inbox: queue.SimpleQueue = queue.SimpleQueue()
         self.acts: dict[int, ActMsg] = {}
         self.alive: set[int] = set()
         self.dropped = 0
-        self.run_ticks: int | None = None
+        self.run_ticks: int | None = None  # as the orchestrator asked
+        self._total = 0  # ticks of the run under way
         self._faces_due: set[int] = set()  # modules (re)started since their faces were sent
         self._decls: list = []
 
@@ -122,8 +123,11 @@ class Bridge:
     def publish_world(self, faces: bool, clock: bytes | None = None) -> None:
         """Every module's sensor readings (and its faces, if asked or if it just (re)started),
         then ``clock``, the control step they are for (None: readings only, before the start)."""
+        self._publish(self.task.sense(clock), faces, clock)
+
+    def _publish(self, senses: list[bytes], faces: bool, clock: bytes | None) -> None:
         due, self._faces_due = self._faces_due, set()
-        for i, wire in enumerate(self.task.sense(clock)):
+        for i, wire in enumerate(senses):
             if faces or i in due:
                 self.pub_faces[i].put(self.task.faces(i))
             self.pub_sense[i].put(wire)
@@ -132,6 +136,20 @@ class Bridge:
 
     def _status(self, ticks: int, done: bool) -> None:
         self.pub_status.put(self.task.status(ticks, done).to_wire())
+
+    # ---- the loop's carrier -------------------------------------------------------------
+    def live(self) -> set[int]:
+        return {m for m in self.alive if m < self.n}
+
+    def tell(self, senses: list[bytes], clock: bytes, first: bool) -> None:
+        self._publish(senses, first, clock)
+
+    def wait(self, timeout: float) -> bool:
+        self._drain(timeout)
+        return True  # over the wire, more can always come
+
+    def stepped(self) -> None:
+        self._status(self._total, False)  # once per step: process faults fall due on this clock
 
     # ---- the run ------------------------------------------------------------------------
     def wait_for_start(self, stop: threading.Event) -> bool:
@@ -146,31 +164,12 @@ class Bridge:
         return self.run_ticks is not None
 
     def run(self, ticks: int, stop: threading.Event) -> dict:
-        task = self.task
-        wall0 = time.monotonic()
-        wait_s = 0.0
-        while task.tick < ticks and not stop.is_set():
-            k = task.tick
-            now_clock, ahead = task.asks(ticks)
-            if now_clock is not None:
-                self.publish_world(k == 0, now_clock)
-            deadline = time.monotonic() + self.cfg.deadline
-            t_wait = time.monotonic()
-            while True:  # lockstep: every live module's setpoints for this step
-                self._drain(0.0)
-                if all(m in self.acts and self.acts[m].tick >= k for m in self.alive if m < self.n):
-                    break
-                if time.monotonic() > deadline:
-                    break  # the task counts the step late and keeps the last setpoints
-                self._drain(min(0.01, max(0.0, deadline - time.monotonic())))
-            wait_s += time.monotonic() - t_wait
-            acts = dict(self.acts)  # this step's; the modules answer the next one meanwhile
-            if ahead is not None:
-                self.publish_world(False, ahead)
-            task.step(acts, {m for m in self.alive if m < self.n}, ticks)  # faces that change go with the next readings
-            self._status(ticks, False)  # once per step: process faults fall due on this clock
-        sim = task.write(self.cfg.out, wall_seconds=time.monotonic() - wall0, wait_seconds=wait_s,
-                         dropped_messages=self.dropped)
+        """The control-step loop over zenoh to tick ``ticks`` (or until ``stop``), then its
+        record written to ``out``; returns ``sim.json``'s contents."""
+        self._total = ticks
+        timing = self.task.run(self, ticks, stop)
+        sim = self.task.account(**timing, dropped_messages=self.dropped)
+        write_record(self.cfg.out, sim, self.task.frames(), self.task.rows)
         self._status(ticks, True)
         return sim
 
@@ -183,10 +182,9 @@ class Bridge:
 def run_bridge(cfg: BridgeConfig, stop: threading.Event) -> None:
     client = connect(cfg.gui)
     try:
-        world = World(client, cfg.shape, cfg.params)
-        world.step(int(round(cfg.settle / cfg.params.dt)))
+        task = PhysicsTask(World(client, cfg.shape, cfg.params), cfg.light, cfg.params, cfg.loop, cfg.events)
         with open_session(cfg.zenoh) as session:
-            bridge = Bridge(cfg, session, world)
+            bridge = Bridge(cfg, session, task)
             bridge.declare()
             try:
                 if bridge.wait_for_start(stop):

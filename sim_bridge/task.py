@@ -2,47 +2,91 @@
 the clock that starts the step, the setpoints the modules answer with driven through the
 step's ticks, and the record of it all.
 
-Whoever carries the messages drives it — the bridge process over zenoh
-(:mod:`sim_bridge.bridge`), the in-process engine over an in-memory bus — so both step
-the physics the same way, tick for tick. It knows nothing of zenoh: it makes and takes
-wire messages.
+:meth:`PhysicsTask.run` is the one control-step loop. Whoever carries the messages hands
+it a :class:`Carrier` — the bridge process over zenoh (:mod:`sim_bridge.bridge`), the
+in-process engine over an in-memory bus — so both step the physics the same way, tick for
+tick, under one :class:`LoopSettings`. It knows nothing of zenoh: it makes and takes wire
+messages.
 
 Per control step (``params.control_ticks`` ticks): :meth:`PhysicsTask.sense` (each
-module's readings from its actual pose), :meth:`PhysicsTask.clock`, then
-:meth:`PhysicsTask.step` with the latest setpoint message of each live module. A module
-whose message for this step is missing keeps its last setpoints (a late step); a dead
-module drives nothing, and its body stays in the world as passive weight.
+module's readings from its actual pose) and the clock go to the modules, the loop waits
+(lockstep) until every live module has answered the step or ``deadline`` has passed, then
+:meth:`PhysicsTask.step` runs it with the latest setpoint message of each live module. A
+module whose message for this step is missing keeps its last setpoints (a late step); a
+dead module drives nothing, and its body stays in the world as passive weight.
+
+What it keeps is the raw record (:meth:`PhysicsTask.account`, :meth:`PhysicsTask.frames`,
+:attr:`PhysicsTask.rows`); :mod:`sim_bridge.record` writes and reads it, and the
+orchestrator measures it.
 """
 from __future__ import annotations
 
-import csv
-import json
-from pathlib import Path
+import time
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
-from module_node.core import desired_offsets, phase_error
 from module_node.core.compass import direction_name
-from module_node.core.phase import TARGET_RATIO
 from module_node.sensing import Light, LightPath, face_readings
-from module_node.shapes import components, topology
 from module_node.wire.messages import ActMsg, ClockMsg, FacesMsg, SenseMsg, SimStatusMsg
 from sim_bridge.params import BodyParams
-from sim_bridge.world import World
+
+if TYPE_CHECKING:  # the task is handed its world; importing this module starts no physics
+    from sim_bridge.world import World
+
+
+@dataclass(frozen=True)
+class LoopSettings:
+    """How the control-step loop runs, whichever carrier it runs over."""
+
+    settle: float = 0.5  # seconds of physics before tick 0 (the robot comes to rest)
+    deadline: float = 2.0  # wall seconds a step waits for every live module's setpoints
+    record_every: int = 10  # ticks between recorded frames and trajectory rows
+
+    def __post_init__(self):
+        if not self.settle >= 0:
+            raise ValueError(f"settle must be ≥ 0 seconds, got {self.settle!r}")
+        if not self.deadline > 0:
+            raise ValueError(f"deadline must be > 0 seconds, got {self.deadline!r}")
+        if isinstance(self.record_every, bool) or not isinstance(self.record_every, int) or self.record_every < 1:
+            raise ValueError(f"record_every must be a whole number of ticks ≥ 1, got {self.record_every!r}")
+
+
+class Carrier(Protocol):
+    """What carries the loop's messages to the modules and their setpoints back."""
+
+    acts: dict[int, ActMsg]  # the latest setpoint message of each module
+
+    def live(self) -> set[int]:
+        """The modules that drive their actuators now (whose answers a step waits for)."""
+
+    def tell(self, senses: list[bytes], clock: bytes, first: bool) -> None:
+        """Hand every module its readings, then ``clock``, the step they are for
+        (``first``: the run's first step)."""
+
+    def wait(self, timeout: float) -> bool:
+        """Take in what has come, waiting up to ``timeout`` seconds for more; False when
+        nothing more can come (all was delivered as it was told)."""
+
+    def stepped(self) -> None:
+        """A control step has been simulated."""
 
 
 class PhysicsTask:
-    """Steps ``world`` (already settled) in control steps from tick 0, lit by ``light`` (a
-    fixed one, or a :class:`~module_node.sensing.LightPath` on the sim clock); records a
-    frame and the trajectory's rows every ``record_every`` ticks."""
+    """Settles ``world`` for ``settings.settle`` seconds, then steps it in control steps
+    from tick 0, lit by ``light`` (a fixed one, or a :class:`~module_node.sensing.LightPath`
+    on the sim clock); records a frame and the trajectory's rows every
+    ``settings.record_every`` ticks."""
 
-    def __init__(self, world: World, light: Light | LightPath, params: BodyParams, record_every: int = 10,
-                 events=()):
-        self.world, self.light, self.P, self.record_every = world, light, params, record_every
+    def __init__(self, world: World, light: Light | LightPath, params: BodyParams,
+                 settings: LoopSettings = LoopSettings(), events=()):
+        self.world, self.light, self.P, self.settings = world, light, params, settings
+        world.step(int(round(settings.settle / params.dt)))
         self.pending = sorted(events, key=lambda e: e.at)  # topology events still to come
         self.topology_events: list[dict] = []  # those carried out: t, kind, modules
         self._changed: set[int] = set()  # modules whose faces changed since last asked
-        self.merges: list[dict] = []  # per latching: its joints and their phase error per step
+        self.merges: list[dict] = []  # per latching: its joints, and its modules' phases per step
         self.n = world.shape.n
         self.t0 = world.t  # sim time of tick 0
         self.tick = 0  # the next tick to simulate
@@ -54,7 +98,7 @@ class PhysicsTask:
         self.centroids = [(0.0, *world.centroid(self.node_xy()))]  # after every tick
         self._frames: dict[str, list] = {"t": [], "outlines": [], "faces": [], "phase": [], "direction": [],
                                          "light_xy": []}
-        self._rows: list[tuple] = []
+        self.rows: list[tuple] = []  # the trajectory: (t, module, x, y, yaw) per recorded frame
         self.steps: list[tuple] = []  # per control step: (t, each module's (direction, resting), light distance)
 
     @property
@@ -67,6 +111,42 @@ class PhysicsTask:
         if self._xy is None:
             self._xy = self.world.node_xy()
         return self._xy
+
+    # ---- the loop -----------------------------------------------------------------------
+    def run(self, carrier: Carrier, total: int, stop=None) -> dict:
+        """Simulate control steps over ``carrier`` until tick ``total`` (or until ``stop``,
+        an event, is set). Lockstep: a step is simulated once every live module's setpoints
+        for it are in, or after ``settings.deadline`` wall seconds with the last ones.
+        Records a last frame at the end. Returns the wall seconds it took and those it spent
+        waiting for setpoints."""
+        wall0, waited = time.monotonic(), 0.0
+        while self.tick < total and not (stop is not None and stop.is_set()):
+            k = self.tick
+            now_clock, ahead = self.asks(total)
+            if now_clock is not None:
+                carrier.tell(self.sense(now_clock), now_clock, k == 0)
+            t_wait = time.monotonic()
+            self._gather(carrier, k, t_wait + self.settings.deadline)
+            waited += time.monotonic() - t_wait
+            acts = dict(carrier.acts)  # this step's; pipelined, the modules answer the next one meanwhile
+            if ahead is not None:
+                carrier.tell(self.sense(ahead), ahead, False)
+            self.step(acts, carrier.live(), total)  # faces that change go with the next readings
+            carrier.stepped()
+        self.record()  # the last frame
+        return {"wall_seconds": time.monotonic() - wall0, "wait_seconds": waited}
+
+    @staticmethod
+    def _gather(carrier: Carrier, k: int, deadline: float) -> None:
+        """Take in setpoints until every live module has answered step ``k`` or later, the
+        deadline has passed, or nothing more can come (the step then counts late)."""
+        while True:
+            more = carrier.wait(0.0)
+            if all(m in carrier.acts and carrier.acts[m].tick >= k for m in carrier.live()):
+                return
+            if not more or time.monotonic() > deadline:
+                return
+            carrier.wait(min(0.01, max(0.0, deadline - time.monotonic())))
 
     # ---- what the modules are told ----------------------------------------------------
     def faces(self, module: int) -> bytes:
@@ -94,33 +174,15 @@ class PhysicsTask:
             self.topology_events.append({"t": t, "kind": "attach", "modules": [a, b],
                                          "faces": [direction_name(sa + 1), direction_name(sb + 1)]})
             self._changed.update((a, b))
-        merge = {"t": t, "joints": [list(j) for j in found], "errors": []}
+        merge = {"t": t, "joints": [list(j) for j in found],
+                 "modules": sorted({x for a, _, b, _ in found for x in (a, b)}), "phase": [], "direction": []}
         self.merges.append(merge)
-        self._joint_error(merge)  # as they latch: the phases of the step before anyone knew
+        self._held(merge)  # as they latch: the phases of the step before anyone knew
 
-    def _joint_error(self, merge: dict) -> None:
-        """A merge's ε over its new joints now (the core's, each module's offsets from its
-        own direction), from the phases the modules last sent."""
-        joints = topology(np.full((self.n, 4), -1), (), merge["joints"])
-        e = phase_error(self.phase, joints, desired_offsets(self.direction))
-        merge["errors"].append(round(float(e), 6))
-
-    def merge_report(self) -> list[dict]:
-        """Per latching: when, its joints, the control steps (one consensus round each) until
-        ε over the new joints fell below 5 % of its value when they latched, and the offset
-        error across each joint at the end (wrapped to ±π, radians)."""
-        out = []
-        for m in self.merges:
-            e = m["errors"]
-            hit = next((k for k, x in enumerate(e) if e[0] <= 0 or x / e[0] < TARGET_RATIO), None)
-            wrapped = []
-            for a, sa, b, sb in m["joints"]:
-                d = self.phase[b] - self.phase[a] - desired_offsets(int(self.direction[a]))[0, sa]
-                wrapped.append(round(float(abs((d + np.pi) % (2 * np.pi) - np.pi)), 6))
-            out.append({"t": m["t"], "modules": sorted({x for a, _, b, _ in m["joints"] for x in (a, b)}),
-                        "joints": [[a, b] for a, _, b, _ in m["joints"]], "rounds_to_coordinate": hit,
-                        "offset_error_rad": wrapped, "joint_error": e})
-        return out
+    def _held(self, merge: dict) -> None:
+        """A merge's modules' phases and directions now, as they last sent them."""
+        merge["phase"].append([float(self.phase[m]) for m in merge["modules"]])
+        merge["direction"].append([int(self.direction[m]) for m in merge["modules"]])
 
     def sense(self, clock: bytes | None = None) -> list[bytes]:
         """Every module's per-face readings from its actual faces, marked for the control step
@@ -186,9 +248,9 @@ class PhysicsTask:
         self.steps.append((round(self.time, 6), {m: (a.direction, a.resting) for m, a in fresh.items()},
                            self.light_distance()))
         for merge in self.merges:  # one more round since each latched
-            self._joint_error(merge)
+            self._held(merge)
         for i in range(n_k):
-            if self.tick % self.record_every == 0:
+            if self.tick % self.settings.record_every == 0:
                 self.record()
             self._topology()
             if i == 0:
@@ -212,7 +274,7 @@ class PhysicsTask:
                            ("direction", self.direction.copy()), ("light_xy", light_xy)):
             self._frames[key].append(value)
         for m, (x, y, yaw) in enumerate(self.world.module_poses(xy)):
-            self._rows.append((round(t, 6), m, x, y, yaw))
+            self.rows.append((round(t, 6), m, x, y, yaw))
 
     # ---- the record -------------------------------------------------------------------
     def light_distance(self) -> float | None:
@@ -224,10 +286,21 @@ class PhysicsTask:
         centres = self.world.module_poses(self.node_xy())[:, :2]
         return float(np.min(np.linalg.norm(centres - np.array([light.x, light.y]) * self.P.side, axis=1)))
 
-    def results(self, **extra) -> dict:
+    def frames(self) -> dict[str, np.ndarray]:
+        """What ``frames.npz`` holds: per recorded frame its time, each module's corners
+        (``outlines``), ``faces``, ``phase`` and ``direction``, where the light was
+        (``light_xy``), and the module ``side``."""
+        f = self._frames
+        return {"t": np.array(f["t"]), "outlines": np.array(f["outlines"]), "faces": np.array(f["faces"]),
+                "phase": np.array(f["phase"]), "direction": np.array(f["direction"]),
+                "light_xy": np.array(f["light_xy"], float), "side": np.float64(self.P.side)}
+
+    def account(self, **extra) -> dict:
         """What ``sim.json`` holds: counts, timing (``extra``), the centroid after every tick,
-        and per control step when it began, for each module that answered it the direction
-        it walked (or rested on) and whether it rested, and how far the light was."""
+        per control step when it began, for each module that answered it the direction it
+        walked (or rested on) and whether it rested, and how far the light was; the topology
+        events, the faces at the end, and per latching its joints and its modules' phases
+        and directions at every step from it on."""
         P = self.P
         return {"ticks": self.tick, "tick": P.tick, "sim_seconds": self.time, **extra,
                 "late_ticks": self.late, "cycle_seconds": P.cycle_seconds,
@@ -235,47 +308,7 @@ class PhysicsTask:
                 "light_distance_m": self.light_distance(),
                 "topology_events": self.topology_events,
                 "faces": self.world.neighbours().tolist(),
-                "parts": self.part_tracks(),
-                "merges": self.merge_report(),
+                "merges": self.merges,
                 "centroids": [[round(float(v), 7) for v in c] for c in self.centroids],
                 "steps": [[t, {str(m): [int(d), bool(r)] for m, (d, r) in acts.items()},
                            None if far is None else round(far, 6)] for t, acts, far in self.steps]}
-
-    def part_tracks(self) -> list[dict]:
-        """The robots at the end (modules joined by closed connectors), each with its
-        centroid (t, x, y) at every recorded frame."""
-        parts = components(self.world.neighbours(), set(range(self.n)))
-        rows: dict[float, list] = {}
-        for t, m, x, y, _ in self._rows:
-            rows.setdefault(t, []).append((m, x, y))
-        out = []
-        for comp in parts:
-            mine = set(comp)
-            track = [[t, float(np.mean([x for m, x, _ in r if m in mine])),
-                      float(np.mean([y for m, _, y in r if m in mine]))] for t, r in sorted(rows.items())]
-            out.append({"modules": comp, "centroids": [[round(v, 7) for v in c] for c in track]})
-        return out
-
-    def write(self, out: Path, **extra) -> dict:
-        """Record a last frame and write ``trajectory.csv``, ``frames.npz`` and ``sim.json``
-        into ``out`` (each whole or not at all); returns the ``sim.json`` contents."""
-        self.record()
-        out.mkdir(parents=True, exist_ok=True)
-        tmp = out / ".trajectory.csv.tmp"
-        with open(tmp, "w", newline="") as fh:
-            wr = csv.writer(fh)
-            wr.writerow(["t", "module", "x", "y", "yaw"])
-            wr.writerows((f"{t:.6f}", m, f"{x:.7f}", f"{y:.7f}", f"{yaw:.7f}") for t, m, x, y, yaw in self._rows)
-        tmp.replace(out / "trajectory.csv")
-        f = self._frames
-        tmp = out / ".frames.tmp.npz"
-        np.savez_compressed(tmp, t=np.array(f["t"]), outlines=np.array(f["outlines"]), faces=np.array(f["faces"]),
-                            phase=np.array(f["phase"]), direction=np.array(f["direction"]),
-                            light_xy=np.array(f["light_xy"], float),
-                            side=self.P.side)
-        tmp.replace(out / "frames.npz")
-        sim = self.results(**extra)
-        tmp = out / ".sim.json.tmp"
-        tmp.write_text(json.dumps(sim, indent=1))
-        tmp.replace(out / "sim.json")
-        return sim

@@ -3,27 +3,50 @@
 The same :class:`~sim_bridge.task.PhysicsTask` the bridge process runs, and one
 :class:`~module_node.protocol.ModuleProtocol` per module — each configured exactly as
 its module process would be — over an in-memory :class:`~orchestrator.engines.bus.Bus` instead
-of zenoh, with the bridge's schedule per control step: every module's readings, the
-clock, rounds and setpoints until every module has answered, then the step. So a
-synchronous run here walks the same path as ``amorph run --mode sync`` with the same
-seed (a test holds them to 1e-6) by construction; only the carrier differs.
+of zenoh, through the same control-step loop (:meth:`~sim_bridge.task.PhysicsTask.run`):
+every module's readings, the clock, rounds and setpoints until every module has answered,
+then the step. So a synchronous run here walks the same path as ``amorph run --mode sync``
+with the same seed (a test holds them to 1e-6) by construction; only the carrier differs.
 Asynchronous runs are not offered here: their timing is the processes' own.
 """
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 from module_node.protocol import ModuleProtocol
 from module_node.wire.messages import StateMsg
 from orchestrator.config import RunConfig
 from orchestrator.engines.bus import Bus
+from orchestrator.measure import measured
 from orchestrator.summary import Summary, observed_summary, with_crawl
 from orchestrator.supervision.judge import Judge, Observation
-from sim_bridge.task import PhysicsTask
+from sim_bridge.record import write_record
+from sim_bridge.task import LoopSettings, PhysicsTask
 from sim_bridge.world import World, connect, disconnect
 
-SETTLE = 0.5  # seconds of physics before tick 0, as the bridge (the robot comes to rest)
+
+class BusCarrier:
+    """The loop's carrier over ``bus``: every module is live, and a message told is
+    answered before :meth:`tell` returns, so nothing is ever waited for."""
+
+    def __init__(self, bus: Bus, task: PhysicsTask, after_step):
+        self.bus, self.task, self.after_step = bus, task, after_step
+        self.acts = bus.acts
+        self._live = set(bus.protocols)
+
+    def live(self) -> set[int]:
+        return self._live
+
+    def tell(self, senses: list[bytes], clock: bytes, first: bool) -> None:
+        now = self.task.time
+        self.bus.broadcast("sense", senses, now)
+        self.bus.broadcast("clock", clock, now)
+
+    def wait(self, timeout: float) -> bool:
+        return False
+
+    def stepped(self) -> None:
+        self.after_step()
 
 
 def run_in_process(cfg: RunConfig, out: Path | None = None, on_progress=None) -> Summary:
@@ -47,29 +70,21 @@ def run_in_process(cfg: RunConfig, out: Path | None = None, on_progress=None) ->
     bus = Bus(protocols, observe=lambda wire: obs.add(StateMsg.from_wire(wire), sync=True))
     client = connect(cfg.gui)
     try:
-        world = World(client, shape, P)
-        world.step(int(round(SETTLE / P.dt)))
-        task = PhysicsTask(world, cc.light, P, events=cfg.events)
-        wall0 = time.perf_counter()
-        ticks, live = cfg.ticks, set(range(n))
-        while task.tick < ticks:
-            now = task.time
-            now_clock, ahead = task.asks(ticks)
-            if now_clock is not None:
-                bus.broadcast("sense", task.sense(now_clock), now)
-                bus.broadcast("clock", now_clock, now)
-            acts = dict(bus.acts)  # this step's (pipelined: the modules answer the next one now)
-            if ahead is not None:
-                bus.broadcast("sense", task.sense(ahead), now)
-                bus.broadcast("clock", ahead, now)
-            task.step(acts, live, ticks)
+        task = PhysicsTask(World(client, shape, P), cc.light, P, LoopSettings(deadline=cfg.deadline), cfg.events)
+        ticks = cfg.ticks
+
+        def after_step():
             status = task.status(ticks, task.tick >= ticks)
             judge.follow(cfg.events, status)
             judge.update(obs)
             if on_progress:
                 on_progress(status, obs, judge)
-        extra = {"wall_seconds": time.perf_counter() - wall0}
-        sim = task.write(out, **extra) if out is not None else task.results(**extra)
+
+        timing = task.run(BusCarrier(bus, task, after_step), ticks)
+        account = task.account(wall_seconds=timing["wall_seconds"])
+        if out is not None:
+            write_record(out, account, task.frames(), task.rows)
+        sim = measured(account, task.frames())
     finally:
         disconnect(client)
     summary = with_crawl(observed_summary(cc, obs, judge, "in-process+physics"), cfg, sim)

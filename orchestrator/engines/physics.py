@@ -10,7 +10,6 @@ cycles that follow ``warmup`` cycles.
 """
 from __future__ import annotations
 
-import json
 import queue
 import sys
 import time
@@ -20,12 +19,14 @@ from module_node.transport import put_reliably
 from module_node.wire.keys import BRIDGE
 from module_node.wire.messages import SimControlMsg, SimStatusMsg, WireError
 from orchestrator.config import ProcessOptions, RunConfig
+from orchestrator.measure import measured
 from orchestrator.summary import ProcessReport, Summary, observed_summary, with_crawl
 from orchestrator.supervision.faults import Carried, carry_out, fault_report, restarter
 from orchestrator.supervision.host import Host, RunFailed
 from orchestrator.supervision.judge import Judge
 from orchestrator.supervision.launch import ModuleLaunch, cpus_of, physics_on_own_cpu, wait_for_modules
 from orchestrator.supervision.secure import BRIDGE_USER
+from sim_bridge.record import read_record
 
 
 def run_robot(cfg: RunConfig, opts: ProcessOptions, out: Path, on_progress=None) -> Summary:
@@ -90,7 +91,7 @@ def run_robot(cfg: RunConfig, opts: ProcessOptions, out: Path, on_progress=None)
         report = ProcessReport(robot=host.robot, endpoint=host.listen[0], pids=pids, ready_seconds=ready,
                                wall_seconds=round(time.monotonic() - t0, 3), status="done", cpus=cpus,
                                **fault_report(host, cc, judge, log))
-    sim = json.loads((out / "sim.json").read_text())
+    sim = measured(*read_record(out))
     summary = with_crawl(observed_summary(cc, host.obs, judge, "processes+physics", report,
                                           [c.record() for c in log]), cfg, sim)
     summary.write(out / "summary.json")

@@ -54,13 +54,14 @@ class Trial:
 
 
 def _run_trial(trial: Trial) -> dict:
-    import json
     import tempfile
     from pathlib import Path
 
     from module_node.shapes import parse_shape
     from orchestrator.config import consensus_config, run_config
     from orchestrator.engines.inprocess import run_in_process
+    from orchestrator.measure import measured
+    from sim_bridge.record import read_record
 
     if trial.layout == "split":
         text, events, cycles = SPLIT
@@ -76,7 +77,7 @@ def _run_trial(trial: Trial) -> dict:
         rc = run_config(cc, cycles=before + after, warmup=0, light_path=path, arrival="under")
     with tempfile.TemporaryDirectory() as tmp:
         s = run_in_process(rc, Path(tmp))
-        sim = json.loads((Path(tmp) / "sim.json").read_text())
+        sim = measured(*read_record(Path(tmp)))  # the record's steps and each robot's track
     c = s.crawl
     shape = rc.consensus.shape
     part = shape.part_of

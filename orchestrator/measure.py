@@ -1,0 +1,66 @@
+"""What the physics' record of a run says, measured: how each latching's new joints came
+into step, and each robot's track at the end. Pure functions over the record
+(:mod:`sim_bridge.record`), the same whichever engine ran the physics."""
+from __future__ import annotations
+
+import numpy as np
+
+from module_node.core import desired_offsets, phase_error
+from module_node.core.phase import TARGET_RATIO
+from module_node.shapes import components, topology
+
+
+def joint_errors(merge: dict, n: int) -> list[float]:
+    """A latching's ε over its new joints at each control step from the one it latched in
+    (the core's ε, each module's offsets from its own direction), from the phases its
+    modules held."""
+    joints = topology(np.full((n, 4), -1), (), merge["joints"])
+    mods = merge["modules"]
+    out = []
+    for held, dirs in zip(merge["phase"], merge["direction"]):
+        phi, d = np.zeros(n), np.zeros(n, dtype=np.int64)
+        phi[mods], d[mods] = held, dirs
+        out.append(round(float(phase_error(phi, joints, desired_offsets(d))), 6))
+    return out
+
+
+def merge_report(merges: list[dict], n: int) -> list[dict]:
+    """Per latching (as the record holds it, of a robot of ``n`` modules): when, its
+    modules and joints, the control steps (one consensus round each) until ε over the new
+    joints fell below 5 % of its value when they latched (None: never), the offset error
+    across each joint at the end (wrapped to ±π, radians), and ε at every step."""
+    out = []
+    for m in merges:
+        e = joint_errors(m, n)
+        hit = next((k for k, x in enumerate(e) if e[0] <= 0 or x / e[0] < TARGET_RATIO), None)
+        at = {mod: k for k, mod in enumerate(m["modules"])}
+        phase, direction = m["phase"][-1], m["direction"][-1]  # at the end
+        wrapped = []
+        for a, sa, b, sb in m["joints"]:
+            d = phase[at[b]] - phase[at[a]] - desired_offsets(int(direction[at[a]]))[0, sa]
+            wrapped.append(round(float(abs((d + np.pi) % (2 * np.pi) - np.pi)), 6))
+        out.append({"t": m["t"], "modules": m["modules"], "joints": [[a, b] for a, _, b, _ in m["joints"]],
+                    "rounds_to_coordinate": hit, "offset_error_rad": wrapped, "joint_error": e})
+    return out
+
+
+def part_tracks(frames: dict, faces) -> list[dict]:
+    """The robots at the end (modules joined by closed connectors, ``faces`` the final
+    neighbours), each with its centroid (t, x, y) at every recorded frame."""
+    nb = np.asarray(faces)
+    n = len(nb)
+    centres = [q.mean(axis=1) for q in frames["outlines"]]  # each module's centre, per frame
+    out = []
+    for comp in components(nb, set(range(n))):
+        mine = set(comp)
+        track = [[round(float(t), 6), float(np.mean([c[m, 0] for m in range(n) if m in mine])),
+                  float(np.mean([c[m, 1] for m in range(n) if m in mine]))] for t, c in zip(frames["t"], centres)]
+        out.append({"modules": comp, "centroids": [[round(v, 7) for v in c] for c in track]})
+    return out
+
+
+def measured(account: dict, frames: dict) -> dict:
+    """The physics' account (``sim.json``) with its latchings measured (``merges``) and the
+    robots at the end with their tracks (``parts``), as the summary takes them."""
+    n = len(account["faces"])
+    return {**account, "merges": merge_report(account["merges"], n), "parts": part_tracks(frames, account["faces"])}
