@@ -431,6 +431,71 @@ def test_pipelined_control_steps_ask_one_step_ahead():
         disconnect(client)
 
 
+class _Silent:
+    """A carrier over which module 0 is live and never answers; ``more``: whether it says
+    more may still come (a wire) or that all was delivered as it was told (the bus)."""
+
+    def __init__(self, more: bool):
+        self.acts, self.more, self.told, self.waits = {}, more, [], 0
+
+    def live(self):
+        return {0}
+
+    def tell(self, senses, clock, first):
+        from module_node.wire.messages import ClockMsg
+        self.told.append((ClockMsg.from_wire(clock).tick, first))
+
+    def wait(self, timeout):
+        self.waits += 1
+        return self.more
+
+    def stepped(self):
+        pass
+
+
+def test_the_loop_waits_for_a_silent_module_until_the_deadline_and_not_where_nothing_more_can_come():
+    """The one control-step loop: each step's clock goes out (the first marked first); a
+    live module that never answers makes every step late, after polling until the deadline
+    over a wire, at once over a carrier that has delivered everything; a frame is recorded
+    every ``record_every`` ticks and at the end."""
+    from sim_bridge.task import LoopSettings, PhysicsTask
+
+    client = connect()
+    try:
+        for more in (True, False):
+            carrier = _Silent(more)
+            task = PhysicsTask(World(client, resolve_shape("single"), P), parse_light("east"), P,
+                               LoopSettings(settle=0.0, deadline=0.05, record_every=3))
+            task.run(carrier, 8)
+            assert carrier.told == [(0, True), (4, False)] and task.late == 2 and task.tick == 8
+            assert (carrier.waits > 2) if more else (carrier.waits == 2), carrier.waits
+            assert task.frames()["t"] == pytest.approx([0, 3 * P.tick, 6 * P.tick, 8 * P.tick])
+    finally:
+        disconnect(client)
+
+
+@pytest.mark.parametrize("bad, what", [({"settle": -1.0}, "settle"), ({"deadline": 0.0}, "deadline"),
+                                       ({"record_every": 0}, "record_every"), ({"record_every": 2.5}, "record_every")])
+def test_loop_settings_refuse_what_cannot_run(bad, what):
+    from sim_bridge.task import LoopSettings
+
+    with pytest.raises(ValueError, match=what):
+        LoopSettings(**bad)
+
+
+def test_a_latching_is_measured_from_the_phases_its_modules_held():
+    """Module 0's east face latches to module 1's west face, both walking east: ε over the
+    joint is |φ1 − φ0 − π| + |φ0 − φ1 + π|, 2π at first and 0.1 a step later (< 5 %), and
+    the offset left across the joint at the end is 0.05."""
+    from orchestrator.measure import merge_report
+
+    merge = {"t": 4.0, "joints": [[0, 0, 1, 1]], "modules": [0, 1], "phase": [[0.0, 0.0], [0.0, math.pi - 0.05]],
+             "direction": [[1, 1], [1, 1]]}
+    (m,) = merge_report([merge], 3)
+    assert m["joint_error"] == [round(2 * math.pi, 6), 0.1] and m["rounds_to_coordinate"] == 1
+    assert m["offset_error_rad"] == [0.05] and m["joints"] == [[0, 1]] and m["modules"] == [0, 1]
+
+
 @pytest.mark.e2e
 def test_pipelined_in_process_engine_matches_the_processes(tmp_path):
     """Pipelined control steps, a light that jumps behind the robot at 2 s: the one-process
