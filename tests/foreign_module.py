@@ -66,7 +66,12 @@ def encode(t: str, fields: list[tuple[str, object]]) -> bytes:
     return msgpack.packb(d, use_bin_type=True, use_single_float=False)
 
 
-def state_bytes(module, seq, direction, confidence, tie, sensed, phase) -> bytes:
+#: The adaptive rule's fields of a StateMsg (§4.3, §7.5), in table order.
+ADAPTIVE_FIELDS = ("src", "stamp", "stale", "age", "gone_src", "gone_stamp")
+
+
+def state_bytes(module, seq, direction, confidence, tie, sensed, phase, extra=()) -> bytes:
+    """A StateMsg; ``extra``: optional fields (name, value) after the seven of the paper."""
     return encode(
         "state",
         [
@@ -77,8 +82,16 @@ def state_bytes(module, seq, direction, confidence, tie, sensed, phase) -> bytes
             ("tie", float(tie)),
             ("sensed", None if sensed is None else float(sensed)),
             ("phase", float(phase)),
+            *[(k, int(v)) for k, v in extra],
         ],
     )
+
+
+def act_bytes(module, tick, setpoints, direction, phase, resting) -> bytes:
+    """An ActMsg (§4.3)."""
+    return encode("act", [("module", int(module)), ("tick", int(tick)),
+                          ("setpoints", [float(x) for x in setpoints]), ("direction", int(direction)),
+                          ("phase", float(phase)), ("resting", bool(resting))])
 
 
 # --------------------------------------------------------------------------- validation (§4.2)
@@ -174,9 +187,13 @@ def f_str(m, name):
     return m[name]
 
 
+def opt_int(m, name, lo, hi, default):
+    return f_int(m, name, lo, hi) if name in m else default
+
+
 def parse_state(payload):
     m = decode(payload, "state")
-    return {
+    out = {
         "module": f_int(m, "module", 0, MAX_ID),
         "seq": f_int(m, "seq", 0, MAX_SEQ),
         "direction": f_int(m, "direction", 0, 4),
@@ -185,9 +202,38 @@ def parse_state(payload):
         "sensed": f_float(m, "sensed", 0.0, 1.0, nil=True),
         "phase": f_float(m, "phase", -PHASE_LIMIT, PHASE_LIMIT),
     }
+    # the optional fields of §4.3, at their defaults when absent
+    out["heading"] = opt_int(m, "heading", 0, 4, out["direction"])
+    out["src"] = opt_int(m, "src", -1, MAX_ID, -1)
+    out["stamp"] = opt_int(m, "stamp", 0, MAX_SEQ, 0)
+    out["stale"] = opt_int(m, "stale", 0, MAX_SEQ, 0)
+    out["age"] = opt_int(m, "age", 0, MAX_SEQ, 0)
+    out["gone_src"] = opt_int(m, "gone_src", -1, MAX_ID, -1)
+    out["gone_stamp"] = opt_int(m, "gone_stamp", -1, MAX_SEQ, -1)
+    out["under"] = opt_int(m, "under", -1, 65535, -1)
+    if "step" in m:
+        f_float(m, "step", -PHASE_LIMIT, PHASE_LIMIT)
+    for name in ("lead",):
+        opt_int(m, name, -1, MAX_ID, -1)
+    for name in ("hop", "far", "dhat"):
+        opt_int(m, name, 0, 65535, 0)
+    opt_int(m, "beat", 0, MAX_SEQ, 0)
+    return out
 
 
-def parse_sense(payload):
+def _faces_list(f):
+    if not isinstance(f, list) or len(f) != 4:
+        raise Invalid("faces")
+    out = []
+    for x in f:
+        if type(x) is not int or not (-1 <= x <= MAX_ID):
+            raise Invalid("face")
+        out.append(x)
+    return out
+
+
+def parse_sense(payload, full=False):
+    """(module, readings), or with ``full`` (module, readings, tick, faces or None)."""
     m = decode(payload, "sense")
     mod = f_int(m, "module", 0, MAX_ID)
     r = m.get("readings")
@@ -199,21 +245,21 @@ def parse_sense(payload):
         if not (0.0 <= x <= 1.0):
             raise Invalid("reading range")
         vals.append(x)
-    return mod, vals
+    tick = opt_int(m, "tick", -1, MAX_SEQ, -1)
+    faces = m.get("faces")
+    faces = None if faces is None else _faces_list(faces)
+    return (mod, vals, tick, faces) if full else (mod, vals)
+
+
+def parse_clock(payload):
+    m = decode(payload, "clock")
+    return {"tick": f_int(m, "tick", 0, MAX_SEQ), "time": f_float(m, "time", 0.0, math.inf),
+            "ticks": f_int(m, "ticks", 1, 20), "dt": f_float(m, "dt", 1e-6, 10.0)}
 
 
 def parse_faces(payload):
     m = decode(payload, "faces")
-    mod = f_int(m, "module", 0, MAX_ID)
-    f = m.get("faces")
-    if not isinstance(f, list) or len(f) != 4:
-        raise Invalid("faces")
-    out = []
-    for x in f:
-        if type(x) is not int or not (-1 <= x <= MAX_ID):
-            raise Invalid("face")
-        out.append(x)
-    return mod, out
+    return f_int(m, "module", 0, MAX_ID), _faces_list(m.get("faces"))
 
 
 def parse_fault_msg(payload):
@@ -277,16 +323,29 @@ def parse_fault_spec(spec: str):
 # --------------------------------------------------------------------------- pure maths (§7)
 
 
-def perceive(readings, fault=None, rng=None):
-    """§7.1 -> (d_R, c_R, valid)."""
+def on_grid(x, step=0.05):
+    """§7.1 step 2: the nearest grid value, half up, clipped to [0, 1]."""
+    k = math.floor(x / step + 0.5 + 1e-9)
+    k = max(0, min(int(math.floor(1.0 / step + 1e-9)), k))
+    return k / 20 if step == 0.05 else round(k * step, 10)
+
+
+def brightest(readings, step=0.05, keep=0):
+    """§7.1 step 1, with the adaptive rule's face hysteresis (``keep``: the face of the
+    previous perception, 0 for none) -> (d_R before any fault, c_R on the grid)."""
     b = 0
     for i in range(1, 4):
         if readings[i] > readings[b]:
             b = i
-    d = b + 1
-    k = math.floor(readings[b] / 0.05 + 0.5 + 1e-9)
-    k = max(0, min(20, k))
-    c = k / 20
+    c = on_grid(readings[b], step)
+    if keep in (1, 2, 3, 4) and on_grid(readings[keep - 1], step) == c:
+        return keep, c
+    return b + 1, c
+
+
+def perceive(readings, fault=None, rng=None, step=0.05, keep=0):
+    """§7.1 -> (d_R, c_R, valid)."""
+    d, c = brightest(readings, step, keep)
     if fault is not None:
         if fault[0] == "stuck":
             c = fault[1]
@@ -404,6 +463,228 @@ def phase_update(phi, d, slot_phases, alpha):
             continue
         acc += slot_phases[k] - phi - desired_offset(d, k + 1)
     return phi + alpha * acc
+
+
+# --------------------------------------------------------------------------- the adaptive rule (§7.5)
+
+RECORDS = 4
+NO_PENDING_A = (-1, 0, -1, 0, 0.0, 0.0)  # (id, seq, src, dir, conf, tie)
+
+
+def adaptive_params(margin=0.4, stale_limit=12, max_age=255, hold=2, band=0.1, dwell=16, tie_noise=0.001):
+    return {"margin": margin, "K": stale_limit, "max_age": max_age, "hold": hold, "band": band,
+            "dwell": dwell, "tie_noise": tie_noise, "F": (stale_limit + 1) // 2}
+
+
+def adaptive_start(me, reading, seq, key):
+    """§7.5's state at the start, from the reading (d_R, c_R, valid), the start's seq and
+    the tie key (one draw of N(0, tie_noise²))."""
+    dR, cR, valid = reading
+    held = (dR, cR, key, me, 0, 0, 0) if valid else (0, 0.0, 0.0, -1, 0, 0, 0)
+    rep = (dR, cR) if valid else (0, None)
+    return {"me": me, "key": key, "held": held, "count": seq, "suspect": False, "suspect_c": None,
+            "rep": rep, "last": rep, "dwelt": 0, "records": [(-1, -1)] * RECORDS, "next": 0,
+            "tomb": (-1, -1), "heard": [(-1, -1)] * 4, "silent": 0, "pending": NO_PENDING_A,
+            "heading": held[0], "run": 1}
+
+
+def _eq(a, b):
+    """Equality where a missing value (None) equals nothing."""
+    return a is not None and b is not None and a == b
+
+
+def adaptive_update(st, reading, slots, p, rng):
+    """One round of §7.5 -> the new state (``st`` is not changed). ``slots``: 4 × None (not
+    present) or a parsed StateMsg with ``id``."""
+    me = st["me"]
+    dH, cH, tH, srcH, stampH, qH, ageH = st["held"]
+    dR, cR, valid = reading
+    M, K = p["margin"], p["K"]
+    # 1. draws
+    u = [rng.random() for _ in range(6)]
+    present = [k for k in range(4) if slots[k] is not None]
+    sensed = {k: slots[k]["sensed"] for k in present if slots[k]["sensed"] is not None}
+    # 2. rule 1 with memory
+    outlier = bool(valid and sensed and cR > max(sensed.values()) + M)
+    suspect = outlier or (st["suspect"] and valid and _eq(cR, st["suspect_c"]))
+    suspect_c = cR if outlier else (st["suspect_c"] if suspect else None)
+    # 3. reading hysteresis
+    rep_d, rep_c = st["rep"]
+    moved = valid and rep_c is not None and (dR != rep_d or cR != rep_c)
+    steady = st["last"][0] == dR and _eq(st["last"][1], cR)
+    big = rep_c is not None and abs(cR - rep_c) >= p["band"] - 1e-9
+    dwelt = (st["dwelt"] + 1 if steady else 1) if moved else 0
+    take = valid and (rep_c is None or not moved or big or dwelt >= p["dwell"] or suspect)
+    if take:
+        rep, dwelt = (dR, cR), 0
+    else:
+        rep = (rep_d, rep_c) if valid else (0, None)
+    last = (dR, cR) if valid else (0, None)
+    # 4. echoes
+    echo = {k for k in present if slots[k]["src"] == me}
+    count = max(st["count"] + 1, max((slots[k]["stamp"] for k in echo), default=-1) + 1)
+    # 5. rule 2
+    offered = {k for k in present if slots[k]["direction"] != 0 and slots[k]["src"] >= 0 and k not in echo}
+    sus = []
+    for k in offered:
+        if k not in sensed:
+            continue
+        if valid:
+            ref = cR
+        else:
+            ref = max((v for j, v in sensed.items() if j != k), default=-math.inf)
+        if math.isfinite(ref) and sensed[k] > ref + M:
+            sus.append(k)
+    gated = len(sus) == 1
+    s = sus[0] if gated else None
+    pend = st["pending"]
+    blocked = False
+    if gated:
+        m = slots[s]
+        same = (pend[0], pend[2], pend[3], pend[4], pend[5]) == (
+            m["id"], m["src"], m["direction"], m["confidence"], m["tie"])
+        blocked = not (same and m["seq"] > pend[1])
+        if not same:
+            pend = (m["id"], m["seq"], m["src"], m["direction"], m["confidence"], m["tie"])
+    elif any(slots[k]["id"] == pend[0] for k in present):
+        pend = NO_PENDING_A
+    listened = [k for k in present if not (gated and blocked and k == s)]
+    usable = [k for k in listened if k in offered]
+    # 6. what is known of each slot's source
+    tombs = [(slots[j]["gone_src"], slots[j]["gone_stamp"]) for j in listened
+             if slots[j]["gone_src"] >= 0 and slots[j]["gone_src"] != me]
+    has = srcH >= 0 and dH != 0
+
+    def rec_of(src):
+        hits = [t for r, t in st["records"] if r >= 0 and r == src]
+        return (max(hits), True) if hits else (-1, False)
+
+    def tomb_of(src):
+        hits = [t for r, t in tombs if r == src]
+        return (max(hits), True) if hits else (-1, False)
+
+    ok = {}
+    for k in present:
+        m = slots[k]
+        as_held = has and m["src"] == srcH
+        rec, recorded = rec_of(m["src"])
+        tomb, tombed = tomb_of(m["src"])
+        known = max(stampH if as_held else -1, rec, tomb)
+        is_known = as_held or recorded or tombed
+        news = m["stamp"] > known
+        if is_known:
+            q = 0 if news and m["stale"] < p["F"] else m["stale"] + 1
+        else:
+            q = 0 if m["stale"] == 0 else m["stale"] + 1
+        age = m["age"] + 1
+        same_copy = as_held and m["stamp"] == stampH and m["stamp"] > max(rec, tomb)
+        if (k in usable and (not is_known or news or same_copy) and m["stale"] < K and q < K
+                and age <= p["max_age"]):
+            ok[k] = (m["src"], m["stamp"], q, age, m["direction"], m["confidence"], m["tie"])
+    # 7. the held copy ages
+    evidence = False
+    for k in present:
+        m = slots[k]
+        new_msg = (m["id"], m["seq"]) != st["heard"][k]
+        downstream = has and m["src"] == srcH and m["stamp"] < stampH
+        evidence = evidence or (new_msg and not downstream)
+    silent = 0 if present else st["silent"] + 1
+    hq, hage = qH + (1 if evidence else 0), ageH + 1
+    tombH = tomb_of(srcH)[0]
+    expired = hq >= K or silent >= K or hage > p["max_age"]
+    heard = [(slots[k]["id"], slots[k]["seq"]) if slots[k] is not None else st["heard"][k] for k in range(4)]
+    # 8. candidates (src, stamp, q, age, d, c, tie), by number
+    cand = {}
+    if has and srcH != me and not expired and stampH > tombH:
+        cand[0] = (srcH, stampH, hq, hage, dH, cH, tH)
+    if valid and not suspect:
+        cand[1] = (me, count, 0, 0, rep[0], rep[1], st["key"])
+    for k, v in ok.items():
+        cand[2 + k] = v
+
+    def fresher(j, i):
+        a, b = cand[j], cand[i]
+        return (a[1] > b[1] or (a[1] == b[1] and (a[2] < b[2] or (a[2] == b[2] and (
+            a[3] < b[3] or (a[3] == b[3] and j < i))))))
+
+    cand = {i: v for i, v in cand.items()
+            if not any(j != i and cand[j][0] == v[0] and fresher(j, i) for j in cand)}
+    # 9. pick
+    if cand:
+        top = max((v[5], v[6]) for v in cand.values())
+        best = [i for i, v in cand.items() if (v[5], v[6]) == top]
+        pick = max(best, key=lambda i: u[i])
+        src, stamp, q, age, d, c, t = cand[pick]
+        held = (d, c, t, src, stamp, q, age)
+    else:
+        held = (0, 0.0, 0.0, -1, 0, 0, 0)
+    # 10. giving a source up
+    records, nxt, tomb_sent = list(st["records"]), st["next"], st["tomb"]
+    if has and held[3] != srcH:
+        seen = [slots[k]["stamp"] for k in usable if slots[k]["src"] == srcH]
+        stamp_p = max([stampH, tombH, *seen])
+        if srcH != me:
+            at = [i for i, (r, _) in enumerate(records) if r >= 0 and r == srcH]
+            if at:
+                records[at[0]] = (srcH, max(stamp_p, records[at[0]][1]))
+            else:
+                records[nxt] = (srcH, stamp_p)
+                nxt = (nxt + 1) % RECORDS
+        if srcH == me or not expired:
+            tomb_sent = (srcH, stampH if srcH == me else stamp_p)
+    # 11. hold
+    run = st["run"] + 1 if held[0] == dH else 1
+    heading = held[0] if run >= p["hold"] else st["heading"]
+    return {"me": me, "key": st["key"], "held": held, "count": count, "suspect": suspect,
+            "suspect_c": suspect_c, "rep": rep, "last": last, "dwelt": dwelt, "records": records,
+            "next": nxt, "tomb": tomb_sent, "heard": heard, "silent": silent, "pending": pend,
+            "heading": heading, "run": run}
+
+
+def adaptive_fields(st):
+    """The adaptive fields of the StateMsg (§7.5), as (name, value)."""
+    d, c, t, src, stamp, q, age = st["held"]
+    return [("heading", st["heading"]), ("src", src), ("stamp", stamp), ("stale", q), ("age", age),
+            ("gone_src", st["tomb"][0]), ("gone_stamp", st["tomb"][1])]
+
+
+# --------------------------------------------------------------------------- setpoints (§8)
+
+FRONT_BACK = {1: ((4, 6), (5, 7)), 2: ((5, 7), (4, 6)), 3: ((0, 2), (1, 3)), 4: ((1, 3), (0, 2))}
+
+
+def gait_f(z, L):
+    """f of Eqs. 4-5 with λ = 2L/π, z reduced to [0, 2π)."""
+    z = z % (2 * math.pi)
+    lam = 2 * L / math.pi
+    if z <= math.pi / 2:
+        return lam * z
+    if z <= math.pi:
+        return lam * (math.pi - z)
+    return 0.0
+
+
+def setpoints(time_s, dt, ticks, phi, d, cycle_seconds, L):
+    """8 setpoints per tick, tick 0 first, in actuator order (§1, §8)."""
+    out = []
+    for i in range(ticks):
+        sp = [0.0] * 8
+        if d in FRONT_BACK:
+            theta = 2 * math.pi * (time_s + i * dt) / cycle_seconds
+            front, back = gait_f(theta + phi, L), gait_f(theta + phi - math.pi / 2, L)
+            for j in FRONT_BACK[d][0]:
+                sp[j] = front
+            for j in FRONT_BACK[d][1]:
+                sp[j] = back
+        out += sp
+    return out
+
+
+def rests(was_resting, held, arrive_at, band):
+    """§8.1, --arrival near: whether the module rests this control step."""
+    if arrive_at is None:
+        return False
+    return held >= arrive_at or (was_resting and held > arrive_at - band + 1e-9)
 
 
 def faces_from_shape(shape: str, my_id: int):

@@ -187,6 +187,121 @@ def test_fault_specs():
             fm.parse_fault_spec(bad)
 
 
+# ----------------------------------------------------------------------------- unit: §7.5 against the code
+
+
+class Feed:
+    """The same uniform values to both implementations, in the order each draws them."""
+
+    def __init__(self, values):
+        self.values = list(values)
+
+    def random(self, shape=None):
+        import numpy as np
+
+        if shape is None:
+            return self.values.pop(0)
+        n = int(np.prod(shape))
+        out, self.values = self.values[:n], self.values[n:]
+        return np.array(out).reshape(shape)
+
+
+def _amorph_round(core, st, reading, msgs, params, u):
+    import numpy as np
+
+    from module_node.core.direction import Reading
+
+    offers = core.AdaptiveOffers.empty(1)
+    for k, m in enumerate(msgs):
+        if m is None:
+            continue
+        offers.present[0, k], offers.id[0, k] = True, m["id"]
+        for f in ("direction", "confidence", "tie", "src", "stamp", "stale", "age", "gone_src",
+                  "gone_stamp", "seq"):
+            getattr(offers, f)[0, k] = m[f]
+        offers.sensed[0, k] = np.nan if m["sensed"] is None else m["sensed"]
+    r = Reading.of(reading[0], reading[1] if reading[2] else np.nan)
+    return core.adaptive_update(st, r, offers, params, Feed(u))
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_adaptive_rule_of_section_7_5_is_the_code(seed):
+    """§7.5 as the foreign module runs it, against module_node/core/adaptive.py: a 3×3
+    robot whose readings wander, with lost and repeated messages, a module cut off for a
+    while and a sensor stuck high, the same draws fed to both; every field a neighbour
+    reads, every round."""
+    import random as rnd
+
+    import numpy as np
+
+    from module_node.core import adaptive as core
+    from module_node.core.direction import Reading
+
+    rng = rnd.Random(seed)
+    n, side = 9, 3
+    faces = [[(i + 1) if i % side < side - 1 else -1, (i - 1) if i % side else -1,
+              (i - side) if i >= side else -1, (i + side) if i < n - side else -1] for i in range(n)]
+    params = core.AdaptiveParams(stale_limit=5, dwell=3, hold=2)
+    p = fm.adaptive_params(params.outlier_margin, params.stale_limit, params.max_age, params.hold,
+                           params.band, params.dwell, params.tie_noise)
+    stuck, deaf = rng.sample(range(n), 2)
+
+    def reading(i, r):
+        if i == stuck and r % 7 < 4:
+            return (1, rng.choice([0.95, 1.0]), True)
+        if rng.random() < 0.05:
+            return (0, float("nan"), False)
+        d = 1 + (i + r // 5) % 4
+        return (d, round(rng.choice([2, 3, 4, 12, 13, 17, 18]) * 0.05, 10), True)
+
+    ours, theirs = [], []
+    for i in range(n):
+        rd = reading(i, 0)
+        key = float(rng.choice([-1e-3, 0.0, 1e-3]) + rng.random() * 1e-4)
+        ours.append(fm.adaptive_start(i, rd, 0, key))
+
+        class Key:
+            def normal(self, loc, scale, size):
+                return np.array([key])
+
+        st = core.initial_adaptive_state(Reading.of(rd[0], rd[1] if rd[2] else np.nan), [i], params, Key())
+        theirs.append(st)
+
+    def message(i, st, sensed):
+        d, c, t, src, stamp, q, age = st["held"]
+        return {"id": i, "seq": st["count"], "direction": d, "confidence": c, "tie": t, "src": src,
+                "stamp": stamp, "stale": q, "age": age, "gone_src": st["tomb"][0],
+                "gone_stamp": st["tomb"][1], "sensed": sensed}
+
+    sensed = [None] * n
+    changed = tombs = suspects = 0
+    msgs = [message(i, ours[i], sensed[i]) for i in range(n)]
+    for r in range(1, 45):
+        # this round's messages, or now and then the last round's again (async: nothing new)
+        msgs = [message(i, ours[i], sensed[i]) if rng.random() > 0.15 else msgs[i] for i in range(n)]
+        readings = [reading(i, r) for i in range(n)]
+        for i in range(n):
+            heard = not (i == deaf and 15 <= r < 25)  # a module cut off for a while
+            slots = [msgs[f] if f >= 0 and heard and rng.random() > 0.2 else None for f in faces[i]]
+            u = [rng.random() for _ in range(6)]
+            before = ours[i]["held"]
+            ours[i] = fm.adaptive_update(ours[i], readings[i], slots, p, Feed(u))
+            theirs[i] = _amorph_round(core, theirs[i], readings[i], slots, params, u)
+            t = theirs[i]
+            want = (int(t.direction[0]), float(t.confidence[0]), float(t.tie[0]), int(t.src[0]),
+                    int(t.stamp[0]), int(t.stale[0]), int(t.age[0]))
+            assert ours[i]["held"] == want, (r, i)
+            assert ours[i]["tomb"] == (int(t.gone_src[0]), int(t.gone_stamp[0])), (r, i)
+            assert ours[i]["heading"] == int(t.heading[0]) and ours[i]["count"] == int(t.seq[0]), (r, i)
+            changed += ours[i]["held"] != before
+            tombs += ours[i]["tomb"][0] >= 0
+            suspects += ours[i]["suspect"]
+        sensed = [rd[1] if rd[2] else None for rd in readings]
+    # the values moved, sources were given up and a sensor distrusted: the comparison saw
+    # the rule at work
+    assert changed > 50 and tombs > 20 and suspects > 0, (changed, tombs, suspects)
+
+
 # ----------------------------------------------------------------------------- e2e helpers
 
 
