@@ -37,13 +37,20 @@ class SensorFault:
     direction: int | None = None  # stuck: toward this face, None = the real brightest
 
     def spec(self) -> str:
+        """The spec string, which :func:`parse_fault` reads back as this fault exactly."""
         if self.kind == "stuck":
-            tail = f":{self.value:g}" + (f":{self.direction}" if self.direction else "")
+            tail = f":{_exact(self.value)}" + (f":{self.direction}" if self.direction else "")
         elif self.kind == "noise":
-            tail = f":{self.value:g}"
+            tail = f":{_exact(self.value)}"
         else:
             tail = ""
         return f"sensor:{self.module}:{self.kind}{tail}"
+
+
+def _exact(v: float) -> str:
+    """``v`` as short as ``:g`` writes it, with every digit it needs to read back the same."""
+    short = f"{v:g}"
+    return short if float(short) == v else repr(float(v))
 
 
 PROCESS_KINDS = ("kill", "stop", "cont", "restart")
