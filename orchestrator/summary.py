@@ -129,7 +129,7 @@ class CrawlReport:
     direction_history: list[dict] = field(default_factory=list)  # per control step, below
     topology_events: list[dict] = field(default_factory=list)  # connectors opened or latched: t, kind, modules
     parts: list[dict] = field(default_factory=list)  # the robots at the end, see parts_report
-    merges: list[dict] = field(default_factory=list)  # per latching, see PhysicsTask.merge_report
+    merges: list[dict] = field(default_factory=list)  # per latching, see orchestrator.measure.merge_report
 
 
 _PARTS = {"processes": ProcessReport, "crawl": CrawlReport}
