@@ -7,16 +7,25 @@ Before any work is sent, every worker is asked what would decide a trial's resul
 (:func:`identity`: the code fingerprint that stamps kept trials, the libraries' versions,
 Python's); one that differs from this client is refused by name. A worker that joins later
 checks itself before its first trial. A worker lost mid-trial costs only that trial's
-time: the scheduler runs it again on another worker, and its result arrives once."""
+time: the scheduler runs it again on another worker, and its result arrives once.
+
+:class:`LoopbackCluster` starts a scheduler and workers as processes on this machine (the
+tests and ``bench/cluster.py`` use it)."""
 from __future__ import annotations
 
+import json
+import os
 import platform
 import queue
+import signal
+import subprocess
+import sys
 import time
+from concurrent.futures import CancelledError
+from pathlib import Path
 from typing import Callable, Iterator
 
 from distributed import Client, get_worker
-from distributed.client import FuturesCancelledError
 
 from orchestrator.config import ConfigError
 from orchestrator.experiments import trials as trials_common
@@ -189,12 +198,8 @@ def _result(future, address: str, kept: int, total: int):
         return future.result()
     except WorkerMismatch as exc:
         raise ConfigError(str(exc)) from None
-    except (FuturesCancelledError, OSError, TimeoutError) as exc:
+    except (CancelledError, OSError, TimeoutError) as exc:  # Dask's cancelled futures are the first
         raise _lost(address, kept, total, exc) from None
-    except Exception as exc:
-        if type(exc).__name__ == "CancelledError":  # asyncio's or concurrent.futures'
-            raise _lost(address, kept, total, exc) from None
-        raise
 
 
 def _workers(client: Client, address: str, kept: int, total: int) -> set[str]:
@@ -209,3 +214,101 @@ def _lost(address: str, kept: int, total: int, exc: BaseException) -> trials_com
     return trials_common.ClusterError(
         f"the Dask scheduler at {address} went away ({type(exc).__name__}) after {kept} of the {total} "
         "trials sent had come back")
+
+
+# ---- a cluster on this machine, for trying --cluster, the tests and the benchmark ----------
+
+def _until(predicate, timeout: float, what: str):
+    """``predicate()``'s first truthy value, asked every 50 ms; TimeoutError after ``timeout``."""
+    deadline = time.monotonic() + timeout
+    while True:
+        value = predicate()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"no {what} within {timeout:g} s")
+        time.sleep(0.05)
+
+
+class LoopbackCluster:
+    """A real ``dask scheduler`` and ``dask worker`` processes (one thread each, no nanny, so
+    a SIGKILL ends a worker for good) on free loopback ports, each in its own process group;
+    :meth:`close` (or leaving the ``with``) stops every one of them, also on Ctrl-C. Their
+    logs go to ``workdir``."""
+
+    def __init__(self, workdir: Path, workers: int = 0, env: dict | None = None):
+        self.workdir, self.env = Path(workdir), env
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.workdir.mkdir(parents=True, exist_ok=True)
+        info = self.workdir / "scheduler.json"
+        info.unlink(missing_ok=True)
+        try:
+            self._start("scheduler", ["scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
+                                      "--scheduler-file", str(info)])
+            self.address = _until(lambda: _address_in(info), 60, "scheduler address")
+            self.client = Client(self.address, timeout=CONNECT_S, set_as_default=False)
+            for k in range(workers):
+                self.start_worker(f"worker-{k + 1}")
+        except BaseException:
+            self.close()
+            raise
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def _start(self, name: str, args: list[str], env: dict | None = None) -> subprocess.Popen:
+        dask = Path(sys.executable).with_name("dask")  # installed with distributed, beside python
+        with open(self.workdir / f"{name}.log", "w") as log:
+            self.procs[name] = subprocess.Popen([str(dask), *args], cwd=self.workdir, stdout=log,
+                                                stderr=subprocess.STDOUT, env=env or self.env,
+                                                start_new_session=True)
+        return self.procs[name]
+
+    def start_worker(self, name: str, env: dict | None = None) -> str:
+        """Start a worker called ``name`` (``env``: its environment); its address once joined."""
+        self._start(name, ["worker", self.address, "--name", name, "--nthreads", "1", "--no-nanny",
+                           "--no-dashboard", "--host", "127.0.0.1", "--local-directory", str(self.workdir / name)],
+                    env)
+        return _until(lambda: self.worker(name), 60, f"worker {name} joined")
+
+    def worker(self, name: str) -> str | None:
+        """The address of the worker called ``name`` if it is joined now."""
+        workers = self.client.scheduler_info(n_workers=-1)["workers"]
+        return next((a for a, w in workers.items() if w.get("name") == name), None)
+
+    def stop(self, name: str, sig: int = signal.SIGTERM) -> None:
+        """Stop ``name`` (a worker or "scheduler") with ``sig``; a worker is waited for until
+        the scheduler has let it go."""
+        _stop_group(self.procs.pop(name), sig)
+        if name != "scheduler":
+            _until(lambda: self.worker(name) is None, 60, f"worker {name} gone from the scheduler")
+
+    def close(self) -> None:
+        client = getattr(self, "client", None)
+        if client is not None:
+            client.close()
+        for name in sorted(self.procs, key=lambda n: n == "scheduler"):  # the scheduler last
+            _stop_group(self.procs.pop(name), signal.SIGTERM)
+
+
+def _address_in(info: Path) -> str | None:
+    try:
+        return json.loads(info.read_text()).get("address")
+    except (OSError, ValueError):
+        return None  # not written yet, or half written
+
+
+def _stop_group(proc: subprocess.Popen, sig: int) -> None:
+    """Send ``sig`` to ``proc``'s process group; SIGKILL it if it has not ended in 15 s."""
+    try:
+        os.killpg(proc.pid, sig)
+    except ProcessLookupError:
+        pass
+    try:
+        proc.wait(timeout=15)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=15)

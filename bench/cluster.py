@@ -1,0 +1,121 @@
+"""Benchmark: an experiment's physics trials on one local worker, on the local pool (one
+process per core), and on a Dask cluster of real ``dask scheduler`` / ``dask worker``
+processes on this machine (one thread each), side by side in one run; then the scheduler's
+overhead per trial, from trials that do nothing sent through the same path.
+
+    .venv/bin/python -m bench.cluster [--shapes pair-along,L] [--seeds 2] [--workers 2]
+                                      [--noop 200] [--out out/bench-cluster]
+
+Prints a JSON report (also written to OUT/results.json). Every process it starts is
+stopped when it ends, also on Ctrl-C or SIGTERM.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import signal
+import statistics
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from module_node.protocol import PHASE_SCHEMES
+from orchestrator.experiments import trials as trials_common
+from orchestrator.experiments.locomotion import Trial, _run_trial
+from orchestrator.output import write_json
+
+
+@dataclass(frozen=True)
+class Noop:
+    """A trial that does nothing: what the cluster costs around a trial."""
+
+    n: int
+
+    @property
+    def key(self) -> str:
+        return f"noop-{self.n}"
+
+
+def noop(trial: Noop) -> dict:
+    return {"key": trial.key}
+
+
+def _speeds(results: dict) -> dict:
+    """What a trial's result says about the robot (its real-time factor is the machine's)."""
+    return {k: r["speed_per_cycle_pct"] for k, r in sorted(results.items())}
+
+
+def local(trials: list, out: Path, workers: int) -> dict:
+    t0 = time.perf_counter()
+    res = trials_common.run_trials(trials, out, _run_trial, workers=workers)
+    wall = time.perf_counter() - t0
+    return {"workers": workers, "wall_s": wall, "trials_per_min": 60 * len(trials) / wall,
+            "speeds": _speeds(res)}
+
+
+def on_cluster(address: str, trials: list, run_one, workers: int) -> dict:
+    from orchestrator.experiments.cluster import run_on_cluster
+
+    stamps = {t.key: trials_common.stamp(t) for t in trials}
+    seconds: list[float] = []
+    t0 = time.perf_counter()
+    res = {r["key"]: r for r in run_on_cluster(address, trials, run_one, stamps, lambda note: None, seconds)}
+    wall = time.perf_counter() - t0
+    return {"workers": workers, "wall_s": wall, "trials_per_min": 60 * len(trials) / wall,
+            "trial_s_mean": statistics.mean(seconds), "trial_s_max": max(seconds),
+            "trial_s_sum": sum(seconds), "results": res}
+
+
+def _interrupted(signum, frame):
+    raise KeyboardInterrupt
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--shapes", default="pair-along,L", help="phase-schemes shapes")
+    ap.add_argument("--seeds", type=int, default=2)
+    ap.add_argument("--cycles", type=int, default=1)
+    ap.add_argument("--workers", type=int, default=2, help="cluster workers (one thread each)")
+    ap.add_argument("--noop", type=int, default=200, help="no-op trials for the overhead")
+    ap.add_argument("--out", type=Path, default=Path("out/bench-cluster"))
+    args = ap.parse_args()
+    signal.signal(signal.SIGTERM, _interrupted)  # stopped as by Ctrl-C: every process stopped
+
+    from orchestrator.experiments.cluster import LoopbackCluster
+
+    trials = [Trial(s, 1, scheme, seed, 0.6, args.cycles, 1)
+              for s in args.shapes.split(",") for scheme in PHASE_SCHEMES for seed in range(args.seeds)]
+    out = args.out
+    for name in ("local-1", f"local-{os.cpu_count()}"):
+        if (out / name).exists():  # a fresh run each time: kept trials would not run
+            for f in (out / name / "trials").glob("*.json"):
+                f.unlink()
+    report = {"benchmark": "cluster", "machine": platform.machine(), "cpus": os.cpu_count(),
+              "python": platform.python_version(), "experiment": "phase-schemes",
+              "shapes": args.shapes, "seeds": args.seeds, "cycles": args.cycles, "trials": len(trials)}
+    report["local_1"] = local(trials, out / "local-1", 1)
+    report["local_pool"] = local(trials, out / f"local-{os.cpu_count()}", os.cpu_count())
+    t0 = time.perf_counter()
+    with LoopbackCluster(out / "cluster", workers=args.workers,
+                         env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}) as c:
+        report["cluster_start_s"] = time.perf_counter() - t0
+        run = on_cluster(c.address, trials, _run_trial, args.workers)
+        report["same_results"] = _speeds(run.pop("results")) == report["local_1"]["speeds"]
+        report["cluster"] = run
+        idle = run["wall_s"] - run["trial_s_sum"] / args.workers
+        report["cluster"]["beyond_trials_per_trial_s"] = idle / len(trials)
+        nothing = on_cluster(c.address, [Noop(k) for k in range(args.noop)], noop, args.workers)
+        nothing.pop("results")
+        report["noop"] = {"trials": args.noop, "wall_s": nothing["wall_s"],
+                          "overhead_per_trial_ms": 1000 * nothing["wall_s"] / args.noop,
+                          "on_worker_ms_mean": 1000 * nothing["trial_s_mean"]}
+    for k in ("local_1", "local_pool"):
+        report[k].pop("speeds")
+    write_json(out / "results.json", report)
+    print(json.dumps(report, indent=1))
+
+
+if __name__ == "__main__":
+    main()
