@@ -81,10 +81,10 @@ def run_in_process(cfg: RunConfig, out: Path | None = None, on_progress=None) ->
                 on_progress(status, obs, judge)
 
         timing = task.run(BusCarrier(bus, task, after_step), ticks)
-        account = task.account(wall_seconds=timing["wall_seconds"])
+        account, frames = task.account(wall_seconds=timing["wall_seconds"]), task.frames()
         if out is not None:
-            write_record(out, account, task.frames(), task.rows)
-        sim = measured(account, task.frames())
+            write_record(out, account, frames, task.rows)
+        sim = measured(account, frames)
     finally:
         disconnect(client)
     summary = with_crawl(observed_summary(cc, obs, judge, "in-process+physics"), cfg, sim)
