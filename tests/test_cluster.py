@@ -17,7 +17,6 @@ import pytest
 
 from tests.helpers import ROOT, amorph, start_amorph, wait_for
 
-pytestmark = [pytest.mark.e2e, pytest.mark.xdist_group("cluster")]
 
 # phase-schemes --quick's preset, as options (the command has no --quick).
 PHASE_SCHEMES = ("phase-schemes", "--shapes", "pair-along,L", "--cycles", "1", "--seeds", "1")
@@ -41,6 +40,31 @@ def _trial_files(out: Path) -> list[str]:
     return sorted(p.name for p in (out / "trials").glob("*.json"))
 
 
+def test_a_worker_is_told_what_differs_from_the_client():
+    from orchestrator.experiments.cluster import differences, identity
+
+    ours = identity()
+    assert differences(ours, ours) == []
+    older = {**ours, "libraries": {**ours["libraries"], "numpy": "1.26.0"}}
+    assert differences(older, ours) == [f"numpy 1.26.0 (here {ours['libraries']['numpy']})"]
+    other = {**ours, "fingerprint": "0123456789abcdef"}
+    assert "code fingerprint 0123456789abcdef" in differences(other, ours)[0]
+    assert differences({**ours, "python": "3.12.0"}, ours) == [f"Python 3.12.0 (here {ours['python']})"]
+
+
+@pytest.mark.parametrize("name, cluster, said", [
+    ("phase-scaling", "tcp://127.0.0.1:8786", "runs no physics trials"),
+    ("phase-schemes", "", "expected a Dask scheduler's address"),
+])
+def test_cluster_is_refused_where_it_cannot_apply(tmp_path, name, cluster, said):
+    from orchestrator import api
+
+    with pytest.raises(api.ConfigError, match=said):
+        api.experiment(name, tmp_path / "out", quick=True, cluster=cluster)
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.e2e
 def test_without_cluster_dask_is_not_imported(tmp_path):
     code = f"""
 import sys
@@ -65,6 +89,8 @@ if __name__ == "__main__":
     assert r.stdout.strip() == "[]"
 
 
+@pytest.mark.e2e
+@pytest.mark.xdist_group("cluster")
 def test_a_worker_on_changed_code_is_refused_by_name(cluster, tmp_path):
     # A copy of the source with one line added, first on the worker's path: the worker runs
     # other code, as one on a machine with an older checkout would.
@@ -86,6 +112,8 @@ def test_a_worker_on_changed_code_is_refused_by_name(cluster, tmp_path):
         cluster.stop("changed")
 
 
+@pytest.mark.e2e
+@pytest.mark.xdist_group("cluster")
 def test_experiments_on_the_cluster_equal_the_local_run_though_a_worker_dies_mid_trial(cluster, tmp_path):
     from orchestrator.experiments.cluster import TOPIC
 
@@ -110,9 +138,10 @@ def test_experiments_on_the_cluster_equal_the_local_run_though_a_worker_dies_mid
         def started_on_victim():
             while not started.empty():
                 seen.append(started.get())
-            return next((e for e in seen if e["worker"] == victim), None)
+            return next((e for e in seen if e["worker"] == victim), None) or proc.poll() is not None
 
         killed = wait_for(started_on_victim, 600, "a trial to start on good-2")
+        assert proc.poll() is None, proc.communicate()
         cluster.stop("good-2", signal.SIGKILL)
         stdout, stderr = proc.communicate(timeout=900)
     finally:
@@ -128,6 +157,7 @@ def test_experiments_on_the_cluster_equal_the_local_run_though_a_worker_dies_mid
     assert "ran again" in stderr and "6/6" in stderr, stderr
 
 
+@pytest.mark.e2e
 def test_a_lost_scheduler_keeps_what_finished_and_the_same_command_resumes(tmp_path):
     from orchestrator.experiments.cluster import TOPIC, LoopbackCluster
 
@@ -136,7 +166,8 @@ def test_a_lost_scheduler_keeps_what_finished_and_the_same_command_resumes(tmp_p
     with LoopbackCluster(tmp_path / "first", workers=1) as first:
         proc = start_amorph("experiment", *one_shape, "--cluster", first.address, env=ENV)
         try:
-            wait_for(lambda: _trial_files(out), 600, "a first trial kept")
+            wait_for(lambda: _trial_files(out) or proc.poll() is not None, 600, "a first trial kept")
+            assert proc.poll() is None, proc.communicate()
             first.stop("scheduler", signal.SIGKILL)
             stdout, stderr = proc.communicate(timeout=300)
         finally:
