@@ -2,15 +2,21 @@
 """A "foreign" amorph module written from docs/protocol.md alone.
 
 It imports nothing from amorph: only zenoh (eclipse-zenoh), msgpack and the
-standard library.  It joins an `amorph consensus --engine processes` robot as one
-module (unclocked), keeps the wire contract of docs/protocol.md and runs the
-direction consensus (§7.2) and Alg. 1 (§7.3) in sync (§6.1) or async (§6.2) rounds.
+standard library.  It takes a module's place in an `amorph consensus --engine
+processes` robot (unclocked) or, clocked (§8), in a robot that walks in `amorph run
+--external`; keeps the wire contract of docs/protocol.md and runs the paper's
+direction consensus (§7.2) or the adaptive rule (§7.5), then Alg. 1 (§7.3), in sync
+(§6.1) or async (§6.2) rounds; clocked, it sends setpoints (§8) and rests by the
+arrival rule (§8.1, `near`).
 
     python tests/foreign_module.py --robot R --id I --connect tcp/127.0.0.1:PORT \
         [--mode sync|async] [--period S] [--seed N] [--alpha A] [--outlier-margin M]
+    python tests/foreign_module.py ARGS…   # ARGS: OUT/run.json → external → "<id>"
 
-Parameters not given on the command line are taken from the run's `RunMsg`
-(a get on `amorph/<robot>/run`, §3/§13), else from the defaults of §5.1.
+It takes the options of §5.1. Parameters not given on the command line are taken from
+the run's `RunMsg` (a get on `amorph/<robot>/run`, §3/§13; not when clocked), else from
+the defaults of §5.1. It refuses (exit 2) what it does not implement: the accelerated
+phase rule, `--arrival under`, `--secure`, link faults.
 
 Exit codes (§5.1): 0 after SIGTERM/SIGINT (or when the orchestrator / parent is gone),
 2 on bad arguments, 3 when the zenoh session cannot be opened.
@@ -282,6 +288,9 @@ def parse_run(payload):
         raise Invalid("faults")
     out["faults"] = faults
     out["lease_ms"] = f_int(m, "lease_ms", 1, 10**7)
+    for name in ("direction", "phase_rule"):  # optional (§4.3 run)
+        if name in m:
+            out[name] = f_str(m, name)
     return out
 
 
@@ -326,7 +335,7 @@ def parse_fault_spec(spec: str):
 def on_grid(x, step=0.05):
     """§7.1 step 2: the nearest grid value, half up, clipped to [0, 1]."""
     k = math.floor(x / step + 0.5 + 1e-9)
-    k = max(0, min(int(math.floor(1.0 / step + 1e-9)), k))
+    k = max(0, min(math.floor(1.0 / step + 1e-9), k))
     return k / 20 if step == 0.05 else round(k * step, 10)
 
 
@@ -643,7 +652,7 @@ def adaptive_update(st, reading, slots, p, rng):
 
 def adaptive_fields(st):
     """The adaptive fields of the StateMsg (§7.5), as (name, value)."""
-    d, c, t, src, stamp, q, age = st["held"]
+    _, _, _, src, stamp, q, age = st["held"]
     return [("heading", st["heading"]), ("src", src), ("stamp", stamp), ("stale", q), ("age", age),
             ("gone_src", st["tomb"][0]), ("gone_stamp", st["tomb"][1])]
 
@@ -709,8 +718,9 @@ def faces_from_shape(shape: str, my_id: int):
 
 
 class Neighbour:
-    def __init__(self, nid):
+    def __init__(self, nid, since):
         self.id = nid
+        self.since = since  # t_open(n): the origin of its grace (§5.4)
         self.alive = "unknown"
         self.latest = None  # dict
         self.by_round: dict[int, dict] = {}
@@ -734,6 +744,16 @@ class Module:
         self.margin = params["outlier_margin"]
         self.phases = params["phases"]
         self.initial_phase = params["initial_phase"]
+        self.direction_rule = params["direction"]
+        self.ap = params["adaptive"]  # the adaptive rule's parameters (§7.5)
+        self.clocked = params["clocked"]
+        self.round_steps = params["round_steps"]
+        self.gait_l = params["gait_l"]
+        self.cycle_seconds = params["cycle_seconds"]
+        self.arrive_at = params["arrive_at"]
+        self.grace = params["neighbour_grace"]
+        self.republish = params["republish"]
+        self.step = params["sensor_step"]
         self.rng = random.Random(params["seed"])
         self.events: queue.Queue = queue.Queue()
         self.lock = threading.Lock()
@@ -749,8 +769,18 @@ class Module:
         self.seq = 0
         self.held = (0, 0.0, 0.0, False)
         self.pending = NO_PENDING
+        self.ad = None  # the adaptive rule's state (§7.5)
+        self.face = 0  # the face of the last perception, before any fault (§7.1)
         self.phi = 0.0
         self.reading = (0, 0.0, False)
+        self.t_open = None
+        self.raw_tick = -1  # the control step the readings are for (§4.3 sense)
+        self.clock = None  # the ClockMsg waiting for our setpoints (§8)
+        self.next_round_tick = 1
+        self.resting = False
+        self.waiting: list[int] = []  # clocked sync: neighbours the barrier waits for
+        self.asked_at = None
+        self.recent: list[tuple[int, bytes]] = []  # (seq, state) of the last two rounds (§10)
         self.last_state = None  # bytes last put
         self.last_put = 0.0
         self.last_round = 0.0
@@ -786,6 +816,8 @@ class Module:
         self.key_sense = self.k("sim", self.id, "sense")
         self.key_faces = self.k("sim", self.id, "faces")
         self.key_fault = self.k("ctl", self.id, "fault")
+        self.key_clock = self.k("sim", "clock")
+        self.t_open = time.monotonic()  # §5.2 step 3: the grace of the --faces neighbours
         # 1. publishers
         self.state_pub = session.declare_publisher(
             self.key_state,
@@ -793,8 +825,16 @@ class Module:
             congestion_control=z.CongestionControl.BLOCK,
             express=False,
         )
+        self.act_pub = None
+        if self.clocked:
+            self.act_pub = session.declare_publisher(
+                self.k("mod", self.id, "act"), reliability=z.Reliability.RELIABLE,
+                congestion_control=z.CongestionControl.BLOCK, express=False)
         # 2. own subscribers
-        for key in (self.key_sense, self.key_faces, self.key_fault):
+        self.own_keys = [self.key_sense, self.key_faces, self.key_fault]
+        if self.clocked:
+            self.own_keys.append(self.key_clock)
+        for key in self.own_keys:
             self.decls.append(session.declare_subscriber(key, self._on_sample))
             self.subscriptions.append(key)
         # 3. queryables
@@ -802,7 +842,7 @@ class Module:
         self.decls.append(session.declare_queryable(self.key_info, self._on_info_query))
         # 4. neighbours, if the faces are known already
         if self.faces is not None:
-            self._set_faces(self.faces, force=True)
+            self._set_faces(self.faces, self.t_open, force=True)
         # (not in §2's table, but §9/§13 say a foreign module may stop with it)
         self.orch_sub = session.liveliness().declare_subscriber(
             self.k("alive", "orchestrator"), self._on_orch_alive, history=True)
@@ -822,10 +862,12 @@ class Module:
                 self.orch_sub.undeclare()
             except Exception:
                 pass
-            try:
-                self.state_pub.undeclare()
-            except Exception:
-                pass
+            for pub in (self.state_pub, self.act_pub):
+                try:
+                    if pub is not None:
+                        pub.undeclare()
+                except Exception:
+                    pass
             try:
                 self.token.undeclare()
             except Exception:
@@ -848,13 +890,26 @@ class Module:
             self.events.put(("orchestrator_gone",))
 
     def _on_state_query(self, query):
-        data = self.last_state
-        if data is None:
-            return  # no reply before the first put (§10)
-        try:
-            query.reply(self.key_state, data)
-        except Exception:
-            pass
+        with self.lock:
+            if query.parameters.get("recent") is not None:  # §10: the last two rounds, older first
+                answers = [wire for _, wire in self.recent]
+            else:  # the last put; none before the first (§10)
+                answers = [] if self.last_state is None else [self.last_state]
+        for data in answers:
+            try:
+                query.reply(self.key_state, data)
+            except Exception:
+                pass
+
+    def _ask_recent(self, nid):
+        """A get on a neighbour's `state?recent` (§6.3, §10); the replies are taken as if put."""
+        key = self.k("mod", nid, "state")
+
+        def on_reply(reply):
+            if reply.ok is not None:
+                self.events.put(("sample", key, reply.ok.payload.to_bytes()))
+
+        self.session.get(f"{key}?recent", on_reply, consolidation=self.z.ConsolidationMode.NONE, timeout=2.0)
 
     def _on_info_query(self, query):
         with self.lock:
@@ -886,7 +941,7 @@ class Module:
                     pass
         n.state_sub = n.alive_sub = None
 
-    def _set_faces(self, faces, force=False):
+    def _set_faces(self, faces, since, force=False):
         if not force and faces == self.faces:
             return
         self.faces = list(faces)
@@ -900,13 +955,13 @@ class Module:
         for nid in ids:
             if nid in self.neigh and self.neigh[nid].state_sub is not None:
                 continue
-            n = self.neigh.get(nid) or Neighbour(nid)
+            n = self.neigh.get(nid) or Neighbour(nid, since)
             self.neigh[nid] = n
             n.state_sub = self.session.declare_subscriber(self.k("mod", nid, "state"), self._on_sample)
             n.alive_sub = self.session.liveliness().declare_subscriber(
                 self.k("alive", nid), self._on_alive, history=True)
         with self.lock:
-            own = [self.key_sense, self.key_faces, self.key_fault]
+            own = list(self.own_keys)
             nk = []
             for nid in ids:
                 nk += [self.k("mod", nid, "state"), self.k("alive", nid)]
@@ -915,8 +970,8 @@ class Module:
     def present(self, n: Neighbour, now) -> bool:
         if n.alive == "up":
             return True
-        if n.alive == "unknown":
-            return self.t_start is None or now - self.t_start < GRACE_S
+        if n.alive == "unknown":  # within the grace of t_open(n), never of the start (§5.4)
+            return now - n.since < self.grace
         return False
 
     # ---- event handling
@@ -958,15 +1013,19 @@ class Module:
 
     def _handle_payload(self, key, payload, now):
         if key == self.key_sense:
-            mod, readings = parse_sense(payload)
+            mod, readings, tick, faces = parse_sense(payload, full=True)
             if mod != self.id:
                 raise Invalid("sense for another module")
-            self.readings = readings
+            if faces is not None:  # a connector opened: the faces first (§4.3 sense)
+                self._set_faces(faces, now)
+            self.readings, self.raw_tick = readings, tick
+        elif self.clocked and key == self.key_clock:
+            self.clock = parse_clock(payload)  # a newer one replaces an unanswered older one (§5.3)
         elif key == self.key_faces:
             mod, faces = parse_faces(payload)
             if mod != self.id:
                 raise Invalid("faces for another module")
-            self._set_faces(faces)
+            self._set_faces(faces, now)
         elif key == self.key_fault:
             mod, spec = parse_fault_msg(payload)
             if mod != self.id:
@@ -977,9 +1036,7 @@ class Module:
                 raise Invalid("bad spec") from None
             if fid != self.id:
                 raise Invalid("fault spec for another id")
-            self.fault = f
-            if self.started and self.readings is not None:
-                self.reading = perceive(self.readings, self.fault, self.rng)
+            self.fault = f  # perceived at the next round (§5.3)
         else:
             parts = key.split("/")
             # amorph/<robot>/mod/<n>/state
@@ -1003,14 +1060,34 @@ class Module:
                 n.by_round[q] = msg
             if n.alive == "unknown":
                 n.alive = "up"
-        if not self.started and self.readings is not None and self.faces is not None:
-            self.start(now)
+        if not self.clocked and not self.started and self.readings is not None and self.faces is not None:
+            self.start(now)  # (clocked: at a tick, §8)
 
     # ---- life cycle
+    def perceive(self):
+        """§7.1, at the start and at each round only; the adaptive rule keeps its face."""
+        keep = self.face if self.direction_rule == "adaptive" else 0
+        self.face = brightest(self.readings, self.step, keep)[0]
+        self.reading = perceive(self.readings, self.fault, self.rng, self.step, keep)
+        return self.reading
+
+    @property
+    def direction(self) -> int:
+        return self.ad["held"][0] if self.ad is not None else self.held[0]
+
+    @property
+    def confidence(self) -> float:
+        return self.ad["held"][1] if self.ad is not None else self.held[1]
+
+    @property
+    def walking(self) -> int:
+        """The direction walked: the held one, or the adaptive rule's heading (§7.3)."""
+        return self.ad["heading"] if self.ad is not None else self.held[0]
+
     def start(self, now):
         self.started = True
         self.t_start = now
-        self.reading = perceive(self.readings, self.fault, self.rng)
+        self.perceive()
         dR, cR, valid = self.reading
         self.held = (dR, cR, 0.0, True) if valid else (0, 0.0, 0.0, False)
         self.pending = NO_PENDING
@@ -1022,17 +1099,27 @@ class Module:
             self.phi = self.rng.uniform(0.0, 2 * math.pi)
         seqs = [n.latest["seq"] for n in self.neigh.values() if n.latest is not None]
         self.seq = max(seqs) if seqs else 0
+        if self.direction_rule == "adaptive":
+            self.ad = adaptive_start(self.id, self.reading, self.seq, self.rng.gauss(0.0, self.ap["tie_noise"]))
         self.last_round = now
         if self.mode == "async":
             self.next_async = now + self.rng.uniform(0.0, self.period)
         self.put_state(now)
 
     def put_state(self, now):
-        d, c, t, _ = self.held
         _, cR, valid = self.reading
-        data = state_bytes(self.id, self.seq, d, c, t, cR if valid else None, self.phi)
+        if self.ad is not None:
+            d, c, t = self.ad["held"][:3]
+            extra = adaptive_fields(self.ad)
+        else:
+            (d, c, t, _), extra = self.held, ()
+        data = state_bytes(self.id, self.seq, d, c, t, cR if valid else None, self.phi, extra)
         self.state_pub.put(data)
-        self.last_state = data
+        with self.lock:
+            self.last_state = data
+            # the last two distinct seqs put, each as last put (§10)
+            keep = self.recent[-2:-1] if self.recent and self.recent[-1][0] == self.seq else self.recent[-1:]
+            self.recent = keep + [(self.seq, data)]
         self.last_put = now
 
     def _slots(self, chosen: dict[int, dict]):
@@ -1045,13 +1132,16 @@ class Module:
 
     def do_round(self, chosen: dict[int, dict], now):
         if self.readings is not None:
-            self.reading = perceive(self.readings, self.fault, self.rng)
+            self.perceive()
         slots = self._slots(chosen)
-        self.held, self.pending = direction_update(
-            self.held, self.pending, self.reading, slots, self.margin, self.rng)
+        if self.ad is not None:
+            self.ad = adaptive_update(self.ad, self.reading, slots, self.ap, self.rng)
+        else:
+            self.held, self.pending = direction_update(
+                self.held, self.pending, self.reading, slots, self.margin, self.rng)
         if self.phases == "coordinated":
             self.phi = phase_update(
-                self.phi, self.held[0], [None if s is None else s["phase"] for s in slots], self.alpha)
+                self.phi, self.walking, [None if s is None else s["phase"] for s in slots], self.alpha)
         self.seq += 1
         self.put_state(now)
 
@@ -1064,15 +1154,19 @@ class Module:
             self.seq = newest
             self.put_state(now)
             return True
-        use = {}
+        use, waiting = {}, []
         for n in P:
             if r in n.by_round:
                 use[n.id] = n.by_round[r]
             else:
                 later = [s for s in n.by_round if s > r]
                 if not later:
-                    return False
+                    waiting.append(n.id)
+                    continue
                 use[n.id] = n.by_round[min(later)]
+        if waiting:
+            self.waiting = waiting
+            return False
         self.do_round(use, now)
         for n in self.neigh.values():
             n.by_round = {s: m for s, m in n.by_round.items() if s >= self.seq - 1}
@@ -1087,8 +1181,56 @@ class Module:
             n.by_round.clear()
         return True
 
+    def clocked_step(self, now):
+        """§8: on the ClockMsg held, a round if one is due, then this step's ActMsg."""
+        c = self.clock
+        if c is None:
+            return
+        if 0 <= self.raw_tick < c["tick"]:
+            return  # this step's readings are still on their way
+        if not self.started:
+            if self.readings is None or self.faces is None:
+                return
+            self.start(now)
+        if c["tick"] > 0 and c["tick"] >= self.next_round_tick:
+            if self.mode == "sync":
+                if not self.try_sync_round(now):
+                    return  # no ActMsg until the barrier is met
+                self.waiting, self.asked_at = [], None
+                self.next_round_tick = c["tick"] + self.round_steps * c["ticks"]
+            elif self.try_async_round(now):
+                spread = self.round_steps * (1 + self.jitter * self.rng.uniform(-1.0, 1.0))
+                self.next_round_tick = c["tick"] + max(1, round(spread)) * c["ticks"]  # half to even
+        d = self.walking
+        self.resting = rests(self.resting, self.confidence, self.arrive_at, 2 * self.step)  # §8.1
+        sp = [0.0] * (8 * c["ticks"]) if self.resting else setpoints(
+            c["time"], c["dt"], c["ticks"], self.phi, d, self.cycle_seconds, self.gait_l)
+        self.act_pub.put(act_bytes(self.id, c["tick"], sp, d, self.phi, self.resting))
+        self.clock = None
+
+    def clocked_tick(self, now):
+        """Clocked timers (§6.3): repeat the state only while this step waits; at the
+        barrier, ask the neighbours it waits for for their last two rounds every 0.25 s."""
+        self.clocked_step(now)
+        wake = now + 0.1
+        if self.started and self.clock is not None:
+            if now - self.last_put >= self.republish:
+                self.put_state(now)
+            wake = min(wake, self.last_put + self.republish)
+        if self.waiting and self.clock is not None:
+            if self.asked_at is None:
+                self.asked_at = now
+            elif now - self.asked_at >= self.republish:
+                for nid in self.waiting:
+                    self._ask_recent(nid)
+                self.asked_at = now
+            wake = min(wake, self.asked_at + self.republish)
+        return wake
+
     def tick(self, now, new_event: bool):
         """Timers: rounds and the republish. Returns the next wake-up time."""
+        if self.clocked:
+            return self.clocked_tick(now)
         if not self.started:
             return now + 0.1
         if self.mode == "sync":
@@ -1109,9 +1251,9 @@ class Module:
                 else:
                     self.next_async = now + min(self.period, 0.01)
             wake = self.next_async
-        if now - self.last_put >= REPUBLISH_S:
+        if now - self.last_put >= self.republish:
             self.put_state(now)
-        return min(wake, self.last_put + REPUBLISH_S)
+        return min(wake, self.last_put + self.republish)
 
     _last_try = 0.0
 
@@ -1163,6 +1305,11 @@ def faces_arg(s: str):
     return f
 
 
+def float_or_none(s: str):
+    """A float, or ``none`` for no value (§5.1)."""
+    return None if s == "none" else float(s)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--robot", required=True)
@@ -1176,15 +1323,63 @@ def main(argv=None) -> int:
     ap.add_argument("--alpha", type=float, default=None)
     ap.add_argument("--outlier-margin", type=float, default=None)
     ap.add_argument("--phases", choices=("coordinated", "synchronized", "random"), default=None)
-    ap.add_argument("--initial-phase", type=float, default=None)
+    ap.add_argument("--initial-phase", type=float_or_none, default=None)
     ap.add_argument("--fault", action="append", default=[])
     ap.add_argument("--lease-ms", type=int, default=1000)
     ap.add_argument("--no-run-query", action="store_true",
-                    help="do not ask amorph/<robot>/run for the run's parameters")
+                    help="do not ask amorph/<robot>/run for the run's parameters (clocked: never asked)")
+    # the rest of §5.1, as `amorph run --external` gives it (OUT/run.json → external)
+    ap.add_argument("--direction", choices=("paper", "adaptive"), default=None)
+    ap.add_argument("--stale-limit", type=int, default=12)
+    ap.add_argument("--max-age", type=int, default=255)
+    ap.add_argument("--hold", type=int, default=2)
+    ap.add_argument("--band", type=float, default=0.1)
+    ap.add_argument("--dwell", type=int, default=16)
+    ap.add_argument("--tie-noise", type=float, default=0.001)
+    ap.add_argument("--phase-rule", default=None)
+    ap.add_argument("--clocked", action=argparse.BooleanOptionalAction, default=False)
+    ap.add_argument("--round-steps", type=int, default=1)
+    ap.add_argument("--gait-l", type=float, default=0.06)
+    ap.add_argument("--cycle-seconds", type=float, default=4 * 0.06 / 0.023)
+    ap.add_argument("--arrive-at", type=float_or_none, default=None)
+    ap.add_argument("--arrival", default="near")
+    ap.add_argument("--neighbour-grace", type=float, default=GRACE_S)
+    ap.add_argument("--republish", type=float, default=REPUBLISH_S)
+    ap.add_argument("--sensor-step", type=float, default=0.05)
+    ap.add_argument("--under-hop-cap", type=int, default=64)  # (arrival under only)
+    ap.add_argument("--zenoh-mode", default="client")
+    ap.add_argument("--listen", action="append", default=[])
+    ap.add_argument("--zenoh-config", default=None)
+    ap.add_argument("--user", default=None)
+    ap.add_argument("--password-file", default=None)
+    ap.add_argument("--loss", type=float, default=0.0)
+    ap.add_argument("--delay-ms", type=float, default=0.0)
+    ap.add_argument("--reorder", type=float, default=0.0)
     try:
-        args = ap.parse_args(argv)
+        args, unknown = ap.parse_known_args(argv)
     except SystemExit as e:
         return int(e.code or 0)
+    if unknown:  # a launcher newer than this module: say so, and go on without them
+        print(f"ignoring options this module does not know: {' '.join(unknown)}", file=sys.stderr)
+    refused = [
+        (args.phase_rule not in (None, "paper"), f"--phase-rule {args.phase_rule}: only Alg. 1 (paper) is implemented"),
+        (args.arrival != "near", f"--arrival {args.arrival}: only near is implemented"),
+        (args.zenoh_mode != "client", "--zenoh-mode: only client (§2)"),
+        (bool(args.listen), "--listen: a module listens on nothing (§2)"),
+        (args.zenoh_config is not None, "--zenoh-config is not supported"),
+        (args.user is not None or args.password_file is not None, "--secure runs are not supported (§12)"),
+        (args.loss or args.delay_ms or args.reorder, "--loss/--delay-ms/--reorder are not implemented"),
+        (args.arrive_at is not None and not (0 < args.arrive_at <= 1), "--arrive-at must be in (0, 1]"),
+        (min(args.stale_limit, args.max_age, args.hold, args.dwell, args.round_steps) < 1,
+         "--stale-limit, --max-age, --hold, --dwell and --round-steps must be ≥ 1"),
+        (not (args.band >= 0 and args.tie_noise > 0 and args.sensor_step > 0 and args.gait_l > 0
+              and args.cycle_seconds > 0 and args.neighbour_grace >= 0 and args.republish > 0),
+         "--band ≥ 0; --tie-noise, --sensor-step, --gait-l, --cycle-seconds, --republish > 0"),
+    ]
+    for bad, why in refused:
+        if bad:
+            print(why, file=sys.stderr)
+            return 2
     if not ROBOT_RE.match(args.robot):
         print(f"bad --robot {args.robot!r}", file=sys.stderr)
         return 2
@@ -1232,7 +1427,7 @@ def main(argv=None) -> int:
 
     # the run's parameters (§4.3 RunMsg, §13)
     run = None
-    if not args.no_run_query:
+    if not args.no_run_query and not args.clocked:  # amorph run offers no RunMsg (§13)
         deadline = time.monotonic() + 10.0
         while run is None and time.monotonic() < deadline and not stop.is_set():
             try:
@@ -1266,18 +1461,34 @@ def main(argv=None) -> int:
         "phases": pick(args.phases, "phases", "coordinated"),
         "initial_phase": args.initial_phase,
         "faults": (list(run["faults"]) if run else []) + list(args.fault),
+        "direction": pick(args.direction, "direction", "paper"),
+        "adaptive": adaptive_params(pick(args.outlier_margin, "outlier_margin", 0.4), args.stale_limit,
+                                    args.max_age, args.hold, args.band, args.dwell, args.tie_noise),
+        "clocked": args.clocked,
+        "round_steps": args.round_steps,
+        "gait_l": args.gait_l,
+        "cycle_seconds": args.cycle_seconds,
+        "arrive_at": args.arrive_at,
+        "neighbour_grace": args.neighbour_grace,
+        "republish": args.republish,
+        "sensor_step": args.sensor_step,
     }
+    if pick(args.phase_rule, "phase_rule", "paper") != "paper":
+        print("the run's phase rule is not Alg. 1: only that one is implemented", file=sys.stderr)
+        session.close()
+        return 2
     seed = pick(args.seed, "seed", 0)
     # the wire does not depend on the seed; mix in the id so that modules differ
     params["seed"] = f"{seed}:{args.id}"
-    if params["mode"] not in ("sync", "async"):
-        print(f"unknown mode {params['mode']!r}", file=sys.stderr)
+    if params["mode"] not in ("sync", "async") or params["direction"] not in ("paper", "adaptive"):
+        print(f"unknown mode {params['mode']!r} or direction rule {params['direction']!r}", file=sys.stderr)
         session.close()
         return 2
 
     print(f"module {args.id}: RunMsg {'received' if run else 'missing'}; mode {params['mode']}, "
           f"period {params['period']}, alpha {params['alpha']}, margin {params['outlier_margin']}, "
-          f"phases {params['phases']}, faults {params['faults']}", file=sys.stderr, flush=True)
+          f"phases {params['phases']}, faults {params['faults']}, direction {params['direction']}, "
+          f"clocked {params['clocked']}, arrive at {params['arrive_at']}", file=sys.stderr, flush=True)
     mod = Module(args, params)
     faces = args.faces
     if faces is None and run is not None:
@@ -1306,7 +1517,7 @@ def main(argv=None) -> int:
 
     mod.handle = handle
     reason = mod.run()
-    print(f"module {args.id} stopping: {reason}; seq {mod.seq}, direction {mod.held[0]}, "
+    print(f"module {args.id} stopping: {reason}; seq {mod.seq}, direction {mod.direction}, "
           f"phase {mod.phi:.4f}, dropped {mod.dropped}, missed {mod.missed}", file=sys.stderr)
     mod.close()
     return 0

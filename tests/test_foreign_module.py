@@ -580,3 +580,147 @@ def test_foreign_module_stops_cleanly_on_a_signal(tmp_path, signum):
     lost = {d["module"] for d in summary["detections"]
             if d["neighbour"] == 4 and d["event"] == "lost"}
     assert lost == neighbours, summary["detections"]
+
+
+# ----------------------------------------------------------------------------- --external
+
+
+@pytest.mark.parametrize("args, what", [
+    (["run", "--shape", "square-2", "--external", "4"], "ids must lie in 0..3"),
+    (["run", "--shape", "square-2", "--external", "x"], "expected ids"),
+    (["run", "--shape", "square-2", "--external", "1", "--fault", "kill:1@2"], "module 1 is --external"),
+    (["run", "--shape", "square-2", "--external", "1", "--engine", "inprocess"], "--external needs module processes"),
+    (["run", "--shape", "square-2", "--external", "1", "--secure"], "--secure is not supported with --external"),
+    (["run", "--shape", "square-2", "--external-wait", "5"], "--external-wait needs --external"),
+    (["consensus", "--shape", "line-3", "--external", "1"], "--external needs --engine processes"),
+    (["consensus", "--shape", "line-3", "--engine", "processes", "--external", "3"], "ids must lie in 0..2"),
+    (["consensus", "--shape", "line-3", "--engine", "processes", "--external", "1", "--spawn", "0"],
+     "--spawn and --external"),
+    (["consensus", "--shape", "line-3", "--engine", "processes", "--external", "1",
+      "--fault", "restart:1@1"], "module 1 is --external"),
+])
+def test_external_refuses_bad_ids_before_anything_starts(tmp_path, args, what):
+    from typer.testing import CliRunner
+
+    from orchestrator.cli import app
+
+    out = tmp_path / "out"
+    r = CliRunner().invoke(app, [*args, "--out", str(out)])
+    assert r.exit_code == 2, r.output
+    assert what in " ".join(r.output.split()), r.output
+    assert not out.exists()
+
+
+def run_external(tmp_path: Path, args, external: int, deadline_s=300.0):
+    """`amorph ARGS --external ID`, with the foreign module started for ID from the
+    arguments OUT/run.json gives it (and nothing else); returns (summary, run.json, logs)."""
+    out = tmp_path / "ext"
+    amorph_log, foreign_log = tmp_path / "amorph.log", tmp_path / "foreign.log"
+    cmd = [*amorph_cmd(), *args, "--external", str(external), "--out", str(out)]
+    amorph = foreign_proc = None
+    with open(amorph_log, "w") as alog, open(foreign_log, "w") as flog:
+        try:
+            amorph = subprocess.Popen(cmd, cwd=ROOT, stdout=alog, stderr=subprocess.STDOUT,
+                                      start_new_session=True)
+            run = wait_for_run_json(out, amorph, amorph_log)
+            foreign_proc = subprocess.Popen([sys.executable, str(FOREIGN), *run["external"][str(external)]],
+                                            cwd=ROOT, stdout=flog, stderr=subprocess.STDOUT,
+                                            start_new_session=True)
+            amorph_rc = amorph.wait(timeout=deadline_s)
+            try:  # it must stop by itself once the orchestrator is gone
+                foreign_rc, exited_alone = foreign_proc.wait(timeout=15), True
+            except subprocess.TimeoutExpired:
+                foreign_rc, exited_alone = None, False
+        finally:
+            for p in (foreign_proc, amorph):
+                if p is not None:
+                    kill_group(p)
+    logs = f"--- amorph\n{amorph_log.read_text()}\n--- foreign\n{foreign_log.read_text()}"
+    assert amorph_rc == 0, logs
+    assert exited_alone and foreign_rc == 0, logs
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["pids"][external] is None, "the orchestrator started the external module itself"
+    assert summary["dropped_messages"] == 0, logs
+    return summary, run, logs
+
+
+def walk_args(shape, light, cycles, warmup):
+    return ["run", "--shape", shape, f"--light={light}", "--cycles", str(cycles), "--warmup", str(warmup),
+            "--seed", "0", "--no-pictures", "--robot", "foreign-" + uuid.uuid4().hex]
+
+
+@pytest.mark.e2e
+def test_foreign_module_walks_in_physics_with_the_adaptive_rule(tmp_path):
+    """Module 1 of square-2 is foreign, clocked, on the adaptive rule (`amorph run`'s
+    default), under a far light: every module reads 1.0 toward east, so ties are settled
+    by the sources' keys, and no module may rest (a far light is never reached, §8.1). The
+    robot walks as fast as an all-amorph one with the same seed."""
+    args = walk_args("square-2", "east", 2, 1)
+    summary, run, logs = run_external(tmp_path, args, 1)
+    base = tmp_path / "all-amorph"
+    p = subprocess.run([*amorph_cmd(), *walk_args("square-2", "east", 2, 1), "--out", str(base)], cwd=ROOT,
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    baseline = json.loads((base / "summary.json").read_text())
+    given = run["external"]["1"]
+    assert "--clocked" in given and "--direction=adaptive" in given
+    assert summary["direction_rule"] == "adaptive" and summary["travel_direction"] == 1, logs
+    me = summary["modules"][1]
+    assert me["alive"] and me["final"]["direction"] == 1 and me["final"]["updates"] > 0
+    assert all(h["resting"] == 0.0 for h in summary["direction_history"]), "a module rested under a far light"
+    assert summary["phase_error_ratio"] < 0.05, logs
+    errors = {}
+    for face, nid in me["faces"].items():
+        if nid is not None:
+            off = summary["modules"][nid]["final"]["phase"] - me["final"]["phase"]
+            errors[nid] = off - desired(1, int(face))
+    assert all(abs(e) < TOL for e in errors.values()), errors
+    speed, base_speed = summary["speed_pct_body_per_cycle"], baseline["speed_pct_body_per_cycle"]
+    assert base_speed > 20 and speed >= 0.9 * base_speed, (speed, base_speed)
+
+
+@pytest.mark.e2e
+def test_foreign_module_rests_at_a_point_light(tmp_path):
+    """square-2 starts 0.8 module west of a point light (best reading 0.9): it walks east
+    and, once the robot's best reading is 1.0, every module rests, the foreign module 0
+    too, although its own reading stays far below (§8.1: the held confidence counts)."""
+    summary, run, logs = run_external(tmp_path, walk_args("square-2", "2.3,0", 2, 1), 0)
+    assert "--arrive-at=1.0" in run["external"]["0"]
+    assert summary["arrived_s"] is not None, logs
+    last = summary["direction_history"][-1]
+    assert last["resting"] == 1.0, summary["direction_history"][-5:]
+    me = summary["modules"][0]
+    assert me["initial"]["confidence"] < 0.9
+    # it rests on while the held value is within the band below 1.0 (the robot slides back
+    # a little once its actuators retract)
+    assert 1.0 - 0.1 < me["final"]["confidence"] <= 1.0, me
+
+
+@pytest.mark.e2e
+def test_foreign_module_external_in_consensus_adaptive(tmp_path):
+    """`amorph consensus --external 4 --direction adaptive`: the foreign module takes the
+    centre of square-3 from run.json's arguments, and the value of module 2 crosses it."""
+    batch = run_batch("square-3", "2.5,0.9", 0, "sync", tmp_path / "batch")
+    args = ["consensus", "--engine", "processes", "--shape", "square-3", "--light=2.5,0.9", "--seed", "0",
+            "--mode", "sync", "--direction", "adaptive", "--robot", "foreign-" + uuid.uuid4().hex,
+            "--no-live", "--timeout", "120", "--hold", "1"]
+    summary, run, logs = run_external(tmp_path, args, 4)
+    assert "--direction=adaptive" in run["external"]["4"]
+    assert summary["direction_rule"] == "adaptive"
+    assert check_run(batch, summary, logs, 4) != 4
+
+
+@pytest.mark.e2e
+def test_an_external_module_that_never_comes_is_named(tmp_path):
+    from orchestrator.supervision.launch import module_processes
+
+    robot = "foreign-" + uuid.uuid4().hex
+    out = tmp_path / "out"
+    p = subprocess.run([*amorph_cmd(), "consensus", "--engine", "processes", "--shape", "line-3",
+                        "--robot", robot, "--external", "1", "--external-wait", "0.5", "--no-live",
+                        "--out", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    text = " ".join((p.stdout + p.stderr).split())
+    assert p.returncode == 1, text
+    assert "external module 1 did not come up" in text and "run.json" in text, text
+    assert not (out / "summary.json").exists()
+    assert module_processes(robot) == [], "the modules it started outlived the command"

@@ -74,9 +74,8 @@ def wait_for_modules(host, expected: set, timeout: float, external=frozenset(), 
         missing = sorted(set(external) - host.live_modules())
         raise RunFailed(f"external module{'s' if len(missing) > 1 else ''} {', '.join(map(str, missing))} "
                         f"did not come up within {external_wait:g} s of the others (--external-wait): "
-                        f"start {'each' if len(missing) > 1 else 'it'} with robot {host.robot}, endpoint "
-                        f"{host.connect_for_children[0]} and the arguments in "
-                        f"{host.out / 'run.json'} → external") from None
+                        f"start {'each' if len(missing) > 1 else 'it'}, while the run waits, with the "
+                        f"arguments {host.out / 'run.json'} gives it (external)") from None
 
 
 @dataclass
