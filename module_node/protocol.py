@@ -37,11 +37,15 @@ import numpy as np
 
 from module_node.core import (
     ESTIMATE_FIELDS, PHASE_RULES, DiameterEstimate, DirectionParams, Reading, default_alpha,
-    desired_offsets, phase_step, step_setpoints,
+    step_setpoints,
 )
 from module_node.core.rules import DIRECTION_RULES, RULES
 from module_node.core.gait import CYCLE_SECONDS, MAX_EXTENSION
-from module_node.faults import FaultSpecError, SensorFault, apply_sensor_fault, parse_fault
+from module_node.faults import FaultSpecError, SensorFault, parse_fault
+from module_node.rounds import (
+    PHASE_SCHEMES, arrival_lags, faulty_reading, initial_phase, initial_state,
+    next_interval, round_update,
+)
 from module_node.core.direction import GRID_EPS
 from module_node.core.phase import HOP_LIMIT
 from module_node.sensing import STEP, UNDER_READING, covers, perceive
@@ -49,14 +53,12 @@ from module_node.wire.messages import (
     ActMsg, ClockMsg, FacesMsg, FaultMsg, SenseMsg, StateMsg, WireError,
 )
 
-#: How a module picks its phase: Alg. 1 from a random start; all φ = 0 and never updated;
-#: a fixed random φ, never updated (the paper's comparisons, Fig. 7A/8A).
-PHASE_SCHEMES = ("coordinated", "synchronized", "random")
 MODES = ("sync", "async")
 
-#: Random streams of a module, each its own so that drawing from one never shifts another:
-#: consensus (initial phase, tie-breaks, async jitter), link faults, sensor noise.
-STREAM_LINK, STREAM_SENSOR = 1, 2
+#: The module's sequential random streams, each its own: link faults (the process's
+#: transport) and the schedule (async start and jitter). What a round draws is keyed
+#: (module_node.core.draws) and drawn by module_node.rounds.
+STREAM_LINK, STREAM_SCHEDULE = 1, 6
 #: What the adaptive rule's state messages carry beyond the paper's: where a value came from.
 SOURCE_FIELDS = ("src", "stamp", "stale", "age", "gone_src", "gone_stamp")
 MAX_DETECTIONS = 32  # the latest neighbour losses and returns kept for the info reply
@@ -84,9 +86,6 @@ SEED_LIMIT = 2**63
 #: Async: how soon a module that has not heard every neighbour yet looks again (seconds;
 #: at most its period).
 FIRST_HEAR_RETRY = 0.01
-#: The mean time between a module's own updates (async lags) follows each new gap by this
-#: share: interval ← (1 − s)·interval + s·gap.
-INTERVAL_SMOOTHING = 0.25
 
 
 def under_hops(own: bool, heard, cap: int = UNDER_HOP_CAP) -> int:
@@ -270,8 +269,9 @@ class ModuleProtocol:
         self.cfg = config
         self.rule = RULES[config.direction]
         self.me = config.module
-        self.rng = np.random.default_rng([config.seed, config.module])
-        self._sensor_rng = np.random.default_rng([config.seed, config.module, STREAM_SENSOR])
+        # Timers only (async start and jitter): every value a round uses is keyed by module
+        # and round (module_node.rounds), so the schedule never shifts a result's draws.
+        self._schedule = np.random.default_rng([config.seed, config.module, STREAM_SCHEDULE])
         self._out: list = []
         self.dropped = 0  # invalid payloads
         self.missed = 0  # neighbours' state messages that never arrived (seq gaps)
@@ -408,7 +408,7 @@ class ModuleProtocol:
             if self._can_start():
                 self._start(now)
                 self._last_step = now
-                self._next_async = now + self.rng.uniform(0.0, cfg.period)
+                self._next_async = now + self._schedule.uniform(0.0, cfg.period)
         elif cfg.mode == "sync":
             if now >= self._last_step + cfg.period:
                 self._blocked = not self._try_sync_step(now)
@@ -416,7 +416,7 @@ class ModuleProtocol:
                     self._last_step = now
         elif now >= self._next_async:
             if self._async_step(now):
-                self._next_async = now + cfg.period * (1.0 + cfg.jitter * self.rng.uniform(-1, 1))
+                self._next_async = now + cfg.period * (1.0 + cfg.jitter * self._schedule.uniform(-1, 1))
             else:  # not every neighbour heard yet: look again shortly
                 self._next_async = now + min(cfg.period, FIRST_HEAR_RETRY)
         if self.state is not None and now - self._last_publish >= cfg.republish and self._may_repeat():
@@ -469,13 +469,14 @@ class ModuleProtocol:
     def _can_start(self) -> bool:
         return self.raw is not None and self.faces is not None
 
-    def _perceive(self) -> Reading:
-        """This round's reading: the latest raw readings on the sensor grid, through the
-        fault. Drawn once per round, so noise does not depend on how often sense arrives."""
+    def _perceive(self, round_: int) -> Reading:
+        """Round ``round_``'s reading (0: the start): the latest raw readings on the sensor
+        grid, through the fault. Drawn once per round, so noise does not depend on how often
+        sense arrives."""
         keep = self._face if self.rule.face_hysteresis else None
         d, c = perceive(np.array(self.raw), self.cfg.sensor_step, keep)
         self._face = int(d)
-        d, c = apply_sensor_fault(int(d), float(c), self.fault, self._sensor_rng)
+        d, c = faulty_reading(int(d), float(c), self.fault, self.cfg.seed, self.me, round_)
         self.reading = Reading.of(d, c)
         return self.reading
 
@@ -485,13 +486,9 @@ class ModuleProtocol:
         return [nb for nb in self.neighbours.values() if nb.alive or (nb.alive is None and now - nb.since < grace)]
 
     def _start(self, now: float) -> None:
-        self.state = self.rule.initial(self._perceive(), [self.me], self.cfg.params, self.rng)
-        if self.cfg.initial_phase is not None:
-            self.phase = float(self.cfg.initial_phase)
-        elif self.cfg.phases == "synchronized":
-            self.phase = 0.0
-        else:
-            self.phase = float(self.rng.uniform(0.0, 2.0 * math.pi))
+        cfg = self.cfg
+        self.state = initial_state(self.rule, self._perceive(0), [self.me], cfg.params, cfg.seed)
+        self.phase = float(initial_phase(cfg.seed, [self.me], cfg.phases, cfg.initial_phase)[0])
         self.phase_prev = self.phase  # no momentum at the start
         if self.cfg.phase_rule == "accelerated":
             self.estimate = DiameterEstimate.fresh([self.me])
@@ -531,26 +528,22 @@ class ModuleProtocol:
         module's update periods each message's value is older than its own phase (negative:
         newer); None: measured from arrival times (async)."""
         offers, nb = self._offers(msgs)
-        self.state = self.rule.update(self.state, self._perceive(), offers, self.cfg.params, self.rng)
-        if self.cfg.phases == "coordinated":
-            lag = None
-            if self.estimate is not None:
-                lags = self._arrival_lags(msgs) if lags is None else lags
-                lag = np.array([[lags.get(nid, 0.0) for nid in self.faces]])
-            new, self.estimate = phase_step(
-                self.cfg.phase_rule, np.array([self.phase]), nb["phase"], desired_offsets(self.walking),
-                offers.present, self.cfg.alpha, phi_prev=np.array([self.phase_prev]),
-                estimate=self.estimate, ids=np.array([self.me]),
-                neighbour_estimate=[nb.get(f) for f in ESTIMATE_FIELDS],
-                neighbour_step=nb.get("step"), lag=lag)
-            self.phase_prev, self.phase = self.phase, float(new[0])
+        cfg, r = self.cfg, self.seq + 1
+        lag = None
+        if self.estimate is not None and cfg.phases == "coordinated":
+            lags = self._arrival_lags(msgs) if lags is None else lags
+            lag = np.array([[lags.get(nid, 0.0) for nid in self.faces]])
+        self.state, phase, prev, self.estimate = round_update(
+            self.rule, cfg.params, cfg.phase_rule, cfg.alpha, cfg.phases == "coordinated", self.state,
+            self._perceive(r), offers, nb, np.array([self.phase]), np.array([self.phase_prev]),
+            self.estimate, [self.me], [r], cfg.seed, lag)
+        self.phase, self.phase_prev = float(phase[0]), float(prev[0])
         if self.cfg.arrival == "under":
             self.covers = covers(self.raw, self.cfg.sensor_step, held=self.covers and self.resting)
             self.under = under_hops(self.covers, [m.under for m in msgs.values()], self.cfg.under_hop_cap)
         if self._updated_at is not None:
-            gap = now - self._updated_at
-            s = INTERVAL_SMOOTHING
-            self._interval = gap if self._interval is None else (1.0 - s) * self._interval + s * gap
+            was = np.nan if self._interval is None else self._interval
+            self._interval = float(next_interval(was, now - self._updated_at))
         self._updated_at = now
         self.seq += 1
 
@@ -559,8 +552,9 @@ class ModuleProtocol:
         own mean update periods, from when the value arrived (0 until a period is known)."""
         if not self._interval:
             return {}
-        return {nid: (self._updated_at - self.neighbours[nid].latest_at) / self._interval
-                for nid in msgs}
+        lags = arrival_lags(self._updated_at, np.array([self.neighbours[nid].latest_at for nid in msgs]),
+                            self._interval)
+        return dict(zip(msgs, lags.tolist()))
 
     def _try_sync_step(self, now: float) -> bool:
         present = self._present(now)
@@ -631,7 +625,7 @@ class ModuleProtocol:
                 self._waiting, self._asked_at = (), None
                 self._next_round_tick = tick.tick + self.cfg.round_steps * tick.ticks
             elif self._async_step(now):
-                spread = self.cfg.round_steps * (1.0 + self.cfg.jitter * self.rng.uniform(-1, 1))
+                spread = self.cfg.round_steps * (1.0 + self.cfg.jitter * self._schedule.uniform(-1, 1))
                 self._next_round_tick = tick.tick + max(1, int(round(spread))) * tick.ticks
         d = self.walking
         self._rest_or_walk()

@@ -23,13 +23,40 @@ from module_node.core.rules import RULES
 from module_node.sensing import Light, sense_grid
 from module_node.shapes import random_shape, resolve_shape
 from orchestrator import conformance
-from orchestrator.engines.batch import Fleet, agreement, direction_iteration
+from orchestrator.engines.batch import Fleet, agreement
 
 P = AdaptiveParams()
 K = P.stale_limit
 
 
-# --- batch driver: the batch engine's own iteration, on a schedule of its own ------------
+# --- a plain driver of the core: each module sees its neighbours' current state ---------
+
+
+def direction_iteration(fleet: Fleet, state, reading: Reading, mode: str, params, rng, *, rule,
+                        loss: float = 0.0, schedule_rng=None) -> None:
+    """One iteration of ``rule`` in place over ``state``, outside any engine: sync from the
+    previous iteration's states, async in a fresh random order per robot; with ``loss`` a
+    neighbour is unheard for that update. The rule's own properties are tested through
+    this; the engines' message model is the equivalence test's (tests/test_equivalence.py)."""
+    sched = rng if schedule_rng is None else schedule_rng
+    sensed = np.where(reading.valid(), reading.confidence, np.nan)
+    if mode == "sync":
+        steps = [np.arange(fleet.modules)]
+    else:
+        pos = fleet.positions(sched)
+        order = np.lexsort((fleet.robot, pos))
+        steps = np.split(order, np.cumsum(np.bincount(pos))[:-1])
+    for idx in steps:
+        nb = fleet.neighbours[idx]
+        present = nb >= 0
+        if loss:
+            present = present & (sched.random(nb.shape) >= loss)
+        j = np.where(nb >= 0, nb, 0)
+        carried = {f: (sensed if f == "sensed" else getattr(state, f))[j] for f in rule.carried}
+        offers = rule.offers(present=present, id=np.where(present, nb, -1), **carried)
+        sub = rule.update(state.take(idx), Reading(reading.direction[idx], reading.confidence[idx]),
+                          offers, params, rng)
+        state.put(idx, sub)
 
 
 class Engine:

@@ -20,10 +20,19 @@ import time
 
 import numpy as np
 
-from module_node.core import DirectionParams, Reading, direction_update, initial_direction_state
+from module_node.core import DirectionParams, NeighbourOffers, Reading, direction_update, initial_direction_state
 from orchestrator.config import direction_iteration_cap
-from orchestrator.engines.batch import Fleet, agreement, neighbour_offers
+from orchestrator.engines.batch import Fleet, agreement
 from orchestrator.experiments import direction_scaling as ds
+
+
+def current_offers(fleet: Fleet, state, sensed: np.ndarray, idx: np.ndarray):
+    """What modules ``idx`` would hold of their neighbours if every message had just
+    arrived: their current state (the baseline's plain gather)."""
+    nb = fleet.neighbours[idx]
+    j = np.where(nb >= 0, nb, 0)
+    return NeighbourOffers(nb >= 0, nb, state.direction[j], state.confidence[j], state.tie[j],
+                           sensed[j], state.seq[j])
 
 
 def one_at_a_time(trial: ds.Trial, mode: str, params: DirectionParams, rng) -> int:
@@ -41,7 +50,7 @@ def one_at_a_time(trial: ds.Trial, mode: str, params: DirectionParams, rng) -> i
         for i in order:
             idx = np.array([i])
             sub = direction_update(source.take(idx), Reading(reading.direction[idx],
-                                   reading.confidence[idx]), neighbour_offers(fleet, source, sensed, idx),
+                                   reading.confidence[idx]), current_offers(fleet, source, sensed, idx),
                                    params, rng)
             (state if mode == "async" else new).put(idx, sub)
         if mode == "sync":
@@ -106,7 +115,7 @@ def large_robot(shape: str = "square-100", phase_rounds: int = 300, repeats: int
     is one gather-and-reduce per round whatever the rule."""
     from module_node.shapes import resolve_shape
     from orchestrator.config import consensus_config
-    from orchestrator.engines.batch import run_phase, run_direction, sensor_readings
+    from orchestrator.engines.batch import run_phase, run_direction, true_readings
     from module_node.core import desired_offsets
     from module_node.core.rules import RULES
 
@@ -114,8 +123,7 @@ def large_robot(shape: str = "square-100", phase_rounds: int = 300, repeats: int
     span = sh.positions.max(axis=0) - sh.positions.min(axis=0)
     cc = consensus_config(shape, light=f"{0.3 * span[0]:.3f},{-0.2 * span[0]:.3f}")
     fleet = Fleet.of([sh])
-    rng = np.random.default_rng(0)
-    reading = sensor_readings(cc, rng)
+    reading = true_readings(cc)
     times = {"direction": [], "direction_floor": [], "phase": [], "phase_floor": [],
              "phase_accelerated": []}
     iterations = 0

@@ -1,13 +1,16 @@
-"""The batch engine: many robots, every module through the same core functions.
+"""The batch engine: many robots, every module through the module's own round rules.
 
-Robots are stacked into one disjoint graph (a :class:`Fleet`), so 5000 trials cost a few
-hundred vectorised calls of :func:`~module_node.core.direction.direction_update` and
-:func:`~module_node.core.phase.phase_update`. Modes follow DESIGN §3:
+Robots are stacked into one disjoint graph (a :class:`Fleet`) and run by :class:`Rounds`,
+which is :func:`module_node.rounds.round_update` — the very function a module protocol
+calls for its round — over arrays, with the protocol's message model: each module holds
+the last state message that reached it from each face, a round sends one, a lost message
+leaves the older one held. 5000 trials cost a few hundred vectorised calls. Modes follow
+DESIGN §3:
 
-* ``sync`` — every module updates from the previous iteration's values;
-* ``async`` — an iteration is one update of every module, in a fresh random order per
-  robot, each seeing the latest values. Modules of different robots are independent, so
-  the k-th module of every robot's order updates in one call.
+* ``sync`` — every module's round r+1 from its neighbours' round-r messages;
+* ``async`` — an iteration is one round of every module, in a fresh random order per
+  robot, each seeing the latest values (Fig. 10's sweep). Modules that are not neighbours
+  do not see each other, so a sweep runs as a few groups of modules (:func:`levels`).
 """
 from __future__ import annotations
 
@@ -17,12 +20,17 @@ from typing import Callable, Iterator, Sequence
 import numpy as np
 
 from module_node.core import (
-    ESTIMATE_FIELDS, PHASE_RULES, DiameterEstimate, DirectionParams, DirectionState, Reading,
-    desired_offsets, module_errors, phase_step,
+    ESTIMATE_FIELDS, PHASE_RULES, DiameterEstimate, DirectionParams, Reading, default_alpha,
+    desired_offsets, module_errors,
 )
-from module_node.core.rules import RULES, DirectionRule
+from module_node.core.draws import lost
+from module_node.protocol import STREAM_SCHEDULE
 from module_node.core.phase import TARGET_RATIO
-from module_node.faults import apply_sensor_fault
+from module_node.core.rules import RULES, DirectionRule
+from module_node.rounds import (
+    PHASE_FIELDS, PHASE_SCHEMES, arrival_lags, async_ready, faulty_reading, initial_phase,
+    initial_state, next_interval, round_update,
+)
 from module_node.sensing import sense_grid
 from module_node.shapes import Shape
 from orchestrator.summary import FaultRecord, Snapshot, Summary, finite_or_none, module_records
@@ -61,31 +69,22 @@ class Fleet:
     def per_robot_sum(self, x: np.ndarray) -> np.ndarray:
         return np.add.reduceat(x, self.starts, axis=-1)
 
-    def orders(self, rng: np.random.Generator) -> list[np.ndarray]:
-        """A fresh random update order per robot, as steps: step k holds the k-th module of
-        every robot that has more than k modules."""
+    def positions(self, rng: np.random.Generator) -> np.ndarray:
+        """A fresh random update order per robot: each module's position (M,) in its robot's."""
         keys = rng.random(self.modules)
         order = np.lexsort((keys, self.robot))
-        pos = np.arange(self.modules) - self.starts[self.robot[order]]
-        by_pos = np.argsort(pos, kind="stable")
-        counts = np.bincount(pos, minlength=int(self.sizes.max(initial=0)))
-        return np.split(order[by_pos], np.cumsum(counts)[:-1])
+        pos = np.empty(self.modules, np.int64)
+        pos[order] = np.arange(self.modules) - self.starts[self.robot[order]]
+        return pos
 
 
-def neighbour_offers(fleet: Fleet, state, sensed: np.ndarray, idx: np.ndarray,
-                     rule: DirectionRule = PAPER, loss: float = 0.0,
-                     loss_rng: np.random.Generator | None = None):
-    """What modules ``idx`` hold of their neighbours: their current state, each field the
-    rule's offers carry. ``sensed`` is every module's valid reading or NaN. Every message
-    arrives unless ``loss`` > 0: then each is lost on its own with that probability (drawn
-    from ``loss_rng``), and the module hears nothing of that neighbour this update."""
-    nb = fleet.neighbours[idx]
-    present = nb >= 0
-    if loss:
-        present = present & (loss_rng.random(nb.shape) >= loss)
+def back_slots(neighbours: np.ndarray) -> np.ndarray:
+    """(M, 4): for module p's face s with neighbour q, the face of q that touches p (−1 for
+    a free face). A message p publishes lands in that slot of q's table."""
+    nb = np.asarray(neighbours)
     j = np.where(nb >= 0, nb, 0)
-    carried = {f: (sensed if f == "sensed" else getattr(state, f))[j] for f in rule.carried}
-    return rule.offers(present=present, id=np.where(present, nb, -1), **carried)
+    match = nb[j] == np.arange(len(nb))[:, None, None]
+    return np.where((nb >= 0) & match.any(axis=2), np.argmax(match, axis=2), -1)
 
 
 def agreement(fleet: Fleet, direction: np.ndarray) -> np.ndarray:
@@ -95,47 +94,293 @@ def agreement(fleet: Fleet, direction: np.ndarray) -> np.ndarray:
     return (lo == hi) & (lo != 0)
 
 
+def levels(fleet: Fleet, pos: np.ndarray) -> list[np.ndarray]:
+    """An async sweep (module at ``pos`` in its robot's order, each seeing the latest values)
+    as groups that update together: a module's group is one more than that of its
+    latest-updating earlier neighbour, so no two neighbours share a group and every earlier
+    neighbour's new value is already out. The sweep's result does not depend on this
+    grouping, since every draw is keyed by module and round."""
+    nb = fleet.neighbours
+    j = np.where(nb >= 0, nb, 0)
+    earlier = (nb >= 0) & (pos[j] < pos[:, None])
+    lvl = np.zeros(fleet.modules, np.int64)
+    while True:
+        new = np.where(earlier, lvl[j] + 1, 0).max(axis=1, initial=0)
+        if np.array_equal(new, lvl):
+            break
+        lvl = new
+    order = np.argsort(lvl, kind="stable")
+    return np.split(order, np.cumsum(np.bincount(lvl))[:-1])
+
+
+class Rounds:
+    """The module's rounds (:mod:`module_node.rounds`) over a fleet's arrays: the batch
+    engine. What each module holds of a neighbour is the last state message that reached
+    it, as in the module protocol: a message goes out when its sender completes a round
+    (or starts) and lands in the matching face slot of each live neighbour's table, unless
+    it is lost on the way (``loss``, drawn per message by :func:`~module_node.core.draws.lost`).
+
+    * ``sync`` — every live module's round r+1 from its neighbours' round-r messages (the
+      protocol's barrier). Loss is refused: there the barrier waits for a message to be
+      sent again, and which round's message a repeat carries depends on timing, not rules.
+    * ``async`` — an iteration is one round of every live module in a fresh random order
+      per robot (Fig. 10's sweep), each from the latest messages it holds; a module with a
+      present neighbour not heard yet waits for the next iteration, as the protocol's first
+      async round does. Module k of a robot at position p of an n-module sweep in iteration
+      t is at time t − 1 + (p + 1)/n, in which the accelerated rule's lags are measured.
+
+    Module ids are their index in their robot, and each robot has its own seed (``seeds``),
+    so one robot's draws are those of the protocol's modules under that seed. Every value
+    a module draws is keyed by (seed, module, round): the schedule (``schedule``, an rng
+    for the sweep orders only) never shifts a result. ``faults``: {global module: SensorFault}.
+    Modules can die, restart (from their start draws, no momentum, a fresh estimate,
+    taking the round their neighbours are at) and be made faulty (``frozen`` plus ``lie``,
+    what a frozen module publishes each iteration instead).
+    """
+
+    def __init__(self, fleet: Fleet, reading: Reading, mode: str, *, rule: DirectionRule = PAPER,
+                 params: DirectionParams | None = None, phase_rule: str = "paper", alpha=None,
+                 phases: str = "coordinated", phase0=None, seeds=0, loss: float = 0.0, faults=None,
+                 schedule: np.random.Generator | None = None):
+        if mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+        if phase_rule not in PHASE_RULES:
+            raise ValueError(f"phase rule must be one of {PHASE_RULES}, got {phase_rule!r}")
+        if phases not in PHASE_SCHEMES:
+            raise ValueError(f"phases must be one of {PHASE_SCHEMES}, got {phases!r}")
+        if not 0 <= loss < 1:
+            raise ValueError(f"loss must be in [0, 1), got {loss!r}")
+        if loss and mode == "sync":
+            raise ValueError("message loss applies to async rounds: a sync module waits at its barrier "
+                             "until a lost message is sent again")
+        self.fleet, self.mode, self.rule, self.phase_rule, self.loss = fleet, mode, rule, phase_rule, loss
+        self.params = rule.params(params if params is not None else DirectionParams())
+        m = fleet.modules
+        self.nb = fleet.neighbours
+        self.j = np.where(self.nb >= 0, self.nb, 0)
+        self.back = back_slots(self.nb)
+        self.ids = np.arange(m) - fleet.starts[fleet.robot]
+        self.seed = np.broadcast_to(np.asarray(seeds, np.int64), (fleet.robots,))[fleet.robot]
+        self.schedule = schedule if schedule is not None else np.random.default_rng(0)
+        self.reading = reading  # every module's true reading; faults apply on top, each round
+        self.faults = dict(faults or {})
+        self.coordinated = phases == "coordinated"
+        self.alpha = np.broadcast_to(np.asarray(default_alpha(4) if alpha is None else alpha, float), (m,)).copy()
+        self.sensed = np.full(m, np.nan)
+        self.start_reading = self._perceive(np.arange(m), np.zeros(m, np.int64))
+        self.state = initial_state(rule, self.start_reading, self.ids, self.params, self.seed)
+        self.phi = (np.array(phase0, dtype=float) if phase0 is not None
+                    else initial_phase(self.seed, self.ids, phases))
+        self.prev = self.phi.copy()  # no momentum at the start
+        self.estimate = DiameterEstimate.fresh(self.ids) if phase_rule == "accelerated" else None
+        self.seq = np.zeros(m, np.int64)
+        self.updated_at = np.zeros(m)
+        self.interval = np.full(m, np.nan)
+        self.iteration = 0
+        self.alive = np.ones(m, bool)
+        self.frozen = np.zeros(m, bool)  # never updates itself (a faulty module)
+        self.lie = None  # fn(run) -> {field: value}: what the frozen modules publish instead
+        empty = rule.offers.empty(1)
+        self._empty = {f: getattr(empty, f)[0, 0] for f in rule.carried}
+        self._empty.update({f: -1 if f == "lead" else 0 for f in ESTIMATE_FIELDS}, phase=0.0, step=0.0)
+        self.fields = tuple(dict.fromkeys(rule.carried + PHASE_FIELDS[phase_rule]))
+        self.held = {f: np.full((m, 4), self._empty[f], dtype=np.asarray(self._empty[f]).dtype)
+                     for f in self.fields}
+        self.heard = np.zeros((m, 4), bool)
+        self.at = np.zeros((m, 4))  # when each held message arrived
+        self._publish(np.arange(m), np.zeros(m))
+
+    # ---- what a module reads and sends ------------------------------------------------
+    def _perceive(self, rows: np.ndarray, rounds: np.ndarray) -> Reading:
+        d = self.reading.direction[rows].copy()
+        c = self.reading.confidence[rows].astype(float)
+        for k, g in enumerate(rows):
+            f = self.faults.get(int(g))
+            if f is not None:
+                d[k], c[k] = faulty_reading(int(d[k]), float(c[k]), f, int(self.seed[g]), int(self.ids[g]),
+                                            int(rounds[k]))
+        out = Reading.of(d, c)
+        self.sensed[rows] = np.where(out.valid(), out.confidence, np.nan)
+        return out
+
+    def published(self, f: str, rows=slice(None)) -> np.ndarray:
+        """What modules ``rows`` send of field ``f`` in their state message."""
+        if f == "sensed":
+            out = self.sensed[rows]
+        elif f == "seq":
+            out = self.seq[rows]
+        elif f == "phase":
+            out = self.phi[rows]
+        elif f == "step":
+            out = self.phi[rows] - self.prev[rows]
+        elif f in ESTIMATE_FIELDS:
+            out = getattr(self.estimate, f)[rows]
+        else:
+            out = getattr(self.state, f)[rows]
+        if self.lie is not None and f in (lies := self.lie(self)):
+            out = np.where(self.frozen[rows], lies[f], out)
+        return out
+
+    def _publish(self, rows: np.ndarray, now: np.ndarray) -> None:
+        """Modules ``rows`` send their state; it lands with every live neighbour it is not
+        lost to."""
+        if rows.size == 0:
+            return
+        q, t = self.nb[rows], self.back[rows]
+        ok = (q >= 0) & self.alive[self.j[rows]]
+        if self.loss:
+            ok &= ~lost(self.seed[rows, None], self.ids[self.j[rows]], self.ids[rows, None],
+                        self.seq[rows, None], self.loss, self.iteration)
+        src, slot = np.nonzero(ok)
+        q, t = q[src, slot], t[src, slot]
+        seq = self.seq[rows][src]
+        repeat = self.heard[q, t] & (self.held["seq"][q, t] == seq)  # a repeat keeps its first arrival
+        for f in self.fields:
+            self.held[f][q, t] = self.published(f, rows)[src]
+        self.heard[q, t] = True
+        self.at[q, t] = np.where(repeat, self.at[q, t], np.broadcast_to(now, rows.shape)[src])
+
+    # ---- one round of some modules ----------------------------------------------------
+    def _round(self, rows: np.ndarray, now: np.ndarray) -> None:
+        keep = self.alive[rows] & ~self.frozen[rows]
+        rows, now = rows[keep], np.broadcast_to(now, keep.shape)[keep]
+        present = (self.nb[rows] >= 0) & self.alive[self.j[rows]]
+        if self.mode == "async":
+            ready = async_ready(present, self.heard[rows])
+            rows, now, present = rows[ready], now[ready], present[ready]
+        if rows.size == 0:
+            return
+        use = present & self.heard[rows]
+        held = {f: np.where(use, self.held[f][rows], self._empty[f]) for f in self.fields}
+        offers = self.rule.offers(present=use, id=np.where(use, self.ids[self.j[rows]], -1),
+                                  **{f: held[f] for f in self.rule.carried})
+        lag = None
+        if self.estimate is not None and self.mode == "async":
+            lag = np.where(use, arrival_lags(self.updated_at[rows], self.at[rows], self.interval[rows]), 0.0)
+        elif self.estimate is not None:
+            lag = np.zeros(use.shape)
+        rounds = self.seq[rows] + 1
+        state, phi, prev, est = round_update(
+            self.rule, self.params, self.phase_rule, self.alpha[rows], self.coordinated, self.state.take(rows),
+            self._perceive(rows, rounds), offers, held, self.phi[rows], self.prev[rows],
+            None if self.estimate is None else self.estimate.take(rows), self.ids[rows], rounds,
+            self.seed[rows], lag)
+        self.state.put(rows, state)
+        self.phi[rows], self.prev[rows] = phi, prev
+        if est is not None:
+            self.estimate.put(rows, est)
+        self.seq[rows] = rounds
+        self.interval[rows] = next_interval(self.interval[rows], now - self.updated_at[rows])
+        self.updated_at[rows] = now
+        self._publish(rows, now)
+
+    def iterate(self, live: np.ndarray | None = None) -> None:
+        """One iteration of the modules where ``live`` (M,) is True (all if None)."""
+        self.iteration += 1
+        it = self.iteration
+        if self.frozen.any():  # a faulty module says something new every iteration
+            bad = np.flatnonzero(self.frozen & self.alive)
+            self.seq[bad] += 1
+            self._publish(bad, np.full(bad.size, it - 1.0))
+        if self.mode == "sync":
+            rows = np.arange(self.fleet.modules) if live is None else np.flatnonzero(live)
+            self._round(rows, np.full(rows.size, float(it)))
+            return
+        pos = self.fleet.positions(self.schedule)
+        when = it - 1 + (pos + 1) / self.fleet.sizes[self.fleet.robot]
+        before = self.seq.copy()
+        for rows in levels(self.fleet, pos):
+            if live is not None:
+                rows = rows[live[rows]]
+            self._round(rows, when[rows])
+        # A module that waited the whole iteration (a neighbour not heard yet) sends its
+        # state again, as the protocol's repeat does while it has sent nothing new: else
+        # two neighbours that lost each other's first message would wait for ever.
+        waited = (self.seq == before) & self.alive & ~self.frozen
+        if live is not None:
+            waited &= live
+        self._publish(np.flatnonzero(waited), np.full(int(waited.sum()), float(it)))
+
+    # ---- faults -------------------------------------------------------------------------
+    def kill(self, modules) -> None:
+        """``modules`` (global indices) die: no rounds, no messages; their neighbours see
+        them gone and forget what they held of them."""
+        g = np.atleast_1d(np.asarray(modules))
+        self.alive[g] = False
+        self.heard[np.isin(self.nb, g)] = False
+
+    def restart(self, modules, phase=None) -> None:
+        """``modules`` start again as a new module process does: the start's draws (or
+        ``phase``), no momentum, a fresh estimate and interval, the round their live
+        neighbours are at, and what those neighbours answer when asked for their state."""
+        g = np.atleast_1d(np.asarray(modules))
+        self.alive[g] = True
+        zero = np.zeros(g.size, np.int64)
+        self.state.put(g, initial_state(self.rule, self._perceive(g, zero), self.ids[g], self.params,
+                                        self.seed[g]))
+        self.phi[g] = (initial_phase(self.seed[g], self.ids[g], "coordinated" if self.coordinated else "random")
+                       if phase is None else phase)
+        self.prev[g] = self.phi[g]
+        if self.estimate is not None:
+            self.estimate.put(g, DiameterEstimate.fresh(self.ids[g]))
+        live_nb = (self.nb[g] >= 0) & self.alive[self.j[g]]
+        self.seq[g] = np.where(live_nb, self.seq[self.j[g]], 0).max(axis=1, initial=0)
+        self.state = _with_seq(self.state, g, self.seq[g])
+        now = float(self.iteration)
+        self.updated_at[g], self.interval[g] = now, np.nan
+        self.heard[g] = False
+        src, slot = np.nonzero(live_nb)  # the neighbours' answers: their last state
+        for f in self.fields:
+            self.held[f][g[src], slot] = self.published(f, self.j[g][src, slot])
+        self.heard[g[src], slot] = True
+        self.at[g[src], slot] = self.updated_at[self.j[g][src, slot]]
+        self._publish(g, np.full(g.size, now))
+
+    # ---- measures -----------------------------------------------------------------------
+    @property
+    def walking(self) -> np.ndarray:
+        """The direction each module walks in (the adaptive rule settles it: ``heading``)."""
+        return getattr(self.state, self.rule.walks)
+
+    def errors(self, without: np.ndarray | None = None, phi0: np.ndarray | None = None) -> np.ndarray:
+        """ε per robot over the links between live modules, with the phases they publish
+        (or ``phi0``) and the offsets of the direction each walks (``without``: a mask (M,)
+        of modules whose links are left out)."""
+        nb = self.nb
+        if without is not None or not self.alive.all():
+            on = (nb >= 0) & self.alive[:, None] & self.alive[self.j]
+            if without is not None:
+                on &= ~without[:, None] & ~without[self.j]
+            nb = np.where(on, nb, -1)
+        phi = self.published("phase") if phi0 is None else phi0
+        return self.fleet.per_robot_sum(module_errors(phi, nb, desired_offsets(self.walking)))
+
+
+def _with_seq(state, rows, seq):
+    """``state`` with its rule's update count at ``rows`` set to ``seq`` (a module that joins
+    a running robot takes its round)."""
+    state.seq[rows] = seq
+    return state
+
+
+def _fleet_seeds(rng: np.random.Generator, robots: int) -> np.ndarray:
+    """A seed for each robot of a fleet, drawn from ``rng``."""
+    return rng.integers(0, 2**63 - 1, size=robots, dtype=np.int64)
+
+
 @dataclass(frozen=True)
 class DirectionResult:
-    state: DirectionState
+    state: object
     iterations: np.ndarray  # (T,) first iteration with agreement, −1 if never
     agreed: np.ndarray  # (T,) bool
 
 
-def direction_iteration(fleet: Fleet, state, reading: Reading, mode: str,
-                        params: DirectionParams, rng: np.random.Generator, *,
-                        live: np.ndarray | None = None, rule: DirectionRule = PAPER,
-                        loss: float = 0.0, schedule_rng: np.random.Generator | None = None) -> None:
-    """One iteration, in place, of the modules where ``live`` (M,) is True (all if None).
-
-    sync: every live module from the previous iteration's values; async: a fresh random
-    order per robot, each module seeing the latest values. ``reading`` may change between
-    iterations (a walking robot, a moving light). The orders and the message losses draw
-    from ``schedule_rng`` (``rng`` if None), the core from ``rng``.
-    """
-    sched = rng if schedule_rng is None else schedule_rng
-    sensed = np.where(reading.valid(), reading.confidence, np.nan)
-    if mode == "sync":
-        idx = np.arange(fleet.modules) if live is None else np.flatnonzero(live)
-        steps = [idx]
-    else:
-        steps = fleet.orders(sched)
-        if live is not None:
-            steps = [i[live[i]] for i in steps]
-    for idx in steps:
-        if idx.size == 0:
-            continue
-        # Offers are gathered before the write-back, so sync reads the previous iteration.
-        offers = neighbour_offers(fleet, state, sensed, idx, rule, loss, sched)
-        sub = rule.update(state.take(idx), Reading(reading.direction[idx], reading.confidence[idx]),
-                          offers, params, rng)
-        state.put(idx, sub)
-
-
-def _start(fleet: Fleet, reading: Reading, mode: str, params, rng, rule: DirectionRule):
-    if mode not in MODES:
-        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
-    return rule.initial(reading, np.arange(fleet.modules), rule.params(params), rng)
+def direction_rounds(fleet: Fleet, reading: Reading, mode: str, params: DirectionParams,
+                     rng: np.random.Generator, rule: DirectionRule = PAPER, **kw) -> Rounds:
+    """Modules that agree on a direction and keep their phases (no phase update): robot t's
+    seed and the sweep orders both come from ``rng``."""
+    return Rounds(fleet, reading, mode, rule=rule, params=params, phases="synchronized",
+                  seeds=_fleet_seeds(rng, fleet.robots), schedule=rng, **kw)
 
 
 def direction_steps(fleet: Fleet, reading: Reading, mode: str, params: DirectionParams,
@@ -144,10 +389,10 @@ def direction_steps(fleet: Fleet, reading: Reading, mode: str, params: Direction
 
     Each yielded state is a snapshot: later iterations do not change it.
     """
-    state = _start(fleet, reading, mode, params, rng, rule)
+    run = direction_rounds(fleet, reading, mode, params, rng, rule)
     while True:
-        yield state.take(slice(None))
-        direction_iteration(fleet, state, reading, mode, rule.params(params), rng, rule=rule)
+        yield run.state.take(slice(None))
+        run.iterate()
 
 
 def run_direction(fleet: Fleet, reading: Reading, mode: str, params: DirectionParams,
@@ -162,20 +407,18 @@ def run_direction(fleet: Fleet, reading: Reading, mode: str, params: DirectionPa
     re-offered every update, so none expires). Agreement is on the direction the modules
     walk: the adaptive rule's ``heading``, which follows its held ``direction`` after a hold.
     """
-    state = _start(fleet, reading, mode, params, rng, rule)
-    params = rule.params(params)
-    agreed = agreement(fleet, getattr(state, rule.walks))
+    run = direction_rounds(fleet, reading, mode, params, rng, rule)
+    agreed = agreement(fleet, run.walking)
     first = np.where(agreed, 0, -1)
     for it in range(1, max_iterations + 1):
         if agreed.all():
             break
-        direction_iteration(fleet, state, reading, mode, params, rng,
-                            live=~agreed[fleet.robot], rule=rule)
-        agreed = agreed | agreement(fleet, getattr(state, rule.walks))
+        run.iterate(~agreed[fleet.robot])
+        agreed = agreed | agreement(fleet, run.walking)
         first = np.where(agreed & (first < 0), it, first)
         if progress:
             progress(it)
-    return DirectionResult(state, first, agreed)
+    return DirectionResult(run.state, first, agreed)
 
 
 @dataclass(frozen=True)
@@ -186,157 +429,15 @@ class PhaseResult:
     eps: np.ndarray  # (T,) ε at the returned phases
 
 
-class PhaseRun:
-    """Phase coordination on a fleet through a message model, one iteration at a time.
-
-    Every module holds, for each face, the last message it received from that neighbour:
-    its phase and, under the accelerated rule, its last step, when it set that phase, and
-    its diameter-estimate fields. An iteration updates every module once:
-
-    * ``sync`` — every module from the previous iteration's values;
-    * ``async`` — a fresh random order per robot, each module from the latest values.
-
-    With ``loss`` > 0 each message is lost on its own with that probability and the module
-    keeps what it held (a lost message is not a gone neighbour). Module ids are their index
-    in their robot, so module 0 leads the estimate as in a run. Modules can be killed,
-    restarted and made faulty (``frozen`` plus ``lie``), for the fault experiments.
-    """
-
-    def __init__(self, fleet: Fleet, phase0, direction, alpha, mode: str,
-                 rng: np.random.Generator, rule: str = "paper", loss: float = 0.0):
-        if mode not in MODES:
-            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
-        if rule not in PHASE_RULES:
-            raise ValueError(f"phase rule must be one of {PHASE_RULES}, got {rule!r}")
-        if not 0 <= loss < 1:
-            raise ValueError(f"loss must be in [0, 1), got {loss!r}")
-        self.fleet, self.mode, self.rng, self.rule, self.loss = fleet, mode, rng, rule, loss
-        self.nb = fleet.neighbours
-        self.j = np.where(self.nb >= 0, self.nb, 0)
-        self.offsets = desired_offsets(direction)
-        self.alpha = np.broadcast_to(np.asarray(alpha, float), (fleet.modules,)).copy()
-        self.ids = np.arange(fleet.modules) - fleet.starts[fleet.robot]
-        self.phi = np.array(phase0, dtype=float)
-        self.prev = self.phi.copy()  # φ(−1) = φ(0): no momentum at the start
-        accelerated = rule == "accelerated"
-        self.estimate = DiameterEstimate.fresh(self.ids) if accelerated else None
-        self.fields = ("phase", "step", "at") + ESTIMATE_FIELDS if accelerated else ("phase",)
-        self.updated_at = np.zeros(fleet.modules)  # when (iterations) each phase was set
-        self.now = 0.0
-        self.iteration = 0
-        self.alive = np.ones(fleet.modules, bool)
-        self.frozen = np.zeros(fleet.modules, bool)  # never updates itself (a faulty module)
-        self.lie = None  # fn(run) -> {field: value}: what the frozen modules publish instead
-        self.held: dict[str, np.ndarray] = {}  # filled once messages can be lost or lie (iterate)
-        self.valid = self.nb >= 0  # something is held of that face
-        self._was_direct = True
-
-    def published(self, k: str) -> np.ndarray:
-        """What every module last sent of field ``k``."""
-        if k == "phase":
-            out = self.phi
-        elif k == "step":
-            out = self.phi - self.prev
-        elif k == "at":
-            out = self.updated_at
-        else:
-            out = getattr(self.estimate, k)
-        if self.lie is not None and k in (lies := self.lie(self)):
-            out = np.where(self.frozen, lies[k], out)
-        return out
-
-    @property
-    def _direct(self) -> bool:
-        """Nothing lost, nobody dead or faulty: every module holds what its neighbours
-        published last, so it is read from there (as fast as the plain Alg. 1 loop)."""
-        return not self.loss and self.lie is None and self.alive.all() and not self.frozen.any()
-
-    def _deliver(self, rows: np.ndarray) -> None:
-        src = self.j[rows]
-        ok = (self.nb[rows] >= 0) & self.alive[src]
-        if self.loss:
-            ok &= self.rng.random(ok.shape) >= self.loss
-        for k in self.fields:
-            self.held[k][rows] = np.where(ok, self.published(k)[src], self.held[k][rows])
-        self.valid[rows] |= ok
-
-    def _update(self, rows: np.ndarray, direct: bool) -> None:
-        if direct:
-            present = self.nb[rows] >= 0
-            held = {k: self.published(k)[self.j[rows]] for k in self.fields}
-        else:
-            rows = rows[self.alive[rows] & ~self.frozen[rows]]
-            if rows.size == 0:
-                return
-            self._deliver(rows)
-            present = self.valid[rows] & self.alive[self.j[rows]]
-            held = {k: self.held[k][rows] for k in self.fields}
-        memory = self.estimate is not None  # Alg. 1 keeps no past values
-        new, sub = phase_step(
-            self.rule, self.phi[rows], held["phase"], self.offsets[rows], present, self.alpha[rows],
-            phi_prev=self.prev[rows] if memory else None, ids=self.ids[rows] if memory else None,
-            estimate=self.estimate.take(rows) if memory else None,
-            neighbour_estimate=[held.get(k) for k in ESTIMATE_FIELDS],
-            neighbour_step=held.get("step"),
-            lag=self.updated_at[rows, None] - held["at"] if memory else None)
-        if memory:
-            self.estimate.put(rows, sub)
-            self.prev[rows] = self.phi[rows]
-            self.updated_at[rows] = self.now
-        self.phi[rows] = new
-
-    def iterate(self, live: np.ndarray | None = None) -> None:
-        """One iteration of the modules where ``live`` (M,) is True (all if None)."""
-        self.iteration += 1
-        it = self.iteration
-        direct = self._direct
-        if not direct and self._was_direct:  # what everyone held until now: the last published
-            self.held = {k: self.published(k)[self.j] for k in self.fields}
-        self._was_direct = direct
-        if self.mode == "sync":
-            if live is None:  # everyone (a slice: no gathers of the module's own arrays)
-                rows = slice(None) if direct else np.arange(self.fleet.modules)
-            else:
-                rows = np.flatnonzero(live)
-            self.now = float(it)
-            self._update(rows, direct)
-            return
-        steps = self.fleet.orders(self.rng)
-        for k, rows in enumerate(steps):
-            if live is not None:
-                rows = rows[live[rows]]
-            self.now = it - 1 + (k + 1) / len(steps)
-            self._update(rows, direct)
-
-    def kill(self, modules) -> None:
-        """``modules`` (global indices) die: no updates, no messages; their neighbours see
-        them gone and forget what they held of them."""
-        g = np.asarray(modules)
-        self.alive[g] = False
-        self.valid[np.isin(self.nb, g)] = False
-
-    def restart(self, modules, phase) -> None:
-        """``modules`` come back with phase ``phase``, no past value (no momentum), a fresh
-        estimate, holding nothing of their neighbours."""
-        g = np.asarray(modules)
-        self.alive[g] = True
-        self.phi[g] = phase
-        self.prev[g] = self.phi[g]
-        self.updated_at[g] = self.now
-        if self.estimate is not None:
-            self.estimate.put(g, DiameterEstimate.fresh(self.ids[g]))
-        self.valid[g] = False
-
-    def errors(self, without: np.ndarray | None = None) -> np.ndarray:
-        """ε per robot over the links between live modules, with the phases they publish
-        (``without``: a mask (M,) of modules whose links are left out)."""
-        nb = self.nb
-        if without is not None or not self.alive.all():
-            on = (nb >= 0) & self.alive[:, None] & self.alive[self.j]
-            if without is not None:
-                on &= ~without[:, None] & ~without[self.j]
-            nb = np.where(on, nb, -1)
-        return self.fleet.per_robot_sum(module_errors(self.published("phase"), nb, self.offsets))
+def PhaseRun(fleet: Fleet, phase0, direction, alpha, mode: str, rng: np.random.Generator,
+             rule: str = "paper", loss: float = 0.0) -> Rounds:
+    """Phase coordination from ``phase0`` with each module's travel ``direction`` (M,) given:
+    every module reads that direction alike, so the direction rule holds it throughout.
+    Robot seeds (losses) and sweep orders come from ``rng``."""
+    direction = np.asarray(direction, np.int64)
+    reading = Reading.of(direction, np.full(direction.shape, 0.5))
+    return Rounds(fleet, reading, mode, phase_rule=rule, alpha=alpha, phase0=phase0,
+                  seeds=_fleet_seeds(rng, fleet.robots), loss=loss, schedule=rng)
 
 
 def run_phase(fleet: Fleet, phase0: np.ndarray, direction: np.ndarray, alpha: np.ndarray,
@@ -345,7 +446,7 @@ def run_phase(fleet: Fleet, phase0: np.ndarray, direction: np.ndarray, alpha: np
               loss: float = 0.0) -> PhaseResult:
     """Phase coordination under ``rule`` (Alg. 1: ``paper``) from ``phase0`` with each
     module's own travel direction, until every robot's ε(t)/ε(0) < 5 % or
-    ``max_iterations``. ``alpha`` is per module (M,); ``loss`` as in :class:`PhaseRun`.
+    ``max_iterations``. ``alpha`` is per module (M,); ``loss`` as in :class:`Rounds`.
 
     A robot's phases are frozen once it reaches t_min, so each returns its state at t_min.
     """
@@ -367,44 +468,56 @@ def run_phase(fleet: Fleet, phase0: np.ndarray, direction: np.ndarray, alpha: np
 
 # ---- one robot, as `amorph consensus --engine batch` runs it ----------------------------
 
-def sensor_readings(config, rng: np.random.Generator) -> Reading:
-    """Every module's sensed reading of ``config.light``, its sensor faults applied (the
-    last fault given for a module wins)."""
+def true_readings(config) -> Reading:
+    """Every module's reading of ``config.light`` before any sensor fault."""
     d, c = sense_grid(config.light, config.shape.positions)
-    c = c.astype(float)
-    for m, f in sorted({f.module: f for f in config.sensor_faults}.items()):
-        d[m], c[m] = apply_sensor_fault(int(d[m]), float(c[m]), f, rng)
-    return Reading.of(d, c)
+    return Reading.of(d, c.astype(float))
 
 
 def run_batch(config) -> Summary:
-    """Direction consensus, then phase coordination from random phases, on one robot
-    (``config`` a ConsensusConfig)."""
+    """One robot's rounds (``config`` a ConsensusConfig), as its module processes run them:
+    direction consensus and phase coordination together in every round, from the start's
+    draws, until every module walks one way and ε/ε(0) < 5 % (ε(0) from the start's phases,
+    both with the offsets of the direction agreed), or the iteration caps run out. The
+    iterations are counted as the processes' judge counts rounds."""
     shape = config.shape
-    rng_fault, rng_dir, rng_phase = np.random.default_rng(config.seed).spawn(3)
-    reading = sensor_readings(config, rng_fault)
     fleet = Fleet.of([shape])
     rule = RULES[config.direction]
-    dres = run_direction(fleet, reading, config.mode, config.params, rng_dir,
-                         config.max_direction_iterations, rule=rule)
-    phase0 = rng_phase.uniform(0.0, 2.0 * np.pi, shape.n)
-    pres = run_phase(fleet, phase0, getattr(dres.state, rule.walks), np.full(shape.n, config.effective_alpha),
-                     config.mode, rng_phase, config.max_phase_iterations, rule=config.phase_rule)
-    agreed = bool(dres.agreed[0])
-    valid = reading.valid()
-    initial = [Snapshot(int(reading.direction[i]) if valid[i] else None,
-                        finite_or_none(reading.confidence[i]) if valid[i] else None, float(phase0[i]))
+    faults = {f.module: f for f in config.sensor_faults}  # the last fault given for a module wins
+    run = Rounds(fleet, true_readings(config), config.mode, rule=rule, params=config.params,
+                 phase_rule=config.phase_rule, alpha=config.effective_alpha, seeds=config.seed,
+                 faults=faults, schedule=np.random.default_rng([config.seed, STREAM_SCHEDULE]))
+    start = run.start_reading
+    phi0 = run.phi.copy()
+    agreed_at = t_min = None
+    ratio = None
+    for it in range(config.max_direction_iterations + config.max_phase_iterations + 1):
+        if it:
+            run.iterate()
+        if not agreement(fleet, run.walking)[0]:
+            agreed_at = None  # agreement must hold to count
+            continue
+        agreed_at = it if agreed_at is None else agreed_at
+        e0 = float(run.errors(phi0=phi0)[0])
+        ratio = float(run.errors()[0]) / e0 if e0 > 0 else 0.0
+        if ratio < TARGET_RATIO:
+            t_min = it
+            break
+    agreed = agreed_at is not None
+    valid = start.valid()
+    initial = [Snapshot(int(start.direction[i]) if valid[i] else None,
+                        finite_or_none(start.confidence[i]) if valid[i] else None, float(phi0[i]))
                for i in range(shape.n)]
-    final = [Snapshot(int(dres.state.direction[i]) or None, float(dres.state.confidence[i]),
-                      float(pres.phase[i])) for i in range(shape.n)]
+    final = [Snapshot(int(run.state.direction[i]) or None, float(run.state.confidence[i]), float(run.phi[i]))
+             for i in range(shape.n)]
     return Summary(
         engine="batch", mode=config.mode, shape=shape.name, seed=config.seed,
         alpha=config.effective_alpha, light=config.light.describe(),
         outlier_margin=config.params.outlier_margin,
         faults=[FaultRecord(f.spec()) for f in config.faults],
         modules=module_records(shape, config.faulty_modules, initial, final), agreed=agreed,
-        agreed_direction=int(dres.state.direction[0]) if agreed else None,
-        direction_iterations=int(dres.iterations[0]) if agreed else None,
-        phase_t_min=int(pres.t_min[0]) if pres.t_min[0] >= 0 else None,
-        phase_error_ratio=float(pres.eps[0] / pres.eps0[0]) if pres.eps0[0] > 0 else 0.0,
+        agreed_direction=int(run.walking[0]) if agreed else None,
+        direction_iterations=agreed_at if agreed else None,
+        phase_t_min=t_min,
+        phase_error_ratio=ratio if ratio is not None else 1.0,
         phase_rule=config.phase_rule, direction_rule=config.direction)

@@ -1,0 +1,120 @@
+"""What a module does in one round, for a batch of modules: the rules that the module
+protocol (a batch of one) and the batch engine (a batch of thousands) both run.
+
+A round takes what the module holds of each face's neighbour — their latest state
+messages, as (B, 4) arrays by field — and its own reading, and gives the new direction
+state and phase: one direction update (§IV-B, or the adaptive rule), then one phase update
+(Alg. 1 or the accelerated rule) toward the offsets of the direction it now walks. Every
+random value comes from :class:`~module_node.core.draws.Draws` keyed by the module and the
+round, so it is the same number however many modules update at once, and in what order.
+
+What stays with each driver is only *when* a round happens and *which* messages it holds:
+the protocol's neighbour table and timers, or the batch engine's arrays and schedules. The
+rules for those are stated here as well, once: a module in an async round needs every
+present neighbour heard once (:func:`async_ready`); a lag is measured in the module's own
+update intervals from when a value arrived (:func:`arrival_lags`, :func:`next_interval`).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from module_node.core import ESTIMATE_FIELDS, DiameterEstimate, Reading, desired_offsets, phase_step
+from module_node.core.draws import STREAM_PHASE, STREAM_ROUND, STREAM_SENSOR, STREAM_START, Draws
+from module_node.core.rules import DirectionRule
+from module_node.faults import apply_sensor_fault
+
+#: How a module picks its phase: Alg. 1 from a random start; all φ = 0 and never updated;
+#: a fixed random φ, never updated (the paper's comparisons, Fig. 7A/8A).
+PHASE_SCHEMES = ("coordinated", "synchronized", "random")
+#: The phase fields a state message carries beside the direction rule's, by phase rule.
+PHASE_FIELDS = {"paper": ("phase",), "accelerated": ("phase", "step") + ESTIMATE_FIELDS}
+#: The mean time between a module's own updates (async lags) follows each new gap by this
+#: share: interval ← (1 − s)·interval + s·gap.
+INTERVAL_SMOOTHING = 0.25
+
+
+def initial_phase(seed: int, ids, scheme: str, given: float | None = None) -> np.ndarray:
+    """Each module's phase before any round (B,): ``given``, 0 (synchronized), or a
+    uniform draw in [0, 2π) of its own."""
+    ids = np.atleast_1d(np.asarray(ids, np.int64))
+    if given is not None:
+        return np.full(ids.shape, float(given))
+    if scheme == "synchronized":
+        return np.zeros(ids.shape)
+    return Draws(seed, STREAM_PHASE, ids, 0).uniform(0.0, 2.0 * math.pi, size=ids.shape[0])
+
+
+def initial_state(rule: DirectionRule, reading: Reading, ids, params, seed: int):
+    """The direction rule's state before any round, from each module's reading."""
+    return rule.initial(reading, np.atleast_1d(ids), params, Draws(seed, STREAM_START, ids, 0))
+
+
+def faulty_reading(direction: int, confidence: float, fault, seed: int, module: int,
+                   round_: int) -> tuple[int, float]:
+    """What a module's sensor with ``fault`` reports in round ``round_`` (0: the start)."""
+    if fault is None:
+        return direction, confidence
+    return apply_sensor_fault(direction, confidence, fault, Draws(seed, STREAM_SENSOR, [module], [round_]))
+
+
+def round_update(rule: DirectionRule, params, phase_rule: str, alpha, coordinated, state,
+                 reading: Reading, offers, held: dict, phase, phase_prev,
+                 estimate: DiameterEstimate | None, ids, rounds, seed: int, lag=None):
+    """One round of modules ``ids`` (B,), computing their round ``rounds`` (B,).
+
+    ``offers``: the direction rule's offers of each face's neighbour (its dataclass, (B, 4)
+    fields, ``present`` marking the faces heard); ``held``: the phase fields of
+    :data:`PHASE_FIELDS` as (B, 4) arrays; ``coordinated`` (B,) bool or a bool: whether
+    the phase is updated at all (the scheme). ``lag`` (B, 4), the accelerated rule's.
+    Returns (state, phase, phase_prev, estimate), the inputs untouched.
+    """
+    state = rule.update(state, reading, offers, params, Draws(seed, STREAM_ROUND, ids, rounds))
+    coordinated = np.broadcast_to(np.asarray(coordinated, bool), np.shape(phase))
+    if not coordinated.any():
+        return state, phase, phase_prev, estimate
+    new, est = phase_step(
+        phase_rule, phase, held["phase"], desired_offsets(getattr(state, rule.walks)), offers.present, alpha,
+        phi_prev=phase_prev, estimate=estimate, ids=np.atleast_1d(ids),
+        neighbour_estimate=[held.get(f) for f in ESTIMATE_FIELDS], neighbour_step=held.get("step"), lag=lag)
+    if coordinated.all():
+        return state, new, np.array(phase, float), est
+    new = np.where(coordinated, new, phase)
+    prev = np.where(coordinated, phase, phase_prev)
+    if est is not None and estimate is not None:
+        est = _where(coordinated, est, estimate)
+    return state, new, prev, est
+
+
+def _where(mask, a: DiameterEstimate, b: DiameterEstimate) -> DiameterEstimate:
+    out = b.take(slice(None))
+    out.put(np.flatnonzero(mask), a.take(np.flatnonzero(mask)))
+    return out
+
+
+def async_ready(present, heard) -> np.ndarray:
+    """An async round is due only once every present neighbour has been heard once: a module
+    that judged its own reading before knowing its neighbours' could not tell that it is an
+    outlier (§IV-B rule 1). ``present``, ``heard`` (B, 4) bool; returns (B,)."""
+    return ~(np.asarray(present) & ~np.asarray(heard)).any(axis=-1)
+
+
+def next_interval(interval, gap):
+    """A module's mean time between its own rounds after one more ``gap`` (NaN: none yet)."""
+    interval = np.asarray(interval, float)
+    return np.where(np.isnan(interval), gap, (1.0 - INTERVAL_SMOOTHING) * interval + INTERVAL_SMOOTHING * gap)
+
+
+def arrival_lags(updated_at, arrived_at, interval):
+    """Async: by how many of its own mean update intervals each held value (arrived at
+    ``arrived_at`` (B, 4)) is older than the module's phase (set at ``updated_at`` (B,));
+    0 until an interval is known."""
+    interval = np.asarray(interval, float)[..., None]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        lag = (np.asarray(updated_at, float)[..., None] - arrived_at) / interval
+    return np.where(np.isfinite(lag) & (interval > 0), lag, 0.0)
+
+
+__all__ = ["PHASE_SCHEMES", "PHASE_FIELDS", "INTERVAL_SMOOTHING", "initial_phase", "initial_state",
+           "faulty_reading", "round_update", "async_ready", "next_interval", "arrival_lags"]
