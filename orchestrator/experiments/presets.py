@@ -349,6 +349,9 @@ def checked(config):
         elif isinstance(default, str) or default is None:
             if not isinstance(value, str):
                 raise ConfigError(f"{what}: expected a name")
+    if isinstance(config, PhaseScaling) and config.loss and config.mode == "sync":
+        raise ConfigError(f"experiment {config.name}: loss={config.loss!r} with mode='sync': a sync module "
+                          "waits at its barrier for every neighbour's round, so loss applies to async rounds")
     return replace(config, **changes)
 
 
