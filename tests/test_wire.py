@@ -89,10 +89,14 @@ def test_other_lists_keep_their_own_limit():
     info = InfoMsg(1, 2, ("k",) * (MAX_ITEMS + 1), {}, 0, 0, 10)
     with pytest.raises(WireError, match="subscriptions"):
         InfoMsg.from_wire(info.to_wire())
-    run = RunMsg("#", "single", "sync", 0.05, 0, 0.5, 0.4, "auto", ("f",) * (MAX_ITEMS + 1), 1000)
+    from module_node.protocol import ProtocolConfig
+    from module_node.wire.config import run_settings
+
+    settings = run_settings(ProtocolConfig(module=0), ())
+    run = RunMsg("#", "single", {**settings, "faults": ["sensor:0:nan"] * (MAX_ITEMS + 1)}, 1000)
     with pytest.raises(WireError, match="faults"):
         RunMsg.from_wire(run.to_wire())
-    ok = replace(run, faults=("f",) * MAX_ITEMS)
+    ok = replace(run, settings={**settings, "faults": ["sensor:0:nan"] * MAX_ITEMS})
     assert RunMsg.from_wire(ok.to_wire()) == ok
 
 

@@ -430,36 +430,66 @@ def _detections(v) -> tuple:
 @dataclass(frozen=True)
 class RunMsg(Message):
     """The parameters of a run, as the orchestrator's ``run`` queryable gives them, so a
-    launcher on another host starts its modules exactly as the local ones were started."""
+    launcher on another host starts its modules exactly as the local ones were started.
+
+    ``settings``: what every module is told, by setting name, as
+    :func:`module_node.wire.config.run_settings` gives them (every field of the module's
+    config but its id; ``faults`` the sensor fault specs of every module);
+    :meth:`config` is one module's config from them. On the wire the settings of
+    :attr:`TOP` are fields of the message itself, as schema 2 had them from the start,
+    and every other one is an entry of the map ``settings``, so that no map outgrows
+    ``MAX_FIELDS`` and a receiver that knows only the first ones still reads them."""
 
     TYPE: ClassVar[str] = "run"
+    #: The settings carried as fields of the message; the first seven are required.
+    TOP: ClassVar[tuple[str, ...]] = ("mode", "period", "seed", "alpha", "outlier_margin", "phases",
+                                      "faults", "direction", "phase_rule")
+    REQUIRED: ClassVar[tuple[str, ...]] = TOP[:7]
     shape: str  # the shape as a text grid
     shape_name: str
-    mode: str
-    period: float
-    seed: int
-    alpha: float
-    outlier_margin: float
-    phases: str
-    faults: tuple[str, ...]
+    settings: dict
     lease_ms: int
-    direction: str = "paper"  # the direction rule (optional on the wire)
-    phase_rule: str = "paper"  # the phase rule (optional on the wire)
+
+    def to_wire(self) -> bytes:
+        top = {k: self.settings[k] for k in self.TOP if k in self.settings}
+        rest = {k: v for k, v in self.settings.items() if k not in self.TOP}
+        return msgpack.packb({"v": SCHEMA, "t": self.TYPE, "shape": self.shape, "shape_name": self.shape_name,
+                              **top, "lease_ms": self.lease_ms, "settings": rest}, use_bin_type=True)
 
     @classmethod
-    def _check(cls, d):
-        for k in ("shape", "shape_name", "mode", "phases", "direction", "phase_rule"):
+    def from_wire(cls, payload):
+        d = _unpack(payload)
+        if d.get("t") != cls.TYPE:
+            raise WireError(f"expected a {cls.TYPE!r} message, got {d.get('t')!r}")
+        missing = {"shape", "shape_name", "lease_ms", *cls.REQUIRED} - d.keys()
+        if missing:
+            raise WireError(f"{cls.TYPE}: missing {sorted(missing)}")
+        for k in ("shape", "shape_name"):
             if not isinstance(d[k], str):
                 raise WireError(f"{k}: expected a string")
         _items(d["faults"], "faults", strings=True)
-        return dict(shape=d["shape"], shape_name=d["shape_name"], mode=d["mode"],
-                    period=_num(d["period"], "period", lo=1e-4, hi=60.0),
-                    seed=_num(d["seed"], "seed", lo=0, hi=2**64 - 1, integer=True),
-                    alpha=_num(d["alpha"], "alpha", lo=1e-12, hi=1.0),
-                    outlier_margin=_num(d["outlier_margin"], "outlier_margin", lo=1e-12, hi=1e6),
-                    phases=d["phases"], faults=tuple(d["faults"]),
-                    lease_ms=_num(d["lease_ms"], "lease_ms", lo=1, hi=10**7, integer=True),
-                    direction=d["direction"], phase_rule=d["phase_rule"])
+        rest = d.get("settings", {})
+        if not isinstance(rest, dict):
+            raise WireError("settings: expected a map of setting name to value")
+        twice = sorted(set(rest) & set(cls.TOP))
+        if twice:
+            raise WireError(f"settings: {twice} are fields of the message, not entries of settings")
+        settings = {**{k: d[k] for k in cls.TOP if k in d}, **rest}
+        from module_node.wire.config import SettingError, run_config  # it imports the protocol, which imports this
+
+        try:
+            run_config(settings, 0)  # every setting and every fault checked, as a module reads them
+        except SettingError as exc:
+            raise WireError(f"run settings: {exc}") from None
+        return cls(d["shape"], d["shape_name"], settings,
+                   _num(d["lease_ms"], "lease_ms", lo=1, hi=10**7, integer=True))
+
+    def config(self, module: int):
+        """Module ``module``'s :class:`~module_node.protocol.ProtocolConfig`: the run's
+        settings, its id and its own sensor faults."""
+        from module_node.wire.config import run_config
+
+        return run_config(self.settings, module)
 
 
 def decode(cls: type[Message], payload) -> Message:

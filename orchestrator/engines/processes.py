@@ -13,7 +13,7 @@ from pathlib import Path
 
 from module_node.core.phase import TARGET_RATIO
 from module_node.sensing import face_readings, grid_faces
-from module_node.transport import DEFAULT_LEASE_MS
+from module_node.wire.config import run_settings
 from module_node.wire.messages import RunMsg
 from orchestrator.config import ConsensusConfig, ProcessOptions
 from orchestrator.summary import ProcessReport, Summary, observed_summary
@@ -42,10 +42,8 @@ def run_processes(config: ConsensusConfig, opts: ProcessOptions, out: Path,
         external = {"external": launch.external_args(shape, opts.external, config.sensor_faults)} \
             if opts.external else {}
         host.announce({"shape": shape.name, "modules": shape.n, "mode": config.mode, **external},
-                      RunMsg(shape.to_text(), shape.name, config.mode, opts.period, config.seed,
-                             config.effective_alpha, config.params.outlier_margin, "coordinated",
-                             tuple(f.spec() for f in config.sensor_faults), DEFAULT_LEASE_MS,
-                             config.direction, config.phase_rule))
+                      RunMsg(shape.to_text(), shape.name, run_settings(launch.template, config.sensor_faults),
+                             launch.lease_ms))
         for i in opts.local_ids(shape.n):
             host.group.start(i, launch.command(shape, i, config.sensor_faults))
         pids = host.pids()

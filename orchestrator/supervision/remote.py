@@ -13,13 +13,9 @@ from pathlib import Path
 
 import zenoh
 
-from module_node.core import PHASE_RULES, DirectionParams
-from module_node.faults import parse_fault
-from module_node.protocol import ProtocolConfig
 from module_node.shapes import ShapeError, parse_shape
 from module_node.transport import ZenohOptions, open_session
 from module_node.wire.keys import ORCHESTRATOR, Keys, WireKeyError, check_robot
-from module_node.core.rules import DIRECTION_RULES
 from module_node.wire.messages import RunMsg, WireError
 from orchestrator.config import ConfigError, check_processes_fit
 from orchestrator.supervision.launch import ModuleLaunch, ProcessGroup
@@ -79,7 +75,7 @@ def launch_remote(robot: str, endpoints: tuple[str, ...], ids: str, logs: Path, 
             check_processes_fit(len(chosen), option="--ids")
         except ConfigError as exc:
             raise LaunchFailed(str(exc)) from None
-        faults = tuple(parse_fault(f) for f in run.faults)
+        configs = {i: run.config(i) for i in chosen}  # RunMsg.from_wire checked every setting
         gone = threading.Event()
 
         def on_orchestrator(sample):
@@ -88,20 +84,10 @@ def launch_remote(robot: str, endpoints: tuple[str, ...], ids: str, logs: Path, 
 
         watch = session.liveliness().declare_subscriber(keys.alive(ORCHESTRATOR), on_orchestrator,
                                                         history=True)
-        if run.direction not in DIRECTION_RULES:
-            raise LaunchFailed(f"the orchestrator's direction rule {run.direction!r} is not one of "
-                               f"{', '.join(DIRECTION_RULES)}")
-        if run.phase_rule not in PHASE_RULES:
-            raise LaunchFailed(f"the orchestrator's phase rule {run.phase_rule!r} is not one of "
-                               f"{', '.join(PHASE_RULES)}")
-        template = ProtocolConfig(module=0, mode=run.mode, period=run.period, seed=run.seed,
-                                  alpha=run.alpha, direction=run.direction, phase_rule=run.phase_rule,
-                                  params=DirectionParams(outlier_margin=run.outlier_margin),
-                                  phases=run.phases)
-        launch = ModuleLaunch(robot=robot, connect=endpoints, template=template, lease_ms=run.lease_ms)
+        launch = ModuleLaunch(robot=robot, connect=endpoints, template=run.config(0), lease_ms=run.lease_ms)
         with ProcessGroup(logs) as group:
             for i in sorted(chosen):
-                group.start(i, launch.command(shape, i, faults))
+                group.start(i, launch.command(shape, i, configs[i].faults))
             say(f"started modules {sorted(chosen)} of robot {robot} ({shape.name}); "
                 "they stop when the orchestrator does")
             while not (stop.is_set() or gone.is_set()):
