@@ -24,7 +24,7 @@ from module_node.core import (
     desired_offsets, module_errors,
 )
 from module_node.core.draws import lost
-from module_node.protocol import STREAM_SCHEDULE
+from module_node.protocol import MODES, STREAM_SCHEDULE
 from module_node.core.phase import TARGET_RATIO
 from module_node.core.rules import RULES, DirectionRule
 from module_node.rounds import (
@@ -35,7 +35,6 @@ from module_node.sensing import sense_grid
 from module_node.shapes import Shape
 from orchestrator.summary import FaultRecord, Snapshot, Summary, finite_or_none, module_records
 
-MODES = ("sync", "async")
 PAPER = RULES["paper"]
 Progress = Callable[[int], None]
 
@@ -333,7 +332,7 @@ class Rounds:
         for f in self.fields:
             self.held[f][g[src], slot] = self.published(f, self.j[g][src, slot])
         self.heard[g[src], slot] = True
-        self.at[g[src], slot] = self.updated_at[self.j[g][src, slot]]
+        self.at[g[src], slot] = now  # they arrive as it starts
         self._publish(g, np.full(g.size, now))
 
     # ---- measures -----------------------------------------------------------------------

@@ -1,0 +1,229 @@
+"""The engine-equivalence table (PettingZoo's api_test in spirit): scenarios × engines, one
+assertion per cell. The batch engine (:class:`~orchestrator.engines.batch.Rounds`) and N
+module protocols over the in-memory bus run the same robot from the same seed; the bus is
+driven in the batch engine's own schedule (sync rounds, or Fig. 10's sweep in the same
+random order), so after every iteration every module's direction state and phase must be
+equal to 1e-9. The module processes' cell is in tests/test_processes.py (sync: the same
+iteration counts; async: the same agreed direction and offsets).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from module_node.core import Reading
+from module_node.core.draws import lost
+from module_node.core.rules import RULES
+from module_node.faults import parse_fault
+from module_node.protocol import ModuleProtocol, ProtocolConfig, Publish
+from module_node.sensing import face_readings, grid_faces, parse_light, perceive
+from module_node.shapes import resolve_shape
+from module_node.wire.messages import FacesMsg, SenseMsg, StateMsg
+from orchestrator.engines.batch import Fleet, Rounds
+from orchestrator.engines.bus import Bus
+
+
+class LossyBus(Bus):
+    """The in-memory bus with the batch engine's link model: a state message is lost on its
+    way to a hearer as :func:`~module_node.core.draws.lost` says, and dead modules neither
+    hear nor speak."""
+
+    def __init__(self, protocols, seed: int, loss: float):
+        self.seed, self.loss, self.sending, self.dead = seed, loss, 0, set()
+        super().__init__(protocols)
+
+    def tick(self, now: float) -> None:
+        for m in sorted(self.protocols):
+            if m not in self.dead:
+                self.protocols[m].advance(now)
+                self._route(m, now)
+        self.settle(now)
+
+    def _route(self, module: int, now: float) -> None:
+        proto = self.protocols[module]
+        if module in self.dead:
+            proto.take()
+            return
+        kept = []
+        for out in proto.take():
+            if isinstance(out, Publish) and out.topic == "state":
+                seq = StateMsg.from_wire(out.payload).seq
+                for hearer in sorted(self.watchers[module]):
+                    if hearer in self.dead or lost(self.seed, hearer, module, seq, self.loss, self.sending):
+                        continue
+                    self._queue.append((hearer, "state", out.payload, module))
+            else:
+                kept.append(out)
+        proto._out = kept  # the rest is routed as the plain bus routes it
+        super()._route(module, now)
+
+
+class BusRobot:
+    """One robot's module protocols over :class:`LossyBus`, stepped in the batch engine's
+    schedule: ``iterate(positions)`` gives each module its round at the batch engine's time
+    for it (sync: all at t)."""
+
+    def __init__(self, shape, light, mode: str, seed: int, loss: float = 0.0, faults=(), **cfg):
+        self.shape, self.mode, self.seed = shape, mode, seed
+        self.raw = face_readings(light, *grid_faces(shape.positions))
+        # Rounds happen when the driver says: a period no timer reaches, no repeat on a timer.
+        self.cfg = ProtocolConfig(module=0, mode=mode, seed=seed, period=1.0 if mode == "sync" else 1e9,
+                                  republish=1e12, **cfg)
+        self.faults = [parse_fault(f) for f in faults]
+        self.bus = LossyBus({i: self._protocol(i, 0.0) for i in range(shape.n)}, seed, loss)
+        self.bus.broadcast("faces", [self._faces(i) for i in range(shape.n)], 0.0)
+        self.bus.broadcast("sense", [self._sense(i) for i in range(shape.n)], 0.0)
+        self.it = 0
+
+    def _protocol(self, i: int, now: float) -> ModuleProtocol:
+        return ModuleProtocol(self.cfg.for_module(i, self.faults), now)
+
+    def _faces(self, i):
+        return FacesMsg(i, tuple(int(f) for f in self.shape.neighbours[i])).to_wire()
+
+    def _sense(self, i):
+        return SenseMsg(i, tuple(float(x) for x in self.raw[i])).to_wire()
+
+    def iterate(self, when: np.ndarray | None = None) -> None:
+        self.it += 1
+        self.bus.sending = self.it
+        if self.mode == "sync":
+            self.bus.tick(float(self.it))
+            return
+        before = {m: p.seq for m, p in self.bus.protocols.items()}
+        for m in np.argsort(when, kind="stable"):
+            p = self.bus.protocols[int(m)]
+            if int(m) in self.bus.dead:
+                continue
+            p._next_async = float(when[m])  # its turn in the sweep
+            p.advance(float(when[m]))
+            p._next_async = math.inf
+            self.bus._route(int(m), float(when[m]))
+            self.bus.settle(float(when[m]))
+        for m, p in self.bus.protocols.items():  # waited all iteration: says it again
+            if m not in self.bus.dead and p.seq == before[m] and p.state is not None:
+                p._publish(float(self.it))
+                self.bus._route(m, float(self.it))
+        self.bus.settle(float(self.it))
+
+    def kill(self, m: int) -> None:
+        self.bus.dead.add(m)
+        for n in self.shape.neighbours[m]:
+            if n >= 0 and n not in self.bus.dead:
+                self.bus.protocols[int(n)].liveliness(m, False, float(self.it))
+
+    def restart(self, m: int) -> None:
+        now = float(self.it)
+        self.bus.dead.discard(m)
+        self.bus.protocols[m] = self._protocol(m, now)
+        self.bus.watchers = {k: {h for h in v if h != m} for k, v in self.bus.watchers.items()}
+        for n in self.shape.neighbours[m]:
+            if n >= 0 and n not in self.bus.dead:
+                self.bus.protocols[int(n)].liveliness(m, True, now)
+        self.bus.send(m, "faces", self._faces(m), now)
+        self.bus.send(m, "sense", self._sense(m), now)
+        if self.mode == "async":
+            self.bus.protocols[m]._next_async = math.inf
+
+    def column(self, f: str) -> np.ndarray:
+        ps = self.bus.protocols
+        if f == "phase":
+            return np.array([ps[i].phase for i in range(self.shape.n)])
+        return np.array([getattr(ps[i].state, f)[0] for i in range(self.shape.n)])
+
+
+def batch_of(shape, light, mode, seed, loss=0.0, faults=(), direction="paper", phase_rule="paper",
+             alpha=0.2, params=None):
+    rule = RULES[direction]
+    d, c = perceive(face_readings(light, *grid_faces(shape.positions)))
+    parsed = [parse_fault(f) for f in faults]
+    return Rounds(Fleet.of([shape]), Reading.of(d, c), mode, rule=rule, params=params,
+                  phase_rule=phase_rule, alpha=alpha, seeds=seed, loss=loss,
+                  faults={f.module: f for f in parsed}, schedule=np.random.default_rng([seed, 99]))
+
+
+FIELDS = ("direction", "confidence", "tie", "phase")
+SCENARIOS = {
+    # name: (mode, loss, faults, kill/restart at (iteration, module))
+    "sync": ("sync", 0.0, (), None),
+    "async": ("async", 0.0, (), None),
+    "async-loss30": ("async", 0.3, (), None),
+    "sync-kill-restart": ("sync", 0.0, (), (6, 12, 4)),
+    "async-kill-restart": ("async", 0.0, (), (6, 12, 4)),
+    "stuck-sensor": ("sync", 0.0, ("sensor:3:stuck:1.0:north",), None),
+    "nan-sensor": ("async", 0.0, ("sensor:5:nan",), None),
+    "noise-sensor": ("sync", 0.0, ("sensor:2:noise:0.05", "sensor:7:noise:0.2"), None),
+}
+RULE_PAIRS = [(d, p) for d in ("paper", "adaptive") for p in ("paper", "accelerated")]
+
+
+@pytest.mark.parametrize("direction,phase_rule", RULE_PAIRS, ids=[f"{d}+{p}" for d, p in RULE_PAIRS])
+@pytest.mark.parametrize("scenario", list(SCENARIOS))
+def test_batch_engine_is_the_protocols_rounds(scenario, direction, phase_rule):
+    mode, loss, faults, event = SCENARIOS[scenario]
+    shape, light, seed = resolve_shape("fig4"), parse_light("5.8,-2"), 11
+    batch = batch_of(shape, light, mode, seed, loss, faults, direction, phase_rule)
+    bus = BusRobot(shape, light, mode, seed, loss, faults, alpha=0.2, direction=direction,
+                   phase_rule=phase_rule)
+    for f in FIELDS:
+        np.testing.assert_allclose(bus.column(f), batch.state.confidence if f == "confidence" else
+                                   batch.phi if f == "phase" else getattr(batch.state, f), atol=1e-9)
+    for it in range(1, 31):
+        if event and it == event[0]:
+            batch.kill(event[2]), bus.kill(event[2])
+        if event and it == event[1]:
+            batch.restart(event[2]), bus.restart(event[2])
+        schedule = None
+        if mode == "async":  # the batch engine's sweep, drawn from a copy of its schedule
+            state = batch.schedule.bit_generator.state
+            pos = batch.fleet.positions(batch.schedule)
+            batch.schedule.bit_generator.state = state
+            schedule = it - 1 + (pos + 1) / shape.n
+        batch.iterate()
+        bus.iterate(schedule)
+        alive = batch.alive
+        assert [p.seq for i, p in bus.bus.protocols.items() if alive[i]] == batch.seq[alive].tolist(), it
+        for f in FIELDS:
+            mine = batch.phi if f == "phase" else getattr(batch.state, f)
+            np.testing.assert_allclose(bus.column(f)[alive], mine[alive], rtol=0, atol=1e-9,
+                                       err_msg=f"{scenario}: {f} after iteration {it}")
+
+
+def test_sweep_groups_give_the_one_by_one_sweep():
+    """An async sweep run as groups of non-neighbours (levels) is the sweep taken one module
+    at a time: the same order, one module per call."""
+    from orchestrator.engines import batch as engine
+
+    shape, light = resolve_shape("square-4"), parse_light("2,7")
+    a = batch_of(shape, light, "async", 3, direction="adaptive", phase_rule="accelerated")
+    b = batch_of(shape, light, "async", 3, direction="adaptive", phase_rule="accelerated")
+    one_by_one = engine.levels
+    try:
+        engine.levels = lambda fleet, pos: [np.array([m]) for m in np.argsort(pos, kind="stable")]
+        for _ in range(25):
+            b.iterate()
+    finally:
+        engine.levels = one_by_one
+    for _ in range(25):
+        a.iterate()
+    np.testing.assert_array_equal(a.phi, b.phi)
+    np.testing.assert_array_equal(a.state.direction, b.state.direction)
+
+
+def test_levels_never_put_neighbours_together():
+    from orchestrator.engines.batch import levels
+
+    shape = resolve_shape("random-30")
+    fleet = Fleet.of([shape, resolve_shape("fig4")])
+    pos = fleet.positions(np.random.default_rng(0))
+    seen = np.zeros(fleet.modules, bool)
+    for group in levels(fleet, pos):
+        nb = fleet.neighbours[group]
+        assert not np.isin(nb[nb >= 0], group).any()
+        # every earlier neighbour has already gone
+        earlier = (nb >= 0) & (pos[np.where(nb >= 0, nb, 0)] < pos[group][:, None])
+        assert seen[nb[earlier]].all()
+        seen[group] = True
+    assert seen.all()
