@@ -466,9 +466,12 @@ def test_the_loop_waits_for_a_silent_module_until_the_deadline_and_not_where_not
             carrier = _Silent(more)
             task = PhysicsTask(World(client, resolve_shape("single"), P), parse_light("east"), P,
                                LoopSettings(settle=0.0, deadline=0.05, record_every=3))
-            task.run(carrier, 8)
+            waited = task.run(carrier, 8)["wait_seconds"]
             assert carrier.told == [(0, True), (4, False)] and task.late == 2 and task.tick == 8
-            assert (carrier.waits > 2) if more else (carrier.waits == 2), carrier.waits
+            if more:  # each step gave up only once its deadline had passed
+                assert waited >= 2 * 0.05, waited
+            else:  # asked once per step, never waited
+                assert carrier.waits == 2, carrier.waits
             assert task.frames()["t"] == pytest.approx([0, 3 * P.tick, 6 * P.tick, 8 * P.tick])
     finally:
         disconnect(client)
