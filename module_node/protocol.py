@@ -43,7 +43,7 @@ from module_node.core.rules import DIRECTION_RULES, RULES
 from module_node.core.gait import CYCLE_SECONDS, MAX_EXTENSION
 from module_node.faults import FaultSpecError, SensorFault, parse_fault
 from module_node.rounds import (
-    PHASE_SCHEMES, arrival_lags, faulty_reading, initial_phase, initial_state,
+    PHASE_SCHEMES, SEED_LIMIT, arrival_lags, faulty_reading, initial_phase, initial_state,
     next_interval, round_update,
 )
 from module_node.core.direction import GRID_EPS
@@ -80,9 +80,6 @@ ARRIVALS = ("near", "under")
 #: modules echo each other's hops) ends; robots wider than this many hops rest only as far
 #: out as it reaches.
 UNDER_HOP_CAP = 64  # the default of ProtocolConfig.under_hop_cap
-#: Seeds are whole numbers 0 ≤ seed < SEED_LIMIT: a signed 64-bit int, which msgpack's and
-#: JSON's readers, numpy and typer all hold (2^64 would not fit a signed int64).
-SEED_LIMIT = 2**63
 #: Async: how soon a module that has not heard every neighbour yet looks again (seconds;
 #: at most its period).
 FIRST_HEAR_RETRY = 0.01

@@ -30,9 +30,23 @@ from module_node.faults import apply_sensor_fault
 PHASE_SCHEMES = ("coordinated", "synchronized", "random")
 #: The phase fields a state message carries beside the direction rule's, by phase rule.
 PHASE_FIELDS = {"paper": ("phase",), "accelerated": ("phase", "step") + ESTIMATE_FIELDS}
+#: Seeds are whole numbers 0 ≤ seed < SEED_LIMIT: a signed 64-bit int, which msgpack's and
+#: JSON's readers, numpy and typer all hold (2^64 would not fit a signed int64).
+SEED_LIMIT = 2**63
+#: A restarted module starts from a seed this far on per restart, so it draws a new phase
+#: (and new tie keys): it is a new module process on the same id.
+RESTART_SEED_STEP = 7919
 #: The mean time between a module's own updates (async lags) follows each new gap by this
 #: share: interval ← (1 − s)·interval + s·gap.
 INTERVAL_SMOOTHING = 0.25
+
+
+def restart_seed(seed, restarts):
+    """The seed of a module restarted ``restarts`` times in a run of seed ``seed`` (arrays
+    broadcast)."""
+    s = np.asarray(seed).astype(np.uint64) + np.uint64(RESTART_SEED_STEP) * np.asarray(restarts).astype(np.uint64)
+    out = (s % np.uint64(SEED_LIMIT)).astype(np.int64)
+    return int(out) if out.ndim == 0 else out
 
 
 def initial_phase(seed: int, ids, scheme: str, given: float | None = None) -> np.ndarray:
@@ -116,5 +130,5 @@ def arrival_lags(updated_at, arrived_at, interval):
     return np.where(np.isfinite(lag) & (interval > 0), lag, 0.0)
 
 
-__all__ = ["PHASE_SCHEMES", "PHASE_FIELDS", "INTERVAL_SMOOTHING", "initial_phase", "initial_state",
+__all__ = ["SEED_LIMIT", "RESTART_SEED_STEP", "restart_seed", "PHASE_SCHEMES", "PHASE_FIELDS", "INTERVAL_SMOOTHING", "initial_phase", "initial_state",
            "faulty_reading", "round_update", "async_ready", "next_interval", "arrival_lags"]

@@ -9,6 +9,7 @@ iteration counts; async: the same agreed direction and offsets).
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -18,6 +19,7 @@ from module_node.core.draws import lost
 from module_node.core.rules import RULES
 from module_node.faults import parse_fault
 from module_node.protocol import ModuleProtocol, ProtocolConfig, Publish
+from module_node.rounds import restart_seed
 from module_node.sensing import face_readings, grid_faces, parse_light, perceive
 from module_node.shapes import resolve_shape
 from module_node.wire.messages import FacesMsg, SenseMsg, StateMsg
@@ -76,9 +78,11 @@ class BusRobot:
         self.bus.broadcast("faces", [self._faces(i) for i in range(shape.n)], 0.0)
         self.bus.broadcast("sense", [self._sense(i) for i in range(shape.n)], 0.0)
         self.it = 0
+        self.restarts: dict[int, int] = {}
 
-    def _protocol(self, i: int, now: float) -> ModuleProtocol:
-        return ModuleProtocol(self.cfg.for_module(i, self.faults), now)
+    def _protocol(self, i: int, now: float, restarts: int = 0) -> ModuleProtocol:
+        cfg = self.cfg.for_module(i, self.faults)
+        return ModuleProtocol(replace(cfg, seed=restart_seed(self.seed, restarts)), now)
 
     def _faces(self, i):
         return FacesMsg(i, tuple(int(f) for f in self.shape.neighbours[i])).to_wire()
@@ -117,7 +121,8 @@ class BusRobot:
     def restart(self, m: int) -> None:
         now = float(self.it)
         self.bus.dead.discard(m)
-        self.bus.protocols[m] = self._protocol(m, now)
+        self.restarts[m] = self.restarts.get(m, 0) + 1
+        self.bus.protocols[m] = self._protocol(m, now, self.restarts[m])
         self.bus.watchers = {k: {h for h in v if h != m} for k, v in self.bus.watchers.items()}
         for n in self.shape.neighbours[m]:
             if n >= 0 and n not in self.bus.dead:

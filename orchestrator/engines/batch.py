@@ -29,7 +29,7 @@ from module_node.core.phase import TARGET_RATIO
 from module_node.core.rules import RULES, DirectionRule
 from module_node.rounds import (
     PHASE_FIELDS, PHASE_SCHEMES, arrival_lags, async_ready, faulty_reading, initial_phase,
-    initial_state, next_interval, round_update,
+    initial_state, next_interval, restart_seed, round_update,
 )
 from module_node.sensing import sense_grid
 from module_node.shapes import Shape
@@ -159,7 +159,9 @@ class Rounds:
         self.j = np.where(self.nb >= 0, self.nb, 0)
         self.back = back_slots(self.nb)
         self.ids = np.arange(m) - fleet.starts[fleet.robot]
-        self.seed = np.broadcast_to(np.asarray(seeds, np.int64), (fleet.robots,))[fleet.robot]
+        self.robot_seed = np.broadcast_to(np.asarray(seeds, np.int64), (fleet.robots,))[fleet.robot]
+        self.seed = self.robot_seed.copy()  # each module's own: a restart moves it on
+        self.restarts = np.zeros(m, np.int64)
         self.schedule = schedule if schedule is not None else np.random.default_rng(0)
         self.reading = reading  # every module's true reading; faults apply on top, each round
         self.faults = dict(faults or {})
@@ -228,7 +230,7 @@ class Rounds:
         q, t = self.nb[rows], self.back[rows]
         ok = (q >= 0) & self.alive[self.j[rows]]
         if self.loss:
-            ok &= ~lost(self.seed[rows, None], self.ids[self.j[rows]], self.ids[rows, None],
+            ok &= ~lost(self.robot_seed[rows, None], self.ids[self.j[rows]], self.ids[rows, None],
                         self.seq[rows, None], self.loss, self.iteration)
         src, slot = np.nonzero(ok)
         q, t = q[src, slot], t[src, slot]
@@ -309,11 +311,13 @@ class Rounds:
         self.heard[np.isin(self.nb, g)] = False
 
     def restart(self, modules, phase=None) -> None:
-        """``modules`` start again as a new module process does: the start's draws (or
-        ``phase``), no momentum, a fresh estimate and interval, the round their live
+        """``modules`` start again as a new module process does: the start's draws under the
+        next seed (:func:`~module_node.rounds.restart_seed`) or ``phase``, no momentum, a fresh estimate and interval, the round their live
         neighbours are at, and what those neighbours answer when asked for their state."""
         g = np.atleast_1d(np.asarray(modules))
         self.alive[g] = True
+        self.restarts[g] += 1
+        self.seed[g] = restart_seed(self.robot_seed[g], self.restarts[g])
         zero = np.zeros(g.size, np.int64)
         self.state.put(g, initial_state(self.rule, self._perceive(g, zero), self.ids[g], self.params,
                                         self.seed[g]))
