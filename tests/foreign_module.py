@@ -291,7 +291,70 @@ def parse_run(payload):
     for name in ("direction", "phase_rule"):  # optional (§4.3 run)
         if name in m:
             out[name] = f_str(m, name)
+    rest = m.get("settings", {})
+    if not isinstance(rest, dict):
+        raise Invalid("settings")
+    for name, value in rest.items():  # every other setting of §5.1, by name
+        if name not in SETTINGS or name in out:
+            continue  # one this module does not know: its default
+        kind, _ = SETTINGS[name]
+        if value is None or (type(value) is kind) or (kind is float and type(value) is int):
+            out[name] = None if value is None else kind(value)
+        else:
+            raise Invalid(f"settings: {name}")
     return out
+
+
+#: The settings of §5.1 this module takes (option --NAME with dashes), with their types and
+#: defaults; a RunMsg gives them by the same names (§4.3).
+SETTINGS = {
+    "mode": (str, "sync"), "period": (float, 0.05), "jitter": (float, 0.2), "seed": (int, 0),
+    "alpha": (float, 0.2), "outlier_margin": (float, 0.4), "direction": (str, "paper"),
+    "phase_rule": (str, "paper"), "tie_noise": (float, 0.001), "stale_limit": (int, 12),
+    "max_age": (int, 255), "hold": (int, 2), "band": (float, 0.1), "dwell": (int, 16),
+    "phases": (str, "coordinated"), "initial_phase": (float, None), "sensor_step": (float, 0.05),
+    "neighbour_grace": (float, GRACE_S), "republish": (float, REPUBLISH_S), "clocked": (bool, False),
+    "round_steps": (int, 1), "gait_L": (float, 0.06), "cycle_seconds": (float, 4 * 0.06 / 0.023),
+    "arrive_at": (float, None), "arrival": (str, "near"), "under_hop_cap": (int, 64),
+}
+
+
+def float_or_none(s: str):
+    """A float, or ``none`` for no value (§5.1)."""
+    return None if s == "none" else float(s)
+
+
+def int_or_none(s: str):
+    return None if s == "none" else int(s)
+
+
+OPTION_TYPES = {float: float_or_none, int: int_or_none, str: str}
+
+
+def settings_refused(p) -> str | None:
+    """Why these settings cannot be run (None: they can)."""
+    checks = [
+        (p["mode"] in ("sync", "async"), f"mode {p['mode']!r}: sync or async"),
+        (p["direction"] in ("paper", "adaptive"), f"direction {p['direction']!r}: paper or adaptive"),
+        (p["phase_rule"] == "paper", f"phase rule {p['phase_rule']!r}: only Alg. 1 (paper) is implemented"),
+        (p["arrival"] == "near", f"arrival {p['arrival']!r}: only near is implemented"),
+        (p["phases"] in ("coordinated", "synchronized", "random"), f"phases {p['phases']!r}"),
+        (p["alpha"] is not None and 0 < p["alpha"] <= 1, "alpha must be in (0, 1]"),
+        (p["period"] is not None and p["period"] > 0, "period must be > 0"),
+        (p["jitter"] is not None and 0 <= p["jitter"] < 1, "jitter must be in [0, 1)"),
+        (p["arrive_at"] is None or 0 < p["arrive_at"] <= 1, "arrive-at must be in (0, 1]"),
+        (all(p[k] is not None and p[k] >= 1 for k in ("stale_limit", "max_age", "hold", "dwell", "round_steps")),
+         "stale-limit, max-age, hold, dwell and round-steps must be ≥ 1"),
+        (all(p[k] is not None and p[k] > 0 for k in ("outlier_margin", "tie_noise", "sensor_step", "gait_L",
+                                                     "cycle_seconds", "republish")),
+         "outlier-margin, tie-noise, sensor-step, gait-l, cycle-seconds and republish must be > 0"),
+        (p["band"] is not None and p["band"] >= 0 and p["neighbour_grace"] is not None
+         and p["neighbour_grace"] >= 0, "band and neighbour-grace must be ≥ 0"),
+    ]
+    for ok, why in checks:
+        if not ok:
+            return why
+    return None
 
 
 # --------------------------------------------------------------------------- sensor faults (§4.3)
@@ -1305,48 +1368,14 @@ def faces_arg(s: str):
     return f
 
 
-def float_or_none(s: str):
-    """A float, or ``none`` for no value (§5.1)."""
-    return None if s == "none" else float(s)
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--robot", required=True)
-    ap.add_argument("--id", required=True, type=ids_arg)
     ap.add_argument("--connect", action="append", required=True)
     ap.add_argument("--faces", type=faces_arg, default=None, help="E,W,N,S (-1 = free)")
-    ap.add_argument("--mode", choices=("sync", "async"), default=None)
-    ap.add_argument("--period", type=float, default=None)
-    ap.add_argument("--jitter", type=float, default=0.2)
-    ap.add_argument("--seed", type=int, default=None)
-    ap.add_argument("--alpha", type=float, default=None)
-    ap.add_argument("--outlier-margin", type=float, default=None)
-    ap.add_argument("--phases", choices=("coordinated", "synchronized", "random"), default=None)
-    ap.add_argument("--initial-phase", type=float_or_none, default=None)
-    ap.add_argument("--fault", action="append", default=[])
     ap.add_argument("--lease-ms", type=int, default=1000)
     ap.add_argument("--no-run-query", action="store_true",
                     help="do not ask amorph/<robot>/run for the run's parameters (clocked: never asked)")
-    # the rest of §5.1, as `amorph run --external` gives it (OUT/run.json → external)
-    ap.add_argument("--direction", choices=("paper", "adaptive"), default=None)
-    ap.add_argument("--stale-limit", type=int, default=12)
-    ap.add_argument("--max-age", type=int, default=255)
-    ap.add_argument("--hold", type=int, default=2)
-    ap.add_argument("--band", type=float, default=0.1)
-    ap.add_argument("--dwell", type=int, default=16)
-    ap.add_argument("--tie-noise", type=float, default=0.001)
-    ap.add_argument("--phase-rule", default=None)
-    ap.add_argument("--clocked", action=argparse.BooleanOptionalAction, default=False)
-    ap.add_argument("--round-steps", type=int, default=1)
-    ap.add_argument("--gait-l", type=float, default=0.06)
-    ap.add_argument("--cycle-seconds", type=float, default=4 * 0.06 / 0.023)
-    ap.add_argument("--arrive-at", type=float_or_none, default=None)
-    ap.add_argument("--arrival", default="near")
-    ap.add_argument("--neighbour-grace", type=float, default=GRACE_S)
-    ap.add_argument("--republish", type=float, default=REPUBLISH_S)
-    ap.add_argument("--sensor-step", type=float, default=0.05)
-    ap.add_argument("--under-hop-cap", type=int, default=64)  # (arrival under only)
     ap.add_argument("--zenoh-mode", default="client")
     ap.add_argument("--listen", action="append", default=[])
     ap.add_argument("--zenoh-config", default=None)
@@ -1355,6 +1384,14 @@ def main(argv=None) -> int:
     ap.add_argument("--loss", type=float, default=0.0)
     ap.add_argument("--delay-ms", type=float, default=0.0)
     ap.add_argument("--reorder", type=float, default=0.0)
+    ap.add_argument("--id", required=True, type=ids_arg)
+    ap.add_argument("--fault", action="append", default=[])
+    for name, (kind, _) in SETTINGS.items():  # §5.1; left out: from the RunMsg, else the default
+        option = "--" + name.lower().replace("_", "-")
+        if kind is bool:
+            ap.add_argument(option, dest=name, action=argparse.BooleanOptionalAction, default=argparse.SUPPRESS)
+        else:
+            ap.add_argument(option, dest=name, type=OPTION_TYPES[kind], default=argparse.SUPPRESS)
     try:
         args, unknown = ap.parse_known_args(argv)
     except SystemExit as e:
@@ -1362,42 +1399,27 @@ def main(argv=None) -> int:
     if unknown:  # a launcher newer than this module: say so, and go on without them
         print(f"ignoring options this module does not know: {' '.join(unknown)}", file=sys.stderr)
     refused = [
-        (args.phase_rule not in (None, "paper"), f"--phase-rule {args.phase_rule}: only Alg. 1 (paper) is implemented"),
-        (args.arrival != "near", f"--arrival {args.arrival}: only near is implemented"),
         (args.zenoh_mode != "client", "--zenoh-mode: only client (§2)"),
         (bool(args.listen), "--listen: a module listens on nothing (§2)"),
         (args.zenoh_config is not None, "--zenoh-config is not supported"),
         (args.user is not None or args.password_file is not None, "--secure runs are not supported (§12)"),
         (args.loss or args.delay_ms or args.reorder, "--loss/--delay-ms/--reorder are not implemented"),
-        (args.arrive_at is not None and not (0 < args.arrive_at <= 1), "--arrive-at must be in (0, 1]"),
-        (min(args.stale_limit, args.max_age, args.hold, args.dwell, args.round_steps) < 1,
-         "--stale-limit, --max-age, --hold, --dwell and --round-steps must be ≥ 1"),
-        (not (args.band >= 0 and args.tie_noise > 0 and args.sensor_step > 0 and args.gait_l > 0
-              and args.cycle_seconds > 0 and args.neighbour_grace >= 0 and args.republish > 0),
-         "--band ≥ 0; --tie-noise, --sensor-step, --gait-l, --cycle-seconds, --republish > 0"),
+        (not ROBOT_RE.match(args.robot), f"bad --robot {args.robot!r}"),
     ]
     for bad, why in refused:
         if bad:
             print(why, file=sys.stderr)
             return 2
-    if not ROBOT_RE.match(args.robot):
-        print(f"bad --robot {args.robot!r}", file=sys.stderr)
-        return 2
-    if args.alpha is not None and not (0 < args.alpha <= 1):
-        print("--alpha must be in (0, 1]", file=sys.stderr)
-        return 2
-    if args.period is not None and not (args.period > 0):
-        print("--period must be > 0", file=sys.stderr)
-        return 2
-    if not (0 <= args.jitter < 1):
-        print("--jitter must be in [0, 1)", file=sys.stderr)
-        return 2
     for spec in args.fault:
         try:
             parse_fault_spec(spec)
         except ValueError as e:
             print(f"--fault: {e}", file=sys.stderr)
             return 2
+    why = settings_refused({name: vars(args).get(name, default) for name, (_, default) in SETTINGS.items()})
+    if why:  # the command line alone says so: before any session
+        print(why, file=sys.stderr)
+        return 2
 
     import zenoh
 
@@ -1427,7 +1449,7 @@ def main(argv=None) -> int:
 
     # the run's parameters (§4.3 RunMsg, §13)
     run = None
-    if not args.no_run_query and not args.clocked:  # amorph run offers no RunMsg (§13)
+    if not args.no_run_query and not getattr(args, "clocked", False):  # amorph run offers none (§13)
         deadline = time.monotonic() + 10.0
         while run is None and time.monotonic() < deadline and not stop.is_set():
             try:
@@ -1445,43 +1467,26 @@ def main(argv=None) -> int:
         if run is None:
             print("no RunMsg: using the defaults of §5.1", file=sys.stderr)
 
-    def pick(cli, key, default):
-        if cli is not None:
-            return cli
-        if run is not None and key in run:
-            return run[key]
-        return default
+    given = vars(args)
 
-    params = {
-        "mode": pick(args.mode, "mode", "sync"),
-        "period": pick(args.period, "period", 0.05),
-        "jitter": args.jitter,
-        "alpha": pick(args.alpha, "alpha", 0.2),
-        "outlier_margin": pick(args.outlier_margin, "outlier_margin", 0.4),
-        "phases": pick(args.phases, "phases", "coordinated"),
-        "initial_phase": args.initial_phase,
-        "faults": (list(run["faults"]) if run else []) + list(args.fault),
-        "direction": pick(args.direction, "direction", "paper"),
-        "adaptive": adaptive_params(pick(args.outlier_margin, "outlier_margin", 0.4), args.stale_limit,
-                                    args.max_age, args.hold, args.band, args.dwell, args.tie_noise),
-        "clocked": args.clocked,
-        "round_steps": args.round_steps,
-        "gait_l": args.gait_l,
-        "cycle_seconds": args.cycle_seconds,
-        "arrive_at": args.arrive_at,
-        "neighbour_grace": args.neighbour_grace,
-        "republish": args.republish,
-        "sensor_step": args.sensor_step,
-    }
-    if pick(args.phase_rule, "phase_rule", "paper") != "paper":
-        print("the run's phase rule is not Alg. 1: only that one is implemented", file=sys.stderr)
-        session.close()
-        return 2
-    seed = pick(args.seed, "seed", 0)
+    def pick(name):
+        """The option given, else the RunMsg's setting, else the default of §5.1."""
+        if name in given:
+            return given[name]
+        if run is not None and name in run:
+            return run[name]
+        return SETTINGS[name][1]
+
+    params = {name: pick(name) for name in SETTINGS}
+    params["faults"] = (list(run["faults"]) if run else []) + list(args.fault)
+    params["adaptive"] = adaptive_params(params["outlier_margin"], params["stale_limit"], params["max_age"],
+                                         params["hold"], params["band"], params["dwell"], params["tie_noise"])
+    params["gait_l"] = params["gait_L"]
     # the wire does not depend on the seed; mix in the id so that modules differ
-    params["seed"] = f"{seed}:{args.id}"
-    if params["mode"] not in ("sync", "async") or params["direction"] not in ("paper", "adaptive"):
-        print(f"unknown mode {params['mode']!r} or direction rule {params['direction']!r}", file=sys.stderr)
+    params["seed"] = f"{params['seed']}:{args.id}"
+    why = settings_refused(params)
+    if why:
+        print(why, file=sys.stderr)
         session.close()
         return 2
 

@@ -302,6 +302,18 @@ def test_adaptive_rule_of_section_7_5_is_the_code(seed):
     assert changed > 50 and tombs > 20 and suspects > 0, (changed, tombs, suspects)
 
 
+@pytest.mark.e2e
+@pytest.mark.parametrize("option, what", [
+    ("--phase-rule=accelerated", "only Alg. 1"), ("--arrival=under", "only near"),
+    ("--arrive-at=1.5", "arrive-at"), ("--loss=0.3", "not implemented"), ("--zenoh-mode=peer", "only client"),
+])
+def test_foreign_module_refuses_what_it_does_not_run(option, what):
+    """Exit 2 before any session for a setting of §5.1 it does not implement (a robot it
+    joined would run a module other than the one it was told to be)."""
+    p = subprocess.run([sys.executable, str(FOREIGN), "--robot", "r", "--id", "1", "--connect",
+                        "tcp/127.0.0.1:9", option], capture_output=True, text=True, timeout=30)
+    assert p.returncode == 2 and what in p.stderr, p.stderr
+
 # ----------------------------------------------------------------------------- e2e helpers
 
 
