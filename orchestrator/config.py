@@ -16,7 +16,7 @@ from module_node.core.direction import DEFAULT_OUTLIER_MARGIN
 from module_node.faults import FaultSpecError, ProcessFault, SensorFault, parse_fault
 from module_node.link import LinkFaults
 from module_node.core.rules import DIRECTION_RULES, RULES
-from module_node.protocol import ARRIVALS, PHASE_SCHEMES, ProtocolConfig
+from module_node.protocol import ARRIVALS, MODES, PHASE_SCHEMES, SEED_LIMIT, ProtocolConfig
 from module_node.sensing import Light, LightPath, parse_light, parse_light_path
 from module_node.shapes import Shape, ShapeError, resolve_shape
 from sim_bridge.events import EventSpecError, TopologyEvent, check_events, parse_event
@@ -85,6 +85,21 @@ def check_physics_cpu(cpu: int | None, option: str = "--physics-cpu") -> None:
         raise ConfigError(f"{option} {cpu}: it is the only CPU this command may use; the modules need another")
 
 
+#: How long a robot's processes may take to come up (every liveliness token seen): this
+#: much, plus READY_PER_MODULE_S a module (they start side by side on a few cores), plus
+#: READY_PHYSICS_S where the bridge starts beside them (it imports PyBullet and builds the
+#: world before it declares its token).
+READY_BASE_S = 20.0
+READY_PER_MODULE_S = 0.5
+READY_PHYSICS_S = 10.0
+
+
+def ready_timeout(modules: int, physics: bool = False) -> float:
+    """Seconds ``modules`` module processes (and the bridge, with ``physics``) may take to
+    come up: 20 + 0.5·n, and 10 more for the physics."""
+    return READY_BASE_S + (READY_PHYSICS_S if physics else 0.0) + READY_PER_MODULE_S * modules
+
+
 def direction_iteration_cap(modules: int) -> int:
     """Updates after which direction consensus is given up on: agreement takes about the
     diameter plus a few waits, so this is a safety net, not a bound anyone meets."""
@@ -118,9 +133,9 @@ class ConsensusConfig:
         if self.phase_rule not in PHASE_RULES:
             raise ValueError(f"phase_rule must be one of {PHASE_RULES}, got {self.phase_rule!r}")
         object.__setattr__(self, "params", RULES[self.direction].params(self.params))
-        if self.mode not in ("sync", "async"):
-            raise ValueError(f"mode must be sync or async, got {self.mode!r}")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed < 2**63:
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed < SEED_LIMIT:
             raise ValueError(f"seed must be a whole number 0 ≤ seed < 2^63, got {self.seed!r}")
         for f in self.faults:
             if not 0 <= f.module < self.shape.n:
@@ -249,6 +264,11 @@ class ProcessOptions:
         """How many of a robot's ``n`` module processes this host starts."""
         return len(self.local_ids(n))
 
+    def ready_deadline(self, n: int, physics: bool = False) -> float:
+        """Seconds the ``n`` modules (and, for a physics run, the bridge) have to come up:
+        ``ready_timeout``, or :func:`ready_timeout`."""
+        return self.ready_timeout or ready_timeout(n, physics)
+
 
 # ---- built from text, as the CLI and scripts give it ---------------------------------------
 
@@ -281,13 +301,13 @@ def consensus_config(shape: str | Shape, mode: str = "sync", light: str = "east"
         params = DirectionParams(outlier_margin=outlier_margin)
     except ValueError as exc:
         raise ConfigError(f"--outlier-margin: {exc}") from None
-    if mode not in ("sync", "async"):
-        raise ConfigError(f"--mode: expected sync or async, got {mode!r}")
+    if mode not in MODES:
+        raise ConfigError(f"--mode: expected one of {', '.join(MODES)}, got {mode!r}")
     if direction not in DIRECTION_RULES:
         raise ConfigError(f"--direction: expected one of {', '.join(DIRECTION_RULES)}, got {direction!r}")
     if phase_rule not in PHASE_RULES:
         raise ConfigError(f"--phase-rule: expected one of {', '.join(PHASE_RULES)}, got {phase_rule!r}")
-    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**63:
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < SEED_LIMIT:
         raise ConfigError(f"--seed: expected a whole number 0 ≤ seed < 2^63, got {seed!r}")
     try:
         return ConsensusConfig(shape=s, mode=mode, light=lt, faults=fs, alpha=alpha, seed=seed,

@@ -3,6 +3,7 @@ how a run that started ends badly."""
 from __future__ import annotations
 
 import contextlib
+import keyword
 import math
 import signal
 from enum import Enum
@@ -13,7 +14,10 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 
+from module_node.core import PHASE_RULES
 from module_node.core.direction import DEFAULT_OUTLIER_MARGIN
+from module_node.core.rules import DIRECTION_RULES
+from module_node.protocol import MODES, SEED_LIMIT
 from orchestrator.config import ConfigError
 from orchestrator.output import remove_if_empty
 
@@ -23,14 +27,14 @@ err = Console(stderr=True, highlight=False, soft_wrap=True, emoji=False)
 say = Console(highlight=False, soft_wrap=True, emoji=False)
 
 
-class Mode(str, Enum):
-    sync = "sync"
-    async_ = "async"
+def choice_enum(name: str, values: tuple[str, ...]) -> type[Enum]:
+    """A typer choice for one of ``values`` (the module's own list of them): a member
+    each, named by its value (a Python keyword with a trailing underscore: Mode.async_)."""
+    return Enum(name, [(v + "_" if keyword.iskeyword(v) else v, v) for v in values], type=str, module=__name__)
 
 
-class Direction(str, Enum):
-    paper = "paper"
-    adaptive = "adaptive"
+Mode = choice_enum("Mode", MODES)
+Direction = choice_enum("Direction", DIRECTION_RULES)
 
 
 DIRECTION_HELP = ("The direction rule. paper: §IV-B's max-consensus, right while nothing moves (the "
@@ -39,9 +43,7 @@ DIRECTION_HELP = ("The direction rule. paper: §IV-B's max-consensus, right whil
                   "(docs/phototaxis.md).")
 
 
-class PhaseRule(str, Enum):
-    paper = "paper"
-    accelerated = "accelerated"
+PhaseRule = choice_enum("PhaseRule", PHASE_RULES)
 
 
 PHASE_RULE_HELP = ("The phase rule. paper: Alg. 1, about 1.2·N updates on squares (the paper's "
@@ -112,7 +114,7 @@ ShapeOpt = Annotated[str, typer.Option("--shape", "-s", help="Built-in shape nam
 LIGHT_HELP = "Light as X,Y in module units (module row 0, col 0 at the origin, x east, y north) or east|west|north|south (far away)."
 LightOpt = Annotated[str, typer.Option(help=LIGHT_HELP)]
 FaultOpt = Annotated[Optional[list[str]], typer.Option("--fault", help="Fault, repeatable: sensor:ID:stuck:VALUE[:DIR], sensor:ID:nan, sensor:ID:noise:SIGMA, sensor:ID:clear; with module processes also kill:ID@T, stop:ID@T, cont:ID@T, restart:ID@T (T seconds after start: wall seconds for consensus, sim seconds for run).")]
-SeedOpt = Annotated[int, typer.Option(min=0, max=2**63 - 1, help="Seed of every random draw of the run (≥ 0).")]
+SeedOpt = Annotated[int, typer.Option(min=0, max=SEED_LIMIT - 1, help="Seed of every random draw of the run (≥ 0).")]
 OutOpt = Annotated[Path, typer.Option("--out", "-o", help="Output directory (created if missing).")]
 MarginOpt = Annotated[float, typer.Option(help="How much higher a sensed confidence must be than its neighbours' to count as an outlier (§IV-B).")]
 AlphaOpt = Annotated[Optional[float], typer.Option(help="Phase gain α, 0 < α < 1/max degree (default 1/(max degree + 1)).")]

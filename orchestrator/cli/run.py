@@ -9,23 +9,17 @@ from typing import Annotated, Optional
 import typer
 
 from orchestrator.output import modules
+from module_node.protocol import ARRIVALS, PHASE_SCHEMES
 from orchestrator.config import DEFAULT_ARRIVE_AT, RUN_TIMEOUT_S
 from orchestrator.cli.common import (
     DEFAULT_MARGIN, DIRECTION_HELP, LIGHT_HELP, PHASE_RULE_HELP, AlphaOpt, Direction, EndpointsOpt, FaultOpt, MarginOpt, Mode, OutOpt, PhaseRule, RobotOpt,
-    SecureOpt, SeedOpt, ShapeOpt, bad_input, check_robot_id, check_secure, config_errors, endpoints, out_dir,
-    parse_ids, progress_bar, run_errors, say,
+    SecureOpt, SeedOpt, ShapeOpt, bad_input, check_robot_id, check_secure, choice_enum, config_errors, endpoints,
+    out_dir, parse_ids, progress_bar, run_errors, say,
 )
 
 
-class Phases(str, Enum):
-    coordinated = "coordinated"
-    synchronized = "synchronized"
-    random = "random"
-
-
-class Arrival(str, Enum):
-    near = "near"
-    under = "under"
+Phases = choice_enum("Phases", PHASE_SCHEMES)
+Arrival = choice_enum("Arrival", ARRIVALS)
 
 
 EXTERNAL_HELP = ("processes: module ids this command does not start, e.g. 4 or 0-2,7, but waits for: a "

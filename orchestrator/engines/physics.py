@@ -60,7 +60,7 @@ def run_robot(cfg: RunConfig, opts: ProcessOptions, out: Path, on_progress=None)
         cpus = None if opts.physics_cpu is None else {
             "physics": cpus_of([bridge.proc.pid]), "modules": cpus_of(p for p in pids if p is not None)}
         ready = wait_for_modules(host, (set(range(shape.n)) - opts.external) | {BRIDGE},
-                                 opts.ready_timeout or 30.0 + 0.5 * shape.n, opts.external, opts.external_wait)
+                                 opts.ready_deadline(shape.n, physics=True), opts.external, opts.external_wait)
         put_reliably(host.session, host.keys.sim_control(), SimControlMsg(ticks).to_wire())
         t0 = time.monotonic()
         last = None

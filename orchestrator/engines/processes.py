@@ -49,7 +49,7 @@ def run_processes(config: ConsensusConfig, opts: ProcessOptions, out: Path,
         pids = host.pids()
         # Ready = every module's liveliness token seen, within a deadline (external ones after).
         ready = wait_for_modules(host, set(range(shape.n)) - opts.external,
-                                 opts.ready_timeout or 20.0 + 0.5 * shape.n, opts.external, opts.external_wait)
+                                 opts.ready_deadline(shape.n), opts.external, opts.external_wait)
         publish_inputs = host.inputs_publisher(face_readings(config.light, *grid_faces(shape.positions)))
         publish_inputs()
         obs = host.obs

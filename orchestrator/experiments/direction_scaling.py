@@ -21,6 +21,7 @@ from module_node.sensing import Light, sense_grid
 from module_node.shapes import Shape, random_shape
 from orchestrator.config import check_processes_fit, direction_iteration_cap
 from module_node.core.rules import RULES
+from module_node.protocol import MODES
 from orchestrator.engines.batch import Fleet, run_direction
 from orchestrator.experiments.common import linear_fit
 
@@ -145,7 +146,7 @@ def _fits(rows, engine, modes) -> dict:
 
 
 def run(trials: int, seed: int, params: DirectionParams | None = None,
-        modes=("sync", "async"), progress: Callable[[str, int, int], None] | None = None,
+        modes=MODES, progress: Callable[[str, int, int], None] | None = None,
         engine: str = "batch", sizes=SIZES, out=None, period: float = 0.05,
         direction: str = "paper", outlier_share: float = OUTLIER_SHARE) -> dict:
     """Run ``trials`` trials; returns the results dict written to results.json.

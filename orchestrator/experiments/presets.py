@@ -14,9 +14,10 @@ from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Callable, ClassVar
 
-from module_node.core import DirectionParams
+from module_node.core import PHASE_RULES, DirectionParams
 from module_node.core.direction import DEFAULT_OUTLIER_MARGIN
-from module_node.protocol import ProtocolConfig
+from module_node.core.rules import DIRECTION_RULES
+from module_node.protocol import MODES, ProtocolConfig
 from orchestrator.config import ConfigError
 from orchestrator.experiments.common import line_label, r2_text
 from orchestrator.experiments.direction_scaling import OUTLIER_SHARE
@@ -305,8 +306,8 @@ PRESETS: dict[str, Preset] = {p.full.name: p for p in (
 
 
 #: The options that take one of a few words.
-CHOICES = {"engine": ("batch", "processes"), "mode": ("sync", "async"), "direction": ("paper", "adaptive"),
-           "phase_rule": ("paper", "accelerated")}
+CHOICES = {"engine": ("batch", "processes"), "mode": MODES, "direction": DIRECTION_RULES,
+           "phase_rule": PHASE_RULES}
 #: Number options with bounds other than "positive": (lowest, highest), None for none.
 BOUNDS = {"seed": (0, None), "loss": (0.0, 0.9), "outlier_share": (0.0, 1.0), "max_modules": (2, None)}
 

@@ -6,6 +6,7 @@ import time
 from dataclasses import dataclass, replace
 
 from module_node.faults import ProcessFault
+from module_node.protocol import SEED_LIMIT
 from orchestrator.summary import Detection, FaultRecord
 from orchestrator.supervision.host import Host, query_infos
 from orchestrator.supervision.judge import Judge
@@ -38,7 +39,8 @@ def restarter(launch: ModuleLaunch, config):
 
     def command(m: int) -> list[str]:
         restarts[m] = restarts.get(m, 0) + 1
-        template = replace(launch.template, seed=config.seed + RESTART_SEED_STEP * restarts[m])
+        # modulo the seed limit: a run's seed may be its largest
+        template = replace(launch.template, seed=(config.seed + RESTART_SEED_STEP * restarts[m]) % SEED_LIMIT)
         return replace(launch, template=template).command(config.shape, m, config.sensor_faults)
 
     return command
