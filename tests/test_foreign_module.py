@@ -1,13 +1,16 @@
 """A module written from docs/protocol.md alone (tests/foreign_module.py) joins real
-amorph robots and must agree with them on a direction and hold its phase offsets.
+amorph robots and must agree with them on a direction and hold its phase offsets, and
+walk with them in physics.
 
-The e2e tests start `amorph consensus --engine processes --spawn <every id but one>`,
-wait for OUT/run.json, start tests/foreign_module.py for the missing id with the run's
-endpoint, and judge OUT/summary.json.  The batch engine, run with the same shape, light
-and seed, gives the expected direction.
+The consensus e2e tests start `amorph consensus --engine processes --spawn <every id but
+one>`, wait for OUT/run.json, start tests/foreign_module.py for the missing id with the
+run's endpoint, and judge OUT/summary.json.  The batch engine, run with the same shape,
+light and seed, gives the expected direction.  The `--external` tests start `amorph run`
+(or `amorph consensus`) with `--external ID` and the foreign module with the arguments
+OUT/run.json gives it; in physics it runs clocked, on the adaptive rule.
 
 The unit tests at the top hold the foreign module's maths to the worked examples of
-docs/protocol.md §4.3 and §7.4.
+docs/protocol.md §4.3 and §7.4, and its adaptive rule (§7.5) to the code's.
 """
 from __future__ import annotations
 
