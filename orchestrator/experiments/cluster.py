@@ -14,6 +14,7 @@ tests and ``bench/cluster.py`` use it)."""
 from __future__ import annotations
 
 import json
+import logging
 import os
 import platform
 import queue
@@ -149,6 +150,7 @@ def run_on_cluster(address: str, todo: list, run_one: Callable[[object], dict], 
     as it arrives, once per trial. ``show(note)`` is told the trials running and waiting and
     the workers; ``timings`` (if given) gets each trial's seconds on its worker."""
     ours = identity()
+    _dask_quiet()
     with connect(address) as client:
         show(f"waiting for a worker at {address}")
         try:
@@ -189,6 +191,15 @@ def run_on_cluster(address: str, todo: list, run_one: Callable[[object], dict], 
                 show(tally.note(_workers(client, address, kept, len(futures))))
         if tally.rerun:
             show(f"done; {tally.rerun} trial{'s' * (tally.rerun != 1)} ran again (a worker was lost)")
+
+
+def _dask_quiet() -> None:
+    """Dask's own log lines off the terminal, for the rest of this process: a lost
+    scheduler's reconnect tracebacks, some logged as the process ends. What went wrong is
+    said once, by the error :func:`run_on_cluster` raises."""
+    for name in ["distributed", *list(logging.root.manager.loggerDict)]:
+        if name == "distributed" or name.startswith("distributed."):
+            logging.getLogger(name).setLevel(logging.CRITICAL)
 
 
 def _result(future, address: str, kept: int, total: int):
@@ -242,6 +253,7 @@ class LoopbackCluster:
         self.workdir.mkdir(parents=True, exist_ok=True)
         info = self.workdir / "scheduler.json"
         info.unlink(missing_ok=True)
+        _dask_quiet()  # a scheduler stopped on purpose is no error to print
         try:
             self._start("scheduler", ["scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
                                       "--scheduler-file", str(info)])
