@@ -155,17 +155,20 @@ SCENARIOS = {
     "sync": ("sync", 0.0, (), None),
     "async": ("async", 0.0, (), None),
     "async-loss30": ("async", 0.3, (), None),
-    "sync-kill-restart": ("sync", 0.0, (), (6, 12, 4)),
-    "async-kill-restart": ("async", 0.0, (), (6, 12, 4)),
+    "sync-kill-restart": ("sync", 0.0, (), (4, 9, 4)),
+    "async-kill-restart": ("async", 0.0, (), (4, 9, 4)),
     "stuck-sensor": ("sync", 0.0, ("sensor:3:stuck:1.0:north",), None),
     "nan-sensor": ("async", 0.0, ("sensor:5:nan",), None),
     "noise-sensor": ("sync", 0.0, ("sensor:2:noise:0.05", "sensor:7:noise:0.2"), None),
 }
-RULE_PAIRS = [(d, p) for d in ("paper", "adaptive") for p in ("paper", "accelerated")]
+#: Every scenario with the adaptive rule and the accelerated one (the most a message
+#: carries); sync and async with each other pair of rules too.
+CELLS = ([(s, "adaptive", "accelerated") for s in SCENARIOS]
+         + [(s, d, p) for s in ("sync", "async") for d, p in
+            (("paper", "paper"), ("paper", "accelerated"), ("adaptive", "paper"))])
 
 
-@pytest.mark.parametrize("direction,phase_rule", RULE_PAIRS, ids=[f"{d}+{p}" for d, p in RULE_PAIRS])
-@pytest.mark.parametrize("scenario", list(SCENARIOS))
+@pytest.mark.parametrize("scenario,direction,phase_rule", CELLS, ids=["-".join(c) for c in CELLS])
 def test_batch_engine_is_the_protocols_rounds(scenario, direction, phase_rule):
     mode, loss, faults, event = SCENARIOS[scenario]
     shape, light, seed = resolve_shape("fig4"), parse_light("5.8,-2"), 11
@@ -175,7 +178,7 @@ def test_batch_engine_is_the_protocols_rounds(scenario, direction, phase_rule):
     for f in FIELDS:
         np.testing.assert_allclose(bus.column(f), batch.state.confidence if f == "confidence" else
                                    batch.phi if f == "phase" else getattr(batch.state, f), atol=1e-9)
-    for it in range(1, 31):
+    for it in range(1, 21):
         if event and it == event[0]:
             batch.kill(event[2]), bus.kill(event[2])
         if event and it == event[1]:

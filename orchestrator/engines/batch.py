@@ -165,6 +165,8 @@ class Rounds:
         self.schedule = schedule if schedule is not None else np.random.default_rng(0)
         self.reading = reading  # every module's true reading; faults apply on top, each round
         self.faults = dict(faults or {})
+        self._faulty = np.zeros(m, bool)
+        self._faulty[list(self.faults)] = True
         self.coordinated = phases == "coordinated"
         self.alpha = np.broadcast_to(np.asarray(default_alpha(4) if alpha is None else alpha, float), (m,)).copy()
         self.sensed = np.full(m, np.nan)
@@ -184,23 +186,30 @@ class Rounds:
         empty = rule.offers.empty(1)
         self._empty = {f: getattr(empty, f)[0, 0] for f in rule.carried}
         self._empty.update({f: -1 if f == "lead" else 0 for f in ESTIMATE_FIELDS}, phase=0.0, step=0.0)
-        self.fields = tuple(dict.fromkeys(rule.carried + PHASE_FIELDS[phase_rule]))
-        self.held = {f: np.full((m, 4), self._empty[f], dtype=np.asarray(self._empty[f]).dtype)
-                     for f in self.fields}
+        fields = rule.carried + (PHASE_FIELDS[phase_rule] if self.coordinated else ())
+        # What a module holds of its neighbours, packed by kind so that a round's gather and
+        # a message's scatter are one indexing each: (M, 4, fields) of int64 and of float64.
+        self.int_fields = tuple(f for f in dict.fromkeys(fields) if np.asarray(self._empty[f]).dtype.kind in "iub")
+        self.float_fields = tuple(f for f in dict.fromkeys(fields) if f not in self.int_fields)
+        self.fields = self.int_fields + self.float_fields
+        self._empty_i = np.array([self._empty[f] for f in self.int_fields], np.int64)
+        self._empty_f = np.array([self._empty[f] for f in self.float_fields], float)
+        self.held_i = np.broadcast_to(self._empty_i, (m, 4, len(self.int_fields))).copy()
+        self.held_f = np.broadcast_to(self._empty_f, (m, 4, len(self.float_fields))).copy()
+        self._seq_at = self.int_fields.index("seq")
         self.heard = np.zeros((m, 4), bool)
         self.at = np.zeros((m, 4))  # when each held message arrived
         self._publish(np.arange(m), np.zeros(m))
 
     # ---- what a module reads and sends ------------------------------------------------
     def _perceive(self, rows: np.ndarray, rounds: np.ndarray) -> Reading:
-        d = self.reading.direction[rows].copy()
+        d = self.reading.direction[rows]
         c = self.reading.confidence[rows].astype(float)
-        for k, g in enumerate(rows):
-            f = self.faults.get(int(g))
-            if f is not None:
-                d[k], c[k] = faulty_reading(int(d[k]), float(c[k]), f, int(self.seed[g]), int(self.ids[g]),
-                                            int(rounds[k]))
-        out = Reading.of(d, c)
+        for k in np.flatnonzero(self._faulty[rows]):
+            g = rows[k]
+            d[k], c[k] = faulty_reading(int(d[k]), float(c[k]), self.faults[int(g)], int(self.seed[g]),
+                                        int(self.ids[g]), int(rounds[k]))
+        out = Reading(d, c)
         self.sensed[rows] = np.where(out.valid(), out.confidence, np.nan)
         return out
 
@@ -235,11 +244,17 @@ class Rounds:
         src, slot = np.nonzero(ok)
         q, t = q[src, slot], t[src, slot]
         seq = self.seq[rows][src]
-        repeat = self.heard[q, t] & (self.held["seq"][q, t] == seq)  # a repeat keeps its first arrival
-        for f in self.fields:
-            self.held[f][q, t] = self.published(f, rows)[src]
+        repeat = self.heard[q, t] & (self.held_i[q, t, self._seq_at] == seq)  # a repeat keeps its first arrival
+        self.held_i[q, t] = self._pack(self.int_fields, rows, np.int64)[src]
+        self.held_f[q, t] = self._pack(self.float_fields, rows, float)[src]
         self.heard[q, t] = True
         self.at[q, t] = np.where(repeat, self.at[q, t], np.broadcast_to(now, rows.shape)[src])
+
+    def _pack(self, fields, rows, dtype) -> np.ndarray:
+        out = np.empty((len(rows), len(fields)), dtype)
+        for k, f in enumerate(fields):
+            out[:, k] = self.published(f, rows)
+        return out
 
     # ---- one round of some modules ----------------------------------------------------
     def _round(self, rows: np.ndarray, now: np.ndarray) -> None:
@@ -252,7 +267,10 @@ class Rounds:
         if rows.size == 0:
             return
         use = present & self.heard[rows]
-        held = {f: np.where(use, self.held[f][rows], self._empty[f]) for f in self.fields}
+        hi = np.where(use[..., None], self.held_i[rows], self._empty_i)
+        hf = np.where(use[..., None], self.held_f[rows], self._empty_f)
+        held = {f: hi[..., k] for k, f in enumerate(self.int_fields)}
+        held.update({f: hf[..., k] for k, f in enumerate(self.float_fields)})
         offers = self.rule.offers(present=use, id=np.where(use, self.ids[self.j[rows]], -1),
                                   **{f: held[f] for f in self.rule.carried})
         lag = None
@@ -333,8 +351,9 @@ class Rounds:
         self.updated_at[g], self.interval[g] = now, np.nan
         self.heard[g] = False
         src, slot = np.nonzero(live_nb)  # the neighbours' answers: their last state
-        for f in self.fields:
-            self.held[f][g[src], slot] = self.published(f, self.j[g][src, slot])
+        them = self.j[g][src, slot]
+        self.held_i[g[src], slot] = self._pack(self.int_fields, them, np.int64)
+        self.held_f[g[src], slot] = self._pack(self.float_fields, them, float)
         self.heard[g[src], slot] = True
         self.at[g[src], slot] = now  # they arrive as it starts
         self._publish(g, np.full(g.size, now))
