@@ -193,6 +193,26 @@ def test_fault_specs():
 # ----------------------------------------------------------------------------- unit: §7.5 against the code
 
 
+def test_face_hysteresis_of_section_7_1_is_the_code():
+    """§7.1's perception with the adaptive rule's face hysteresis, chained over readings
+    that often tie on the grid, against module_node/sensing.py."""
+    import random as rnd
+
+    import numpy as np
+
+    from module_node.sensing import perceive
+
+    rng = rnd.Random(3)
+    ours = theirs = kept = 0
+    for _ in range(2000):
+        raw = [rng.choice([0.41, 0.42, 0.44, 0.5, 0.52, 0.97, 0.98, 1.0]) for _ in range(4)]
+        d, c = fm.brightest(raw, 0.05, ours)
+        td, tc = perceive(np.array(raw), 0.05, theirs)
+        assert (d, c) == (int(td), float(tc)), raw
+        kept += d != fm.brightest(raw)[0]
+        ours, theirs = d, int(td)
+    assert kept > 100  # the hysteresis decided often
+
 class Feed:
     """The same uniform values to both implementations, in the order each draws them."""
 
