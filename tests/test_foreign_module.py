@@ -213,6 +213,21 @@ def test_face_hysteresis_of_section_7_1_is_the_code():
         ours, theirs = d, int(td)
     assert kept > 100  # the hysteresis decided often
 
+def test_setpoints_of_section_8():
+    """§8's worked example, then the code's step_setpoints over random steps."""
+    import random as rnd
+
+    from module_node.core.gait import step_setpoints
+
+    sp = fm.setpoints(0.0, 0.05, 4, 1.1, 1, 4 * 0.06 / 0.023, 0.06)
+    assert [round(x, 6) for x in sp[:8]] == [0, 0, 0, 0, 0.042017, 0, 0.042017, 0]
+    assert [round(sp[8 * i + 4], 6) for i in range(1, 4)] == [0.043167, 0.044317, 0.045467]
+    rng = rnd.Random(1)
+    for _ in range(200):
+        args = (rng.uniform(0, 100), 0.05, rng.randint(1, 5), rng.uniform(-20, 20), rng.randint(0, 4))
+        want = step_setpoints(*args, 4 * 0.06 / 0.023, 0.06).ravel()
+        assert fm.setpoints(*args, 4 * 0.06 / 0.023, 0.06) == pytest.approx(list(want), abs=1e-12), args
+
 class Feed:
     """The same uniform values to both implementations, in the order each draws them."""
 
