@@ -16,6 +16,7 @@ update intervals from when a value arrived (:func:`arrival_lags`, :func:`next_in
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -75,16 +76,22 @@ def faulty_reading(direction: int, confidence: float, fault, seed: int, module: 
 
 def round_update(rule: DirectionRule, params, phase_rule: str, alpha, coordinated, state,
                  reading: Reading, offers, held: dict, phase, phase_prev,
-                 estimate: DiameterEstimate | None, ids, rounds, seed: int, lag=None):
+                 estimate: DiameterEstimate | None, ids, rounds, seed: int, lag=None, still: bool = False):
     """One round of modules ``ids`` (B,), computing their round ``rounds`` (B,).
 
     ``offers``: the direction rule's offers of each face's neighbour (its dataclass, (B, 4)
     fields, ``present`` marking the faces heard); ``held``: the phase fields of
     :data:`PHASE_FIELDS` as (B, 4) arrays; ``coordinated`` (B,) bool or a bool: whether
     the phase is updated at all (the scheme). ``lag`` (B, 4), the accelerated rule's.
+    ``still``: the caller knows the direction update leaves every value a neighbour reads
+    as it is (the paper's rule where every module of the robot reads one direction at one
+    confidence: all hold it, no tie, no outlier), so only its update count moves.
     Returns (state, phase, phase_prev, estimate), the inputs untouched.
     """
-    state = rule.update(state, reading, offers, params, Draws(seed, STREAM_ROUND, ids, rounds))
+    if still:
+        state = dataclasses.replace(state, seq=state.seq + 1)
+    else:
+        state = rule.update(state, reading, offers, params, Draws(seed, STREAM_ROUND, ids, rounds))
     coordinated = np.broadcast_to(np.asarray(coordinated, bool), np.shape(phase))
     if not coordinated.any():
         return state, phase, phase_prev, estimate

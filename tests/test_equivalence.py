@@ -235,3 +235,27 @@ def test_levels_never_put_neighbours_together():
         assert seen[nb[earlier]].all()
         seen[group] = True
     assert seen.all()
+
+
+def test_a_still_field_skips_only_what_changes_nothing():
+    """Fig. 11's robots (every module reads one direction alike) skip the direction update:
+    phases and every published direction field are those of the full update."""
+    from orchestrator.engines.batch import PhaseRun
+
+    shape = resolve_shape("random-30")
+    runs = []
+    for still in (True, False):
+        rng = np.random.default_rng(4)
+        r = PhaseRun(Fleet.of([shape, shape]), rng.uniform(0, 6, 2 * shape.n), np.repeat([2, 3], shape.n),
+                     0.2, "async", rng, "accelerated", 0.3)
+        assert r.still
+        r.still = still
+        for _ in range(30):
+            r.iterate()
+        runs.append(r)
+    a, b = runs
+    np.testing.assert_array_equal(a.phi, b.phi)
+    for f in ("direction", "confidence", "tie", "seq"):
+        np.testing.assert_array_equal(getattr(a.state, f), getattr(b.state, f))
+    np.testing.assert_array_equal(a.pub_i, b.pub_i)
+    np.testing.assert_array_equal(a.pub_f, b.pub_f)

@@ -167,10 +167,18 @@ class Rounds:
         self.faults = dict(faults or {})
         self._faulty = np.zeros(m, bool)
         self._faulty[list(self.faults)] = True
+        self.phases = phases
         self.coordinated = phases == "coordinated"
         self.alpha = np.broadcast_to(np.asarray(default_alpha(4) if alpha is None else alpha, float), (m,)).copy()
         self.sensed = np.full(m, np.nan)
         self.start_reading = self._perceive(np.arange(m), np.zeros(m, np.int64))
+        # The paper's rule on robots whose every module reads one direction at one confidence
+        # (Fig. 11's phase runs): the direction update changes nothing a neighbour reads.
+        r0 = self.start_reading
+        lo_c, hi_c = (np.minimum.reduceat(r0.confidence, fleet.starts), np.maximum.reduceat(r0.confidence, fleet.starts))
+        lo_d, hi_d = (np.minimum.reduceat(r0.direction, fleet.starts), np.maximum.reduceat(r0.direction, fleet.starts))
+        self.still = (rule.name == "paper" and not self.faults and bool(r0.valid().all())
+                      and bool(((lo_c == hi_c) & (lo_d == hi_d)).all()))
         self.state = initial_state(rule, self.start_reading, self.ids, self.params, self.seed)
         self.phi = (np.array(phase0, dtype=float) if phase0 is not None
                     else initial_phase(self.seed, self.ids, phases))
@@ -194,11 +202,18 @@ class Rounds:
         self.fields = self.int_fields + self.float_fields
         self._empty_i = np.array([self._empty[f] for f in self.int_fields], np.int64)
         self._empty_f = np.array([self._empty[f] for f in self.float_fields], float)
-        self.held_i = np.broadcast_to(self._empty_i, (m, 4, len(self.int_fields))).copy()
-        self.held_f = np.broadcast_to(self._empty_f, (m, 4, len(self.float_fields))).copy()
+        # The last message each module sent. Without loss it is what every live neighbour
+        # holds of it, so a round reads it from here; with loss each module keeps a table
+        # of the last message that reached it from each face.
+        self.pub_i = np.zeros((m, len(self.int_fields)), np.int64)
+        self.pub_f = np.zeros((m, len(self.float_fields)))
+        self.sent_at = np.zeros(m)
+        if loss:
+            self.held_i = np.broadcast_to(self._empty_i, (m, 4, len(self.int_fields))).copy()
+            self.held_f = np.broadcast_to(self._empty_f, (m, 4, len(self.float_fields))).copy()
         self._seq_at = self.int_fields.index("seq")
-        self.heard = np.zeros((m, 4), bool)
-        self.at = np.zeros((m, 4))  # when each held message arrived
+        self.heard = np.zeros((m, 4), bool)  # with loss: something is held of that face
+        self.at = np.zeros((m, 4))  # with loss: when each held message arrived
         self._publish(np.arange(m), np.zeros(m))
 
     # ---- what a module reads and sends ------------------------------------------------
@@ -236,19 +251,22 @@ class Rounds:
         lost to."""
         if rows.size == 0:
             return
+        self.pub_i[rows] = self._pack(self.int_fields, rows, np.int64)
+        self.pub_f[rows] = self._pack(self.float_fields, rows, float)
+        self.sent_at[rows] = now
+        if not self.loss:
+            return
         q, t = self.nb[rows], self.back[rows]
         ok = (q >= 0) & self.alive[self.j[rows]]
-        if self.loss:
-            ok &= ~lost(self.robot_seed[rows, None], self.ids[self.j[rows]], self.ids[rows, None],
-                        self.seq[rows, None], self.loss, self.iteration)
+        ok &= ~lost(self.robot_seed[rows, None], self.ids[self.j[rows]], self.ids[rows, None],
+                    self.seq[rows, None], self.loss, self.iteration)
         src, slot = np.nonzero(ok)
-        q, t = q[src, slot], t[src, slot]
-        seq = self.seq[rows][src]
-        repeat = self.heard[q, t] & (self.held_i[q, t, self._seq_at] == seq)  # a repeat keeps its first arrival
-        self.held_i[q, t] = self._pack(self.int_fields, rows, np.int64)[src]
-        self.held_f[q, t] = self._pack(self.float_fields, rows, float)[src]
+        q, t, sender = q[src, slot], t[src, slot], rows[src]
+        repeat = self.heard[q, t] & (self.held_i[q, t, self._seq_at] == self.seq[sender])  # keeps its first arrival
+        self.held_i[q, t] = self.pub_i[sender]
+        self.held_f[q, t] = self.pub_f[sender]
         self.heard[q, t] = True
-        self.at[q, t] = np.where(repeat, self.at[q, t], np.broadcast_to(now, rows.shape)[src])
+        self.at[q, t] = np.where(repeat, self.at[q, t], self.sent_at[sender])
 
     def _pack(self, fields, rows, dtype) -> np.ndarray:
         out = np.empty((len(rows), len(fields)), dtype)
@@ -260,22 +278,28 @@ class Rounds:
     def _round(self, rows: np.ndarray, now: np.ndarray) -> None:
         keep = self.alive[rows] & ~self.frozen[rows]
         rows, now = rows[keep], np.broadcast_to(now, keep.shape)[keep]
-        present = (self.nb[rows] >= 0) & self.alive[self.j[rows]]
-        if self.mode == "async":
+        jr = self.j[rows]
+        present = (self.nb[rows] >= 0) & self.alive[jr]
+        if self.loss and self.mode == "async":
             ready = async_ready(present, self.heard[rows])
-            rows, now, present = rows[ready], now[ready], present[ready]
+            rows, now, present, jr = rows[ready], now[ready], present[ready], jr[ready]
         if rows.size == 0:
             return
-        use = present & self.heard[rows]
-        hi = np.where(use[..., None], self.held_i[rows], self._empty_i)
-        hf = np.where(use[..., None], self.held_f[rows], self._empty_f)
+        if self.loss:
+            use = present & self.heard[rows]
+            hi, hf, at = self.held_i[rows], self.held_f[rows], self.at[rows]
+        else:  # every live neighbour's last message is in
+            use = present
+            hi, hf, at = self.pub_i[jr], self.pub_f[jr], self.sent_at[jr]
+        hi = np.where(use[..., None], hi, self._empty_i)
+        hf = np.where(use[..., None], hf, self._empty_f)
         held = {f: hi[..., k] for k, f in enumerate(self.int_fields)}
         held.update({f: hf[..., k] for k, f in enumerate(self.float_fields)})
         offers = self.rule.offers(present=use, id=np.where(use, self.ids[self.j[rows]], -1),
                                   **{f: held[f] for f in self.rule.carried})
         lag = None
         if self.estimate is not None and self.mode == "async":
-            lag = np.where(use, arrival_lags(self.updated_at[rows], self.at[rows], self.interval[rows]), 0.0)
+            lag = np.where(use, arrival_lags(self.updated_at[rows], at, self.interval[rows]), 0.0)
         elif self.estimate is not None:
             lag = np.zeros(use.shape)
         rounds = self.seq[rows] + 1
@@ -283,7 +307,7 @@ class Rounds:
             self.rule, self.params, self.phase_rule, self.alpha[rows], self.coordinated, self.state.take(rows),
             self._perceive(rows, rounds), offers, held, self.phi[rows], self.prev[rows],
             None if self.estimate is None else self.estimate.take(rows), self.ids[rows], rounds,
-            self.seed[rows], lag)
+            self.seed[rows], lag, still=self.still)
         self.state.put(rows, state)
         self.phi[rows], self.prev[rows] = phi, prev
         if est is not None:
@@ -326,7 +350,8 @@ class Rounds:
         them gone and forget what they held of them."""
         g = np.atleast_1d(np.asarray(modules))
         self.alive[g] = False
-        self.heard[np.isin(self.nb, g)] = False
+        if self.loss:
+            self.heard[np.isin(self.nb, g)] = False
 
     def restart(self, modules, phase=None) -> None:
         """``modules`` start again as a new module process does: the start's draws under the
@@ -339,8 +364,7 @@ class Rounds:
         zero = np.zeros(g.size, np.int64)
         self.state.put(g, initial_state(self.rule, self._perceive(g, zero), self.ids[g], self.params,
                                         self.seed[g]))
-        self.phi[g] = (initial_phase(self.seed[g], self.ids[g], "coordinated" if self.coordinated else "random")
-                       if phase is None else phase)
+        self.phi[g] = initial_phase(self.seed[g], self.ids[g], self.phases) if phase is None else phase
         self.prev[g] = self.phi[g]
         if self.estimate is not None:
             self.estimate.put(g, DiameterEstimate.fresh(self.ids[g]))
@@ -349,13 +373,14 @@ class Rounds:
         self.state = _with_seq(self.state, g, self.seq[g])
         now = float(self.iteration)
         self.updated_at[g], self.interval[g] = now, np.nan
-        self.heard[g] = False
-        src, slot = np.nonzero(live_nb)  # the neighbours' answers: their last state
-        them = self.j[g][src, slot]
-        self.held_i[g[src], slot] = self._pack(self.int_fields, them, np.int64)
-        self.held_f[g[src], slot] = self._pack(self.float_fields, them, float)
-        self.heard[g[src], slot] = True
-        self.at[g[src], slot] = now  # they arrive as it starts
+        if self.loss:
+            self.heard[g] = False
+            src, slot = np.nonzero(live_nb)  # the neighbours' answers: their last state
+            them = self.j[g][src, slot]
+            self.held_i[g[src], slot] = self.pub_i[them]
+            self.held_f[g[src], slot] = self.pub_f[them]
+            self.heard[g[src], slot] = True
+            self.at[g[src], slot] = now  # they arrive as it starts
         self._publish(g, np.full(g.size, now))
 
     # ---- measures -----------------------------------------------------------------------
