@@ -49,6 +49,13 @@ def test_processes_agree_with_batch(tmp_path, shape, mode):
     assert proc["engine"] == "processes" and proc["status"] == "converged"
     assert proc["agreed"] and proc["agreed_direction"] == batch["agreed_direction"]
     assert proc["phase_error_ratio"] < 0.05
+    # The engine-equivalence table's processes cell: one set of rules and keyed draws, so
+    # the same start, and in sync rounds the same rounds (tests/test_equivalence.py has the rest).
+    for mine, theirs in zip(proc["modules"], batch["modules"]):
+        assert abs(mine["initial"]["phase"] - theirs["initial"]["phase"]) <= 1e-9
+    if mode == "sync":
+        assert (proc["direction_iterations"], proc["phase_t_min"]) == \
+            (batch["direction_iterations"], batch["phase_t_min"])
     report = check_summary(proc)
     assert report.ok, report.problems
     assert len(proc["pids"]) == proc["modules"].__len__()
