@@ -170,7 +170,7 @@ def run_on_cluster(address: str, todo: list, run_one: Callable[[object], dict], 
             f = client.submit(run_checked, run_one, t, ours, pure=False, key=f"amorph-{t.key}-{stamps[t.key]}")
             futures[f.key] = t.key
             f.add_done_callback(lambda f: inbox.put(("done", f)))
-        kept, last = 0, 0.0
+        kept, last, workers = 0, 0.0, set()
         while kept < len(futures):
             try:
                 what, item = inbox.get(timeout=REFRESH_S)
@@ -186,9 +186,10 @@ def run_on_cluster(address: str, todo: list, run_one: Callable[[object], dict], 
                 yield result
                 kept += 1
             now = time.monotonic()
-            if what == "done" or now - last >= REFRESH_S:
-                last = now
-                show(tally.note(_workers(client, address, kept, len(futures))))
+            if now - last >= REFRESH_S:  # asking the scheduler costs a round trip
+                workers, last = _workers(client, address, kept, len(futures)), now
+            if what or now == last:
+                show(tally.note(workers))
         if tally.rerun:
             show(f"done; {tally.rerun} trial{'s' * (tally.rerun != 1)} ran again (a worker was lost)")
 
