@@ -116,7 +116,9 @@ def _by_name() -> dict[str, Setting]:
 def _plain(s: Setting, v):
     if s.kind == _FAULTS:
         return [f.spec() for f in v]
-    return v
+    if v is None or s.kind in (bool, str):
+        return v
+    return s.kind(v)  # a numpy number, or an int given for a float, as the plain type
 
 
 def encode(cfg: ProtocolConfig) -> dict:
@@ -126,7 +128,7 @@ def encode(cfg: ProtocolConfig) -> dict:
     for f in dataclasses.fields(ProtocolConfig):
         if f.name == "params":
             for p in dataclasses.fields(cfg.params):
-                out[p.name] = getattr(cfg.params, p.name)
+                out[p.name] = _plain(_by_name()[p.name], getattr(cfg.params, p.name))
         else:
             out[f.name] = _plain(_by_name()[f.name], getattr(cfg, f.name))
     return out
