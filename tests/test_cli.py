@@ -100,7 +100,8 @@ def test_consensus_is_reproducible(tmp_path):
     (["--shape", "L", "--spawn", "0-3"], "--spawn needs --engine processes"),
     (["--shape", "square-0"], "square-K needs K ≥ 1"),
     (["--shape", "L", "--engine", "processes", "--spawn", "3-2"], "3-2 runs backwards"),
-    (["--shape", "square-3", "--engine", "processes", "--listen", "tcp/192.0.2.1:1"], "cannot open a zenoh session"),
+    pytest.param(["--shape", "square-3", "--engine", "processes", "--listen", "tcp/192.0.2.1:1"],
+                 "cannot open a zenoh session", marks=pytest.mark.e2e),  # it tries one
     (["--shape", "L", "--loss", "0.3"], "--loss needs --engine processes"),
     (["--shape", "L", "--period", "0.02"], "--period needs --engine processes"),
 ])
