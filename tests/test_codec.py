@@ -291,3 +291,36 @@ def test_a_clocked_module_keeps_resting_within_two_of_its_own_steps():
     0.9, one of its steps below; with the default 0.05 that is two steps and it walks."""
     assert resting_seen(0.1) == [False, True, True, False]
     assert resting_seen(0.05) == [False, True, False, False]
+
+
+def under_seen(cap: int, heard: int) -> list[tuple[bool, int]]:
+    """A clocked module (arrival "under", ``under_hop_cap`` ``cap``) reading 0.95 east, whose
+    neighbours report ``heard`` hops to a module the light is under: (rests, its own hops)
+    at each of three control steps."""
+    from module_node.protocol import ModuleProtocol
+    from module_node.wire.messages import ActMsg, ClockMsg, FacesMsg, SenseMsg, StateMsg
+
+    p = ModuleProtocol(ProtocolConfig(module=1, clocked=True, arrive_at=1.0, arrival="under", under_hop_cap=cap,
+                                      direction="adaptive", phases="synchronized"), now=0.0)
+    p.receive("faces", FacesMsg(1, (2, 0, -1, -1)).to_wire(), 0.0)
+    for n in (0, 2):
+        p.liveliness(n, True, 0.0)
+    seen = []
+    for k in range(3):
+        t = 0.2 * k
+        p.receive("sense", SenseMsg(1, (0.95, 0.3, 0.3, 0.3)).to_wire(), t)
+        for n in (0, 2):
+            p.receive("state", StateMsg(n, p.seq, 3, 0.5, 0.0, 0.8, 0.0, heading=3, under=heard).to_wire(),
+                      t, sender=n)
+        p.receive("clock", ClockMsg(4 * k, t, 4, 0.05).to_wire(), t)
+        p.advance(t)
+        (act,) = [ActMsg.from_wire(o.payload) for o in p.take() if getattr(o, "topic", None) == "act"]
+        seen.append((act.resting, p.under))
+    return seen
+
+
+def test_a_module_follows_its_own_hop_cap():
+    """Neighbours 3 hops from the light: within reach of the default cap (64), past a cap of 3."""
+    assert under_seen(64, 3)[1:] == [(True, 4), (True, 4)]
+    assert under_seen(3, 2)[1:] == [(True, 3), (True, 3)]
+    assert under_seen(3, 3) == [(False, -1)] * 3
