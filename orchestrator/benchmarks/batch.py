@@ -21,6 +21,7 @@ import time
 import numpy as np
 
 from module_node.core import DirectionParams, NeighbourOffers, Reading, direction_update, initial_direction_state
+from module_node.protocol import MODES
 from orchestrator.config import direction_iteration_cap
 from orchestrator.engines.batch import Fleet, agreement
 from orchestrator.experiments import direction_scaling as ds
@@ -73,7 +74,7 @@ def measure(trials: int = 5000, repeats: int = 3, baseline_trials: int = 40) -> 
     for _ in range(repeats):
         t0 = time.perf_counter()
         for tr in made:
-            for mode in ("sync", "async"):
+            for mode in MODES:
                 one_at_a_time(tr, mode, params, rng)
         base.append(time.perf_counter() - t0)
     med, bmed = statistics.median(full), statistics.median(base)
