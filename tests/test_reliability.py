@@ -1,4 +1,5 @@
-"""Crashed, hung and restarted modules (small seeded versions; the square-6 ones are slow)."""
+"""Crashed, hung and restarted modules (small seeded versions on square-3, nine processes;
+the square-6 ones are slow)."""
 from __future__ import annotations
 
 import numpy as np
@@ -10,14 +11,18 @@ from module_node.sensing import Light, sense_grid
 from module_node.shapes import resolve_shape
 from module_node.wire.messages import SCHEMA
 from orchestrator.cli import app
-from orchestrator.experiments.reliability import DETECT_BOUND_S
+from orchestrator.experiments.reliability import DETECT_BOUND_S, LEASE_S
 from orchestrator.supervision.launch import module_processes, pid_alive
 from tests.helpers import read_json, unique_light
 
 pytestmark = pytest.mark.e2e
-# Detections are judged against two leases (DETECT_BOUND_S, derived from the lease every
-# process is given), which holds by construction on a busy machine, not against the
-# milliseconds an idle one takes; see orchestrator/experiments/reliability.py.
+# Detections are judged by who noticed what, in which order, and against bounds derived
+# from the lease every process is given (orchestrator/experiments/reliability.py), not
+# against the milliseconds an idle machine takes: every neighbour of the module, and no
+# other module, notices it go exactly once, after the fault and within two leases (which
+# holds by construction on a busy machine); a hung one not before half a lease, since its
+# link stays open until the lease runs out (a busy machine only makes that later).
+HUNG_NOT_BEFORE_S = 0.5 * LEASE_S
 runner = CliRunner()
 
 
@@ -43,6 +48,25 @@ def sensed_expected(shape_name, light):
     return expected_directions(d, c, shape.neighbours, 0.4)
 
 
+def assert_noticed(s, victim: int, neighbours: set[int], events: list[str], earliest: float = 0.0):
+    """Every module in ``neighbours`` saw ``victim``'s liveliness go through ``events`` (in
+    that order: "lost", or "lost" then "back"), each after the fault it follows, a loss in
+    [``earliest``, two leases); no other module saw anything of it."""
+    seen = {}
+    for d in s["detections"]:
+        if d["neighbour"] == victim:
+            seen.setdefault(d["module"], []).append(d)
+    assert set(seen) == neighbours, seen
+    for m, ds in seen.items():
+        assert [d["event"] for d in ds] == events, (m, ds)
+        for d in ds:
+            assert d["fault"] is not None and d["after_fault_s"] is not None and d["after_fault_s"] >= 0, d
+            if d["event"] == "lost":
+                assert d["fault"].startswith(("kill", "stop")) and earliest <= d["after_fault_s"] < DETECT_BOUND_S, d
+            else:
+                assert d["fault"].startswith(("restart", "cont")), d
+
+
 def survivors_agree(s):
     dirs = {m["final"]["direction"] for m in s["modules"] if m["alive"]}
     return dirs
@@ -51,47 +75,45 @@ def survivors_agree(s):
 @pytest.mark.parametrize("mode", ["sync", "async"])
 @pytest.mark.parametrize("when", [0.0, 2.0])  # during direction consensus, and after agreement
 def test_r1_killed_module_is_detected_and_the_rest_agree(tmp_path, mode, when):
-    s, light = run_with(tmp_path, "square-4", mode, f"kill:5@{when}")
+    s, light = run_with(tmp_path, "square-3", mode, f"kill:4@{when}")
     assert s["status"] == "converged"
-    assert s["alive"] == [i for i in range(16) if i != 5]
-    assert s["modules"][5]["alive"] is False
-    lost = [d for d in s["detections"] if d["neighbour"] == 5 and d["event"] == "lost"]
-    assert {d["module"] for d in lost} == {1, 4, 6, 9} and len(lost) == 4  # every neighbour, once
-    assert all(d["after_fault_s"] is not None and 0 <= d["after_fault_s"] < DETECT_BOUND_S for d in lost), lost
-    assert len(survivors_agree(s)) == 1 and survivors_agree(s) <= sensed_expected("square-4", light)
+    assert s["alive"] == [i for i in range(9) if i != 4]
+    assert s["modules"][4]["alive"] is False
+    assert_noticed(s, 4, {1, 3, 5, 7}, ["lost"])  # every neighbour, once
+    assert len(survivors_agree(s)) == 1 and survivors_agree(s) <= sensed_expected("square-3", light)
     assert s["phase_error_ratio"] < 0.05
     assert len(s["reagreement_iterations"]) == 1
     if when > 0:  # agreed before the kill: the figure is the first agreement's, and the kill broke nothing
-        assert s["direction_iterations"] <= s["modules"][5]["final"]["updates"]
+        [victim] = [m for m in s["modules"] if not m["alive"]]
+        assert s["direction_iterations"] <= victim["final"]["updates"]
         assert s["reagreement_iterations"] == [0.0]
 
 
 def test_r1_three_kills_split_the_robot_and_each_part_agrees(tmp_path):
-    # Killing 1, 5 and 9 of a 4-wide square... leaves column 0 (0, 4, 8, 12 minus 4, 8?) —
-    # here: kill the whole of column 1 but 13, splitting {0, 4, 8, 12} from the rest.
-    s, light = run_with(tmp_path, "square-4", "async", "kill:1@1", "kill:5@1", "kill:9@1", "kill:13@1.2")
+    # Kill the middle column (the last a little later), splitting {0, 3, 6} from {2, 5, 8}.
+    s, light = run_with(tmp_path, "square-3", "async", "kill:1@1", "kill:4@1", "kill:7@1.2")
     assert s["status"] == "converged"
-    assert set(s["alive"]) == set(range(16)) - {1, 5, 9, 13}
-    left = {s["modules"][i]["final"]["direction"] for i in (0, 4, 8, 12)}
-    right = {s["modules"][i]["final"]["direction"] for i in (2, 3, 6, 7, 10, 11, 14, 15)}
+    assert set(s["alive"]) == set(range(9)) - {1, 4, 7}
+    left = {s["modules"][i]["final"]["direction"] for i in (0, 3, 6)}
+    right = {s["modules"][i]["final"]["direction"] for i in (2, 5, 8)}
     assert len(left) == 1 and len(right) == 1
+    for victim, live_neighbours in ((1, {0, 2}), (4, {3, 5}), (7, {6, 8})):  # as the survivors saw it
+        assert_noticed(s, victim, live_neighbours, ["lost"])
     assert s["phase_error_ratio"] < 0.05
 
 
 def test_r2_hung_module_is_detected_and_the_rest_converge(tmp_path):
-    s, _ = run_with(tmp_path, "square-4", "sync", "stop:6@1.5")
-    assert s["status"] == "converged" and 6 not in s["alive"]
-    lost = [d for d in s["detections"] if d["neighbour"] == 6 and d["event"] == "lost"]
-    assert {d["module"] for d in lost} == {2, 5, 7, 10}  # every neighbour noticed, once
-    assert len(lost) == 4 and all(0 <= d["after_fault_s"] < DETECT_BOUND_S for d in lost), lost
+    s, _ = run_with(tmp_path, "square-3", "sync", "stop:4@1.5")
+    assert s["status"] == "converged" and 4 not in s["alive"]
+    assert_noticed(s, 4, {1, 3, 5, 7}, ["lost"], earliest=HUNG_NOT_BEFORE_S)  # every neighbour, once
     assert s["phase_error_ratio"] < 0.05
 
 
 def test_r3_restarted_module_rejoins_and_falls_into_phase(tmp_path):
-    s, light = run_with(tmp_path, "square-4", "async", "kill:6@1.5", "restart:6@3")
-    assert s["status"] == "converged" and 6 in s["alive"]
-    assert [d["event"] for d in s["detections"] if d["module"] == 2 and d["neighbour"] == 6] == ["lost", "back"]
-    assert len(survivors_agree(s)) == 1 and survivors_agree(s) <= sensed_expected("square-4", light)
+    s, light = run_with(tmp_path, "square-3", "async", "kill:4@1.5", "restart:4@3")
+    assert s["status"] == "converged" and 4 in s["alive"]
+    assert_noticed(s, 4, {1, 3, 5, 7}, ["lost", "back"])
+    assert len(survivors_agree(s)) == 1 and survivors_agree(s) <= sensed_expected("square-3", light)
     assert s["phase_error_ratio"] < 0.05
 
 
