@@ -237,15 +237,16 @@ def test_run_bad_input_exits_2(tmp_path, args, what):
 
 
 @pytest.mark.e2e
-@pytest.mark.parametrize("direction, phase_rule", [("paper", "paper"), ("adaptive", "paper"),
-                                                   ("adaptive", "accelerated")])
-def test_in_process_engine_matches_the_processes(tmp_path, direction, phase_rule):
+def test_in_process_engine_matches_the_processes(tmp_path):
     """Same seed, sync, lockstep: the one-process engine and the real processes walk the
-    same path (they run the same module protocol and physics step, tick for tick)."""
+    same path (they run the same module protocol and physics step, tick for tick). Once,
+    with both rules away from the paper's: either rule is the same protocol code in both
+    engines, and a setting lost on its way to a module process shows here."""
     from module_node.faults import parse_fault
     from orchestrator.config import ConsensusConfig
     from orchestrator.engines.inprocess import run_in_process
 
+    direction, phase_rule = "adaptive", "accelerated"
     cc = ConsensusConfig(shape=resolve_shape("L"), mode="sync", light=parse_light("9,-1"), seed=3,
                          faults=(parse_fault("sensor:4:stuck:1.0:south"),), direction=direction,
                          phase_rule=phase_rule)
@@ -303,6 +304,7 @@ def test_in_process_engine_takes_no_process_faults(tmp_path):
     assert r.exit_code == 2 and "needs module processes" in r.output
 
 
+@pytest.mark.e2e
 def test_in_process_engine_from_the_cli(tmp_path):
     s = amorph_run(tmp_path, "--engine", "inprocess", "--shape", "pair-along", "--light", "east",
                    "--cycles", 1, "--warmup", 0, "--seed", 2)
