@@ -125,21 +125,23 @@ def large_robot(shape: str = "square-100", phase_rounds: int = 300, repeats: int
     cc = consensus_config(shape, light=f"{0.3 * span[0]:.3f},{-0.2 * span[0]:.3f}")
     fleet = Fleet.of([sh])
     reading = true_readings(cc)
-    times = {"direction": [], "direction_floor": [], "phase": [], "phase_floor": [],
-             "phase_accelerated": []}
-    iterations = 0
+    times = {"direction": [], "direction_floor": [], "direction_adaptive": [], "direction_adaptive_floor": [],
+             "phase": [], "phase_floor": [], "phase_accelerated": []}
+    iterations = {"direction": 0, "direction_adaptive": 0}
     rounds = {"phase": phase_rounds, "phase_accelerated": phase_rounds}
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        d = run_direction(fleet, reading, "sync", cc.params, np.random.default_rng(1),
-                          cc.max_direction_iterations, rule=RULES["paper"])
-        times["direction"].append(time.perf_counter() - t0)
-        iterations = int(d.iterations[0])
-        t0 = time.perf_counter()
-        numpy_floor_direction(sh.neighbours, reading.confidence.astype(float), iterations)
-        times["direction_floor"].append(time.perf_counter() - t0)
+        for stage, rule in (("direction", "paper"), ("direction_adaptive", "adaptive")):
+            t0 = time.perf_counter()
+            d = run_direction(fleet, reading, "sync", cc.params, np.random.default_rng(1),
+                              cc.max_direction_iterations, rule=RULES[rule])
+            times[stage].append(time.perf_counter() - t0)
+            iterations[stage] = int(d.iterations[0])
+            t0 = time.perf_counter()
+            numpy_floor_direction(sh.neighbours, reading.confidence.astype(float), iterations[stage])
+            times[stage + "_floor"].append(time.perf_counter() - t0)
         phase0 = np.random.default_rng(2).uniform(0, 2 * np.pi, sh.n)
-        dirs = d.state.direction
+        dirs = run_direction(fleet, reading, "sync", cc.params, np.random.default_rng(1),
+                             cc.max_direction_iterations, rule=RULES["paper"]).state.direction
         for stage, rule in (("phase", "paper"), ("phase_accelerated", "accelerated")):
             t0 = time.perf_counter()
             res = run_phase(fleet, phase0, dirs, np.full(sh.n, cc.effective_alpha), "sync",
@@ -151,12 +153,14 @@ def large_robot(shape: str = "square-100", phase_rounds: int = 300, repeats: int
         times["phase_floor"].append(time.perf_counter() - t0)
     med = {k: statistics.median(v) for k, v in times.items()}
     med["phase_accelerated_floor"] = med["phase_floor"] / phase_rounds * rounds["phase_accelerated"]
-    rate = {"direction": sh.n * iterations, "phase": sh.n * rounds["phase"],
+    rate = {"direction": sh.n * iterations["direction"],
+            "direction_adaptive": sh.n * iterations["direction_adaptive"], "phase": sh.n * rounds["phase"],
             "phase_accelerated": sh.n * rounds["phase_accelerated"]}
     out = {"shape": shape, "modules": sh.n, "light": cc.light.describe(), "repeats": repeats,
-           "direction_iterations": iterations,
+           "direction_iterations": iterations["direction"],
+           "direction_adaptive_iterations": iterations["direction_adaptive"],
            "phase_rounds": rounds["phase"], "phase_accelerated_rounds": rounds["phase_accelerated"]}
-    for stage in ("direction", "phase", "phase_accelerated"):
+    for stage in ("direction", "direction_adaptive", "phase", "phase_accelerated"):
         ups, floor = rate[stage] / med[stage], rate[stage] / med[stage + "_floor"]
         out[stage] = {"module_updates_per_second": round(ups), "floor_module_updates_per_second": round(floor),
                       "ratio_to_floor": round(ups / floor, 3), "seconds_median": round(med[stage], 3),

@@ -6,7 +6,7 @@ import time
 from dataclasses import dataclass, replace
 
 from module_node.faults import ProcessFault
-from module_node.protocol import SEED_LIMIT
+from module_node.rounds import restart_seed
 from orchestrator.summary import Detection, FaultRecord
 from orchestrator.supervision.host import Host, query_infos
 from orchestrator.supervision.judge import Judge
@@ -16,7 +16,6 @@ from orchestrator.supervision.launch import ModuleLaunch
 # a hang after the lease (1 s); a restarted or continued module needs to speak again.
 SETTLE_AFTER = {"kill": 2.0, "stop": 2.5, "restart": 30.0, "cont": 5.0}
 DETECTION_GRACE = 2.0  # seconds after the last fault before the detections are collected
-RESTART_SEED_STEP = 7919  # a restarted module's seed moves by this, so it draws a new phase
 
 
 @dataclass(frozen=True)
@@ -39,8 +38,7 @@ def restarter(launch: ModuleLaunch, config):
 
     def command(m: int) -> list[str]:
         restarts[m] = restarts.get(m, 0) + 1
-        # modulo the seed limit: a run's seed may be its largest
-        template = replace(launch.template, seed=(config.seed + RESTART_SEED_STEP * restarts[m]) % SEED_LIMIT)
+        template = replace(launch.template, seed=restart_seed(config.seed, restarts[m]))
         return replace(launch, template=template).command(config.shape, m, config.sensor_faults)
 
     return command
