@@ -4,7 +4,7 @@ processes on this machine (one thread each), side by side in one run; then the s
 overhead per trial, from trials that do nothing sent through the same path.
 
     .venv/bin/python -m bench.cluster [--shapes pair-along,L] [--seeds 2] [--workers 2]
-                                      [--noop 200] [--out out/bench-cluster]
+                                      [--repeats 1] [--noop 200] [--out out/bench-cluster]
 
 Prints a JSON report (also written to OUT/results.json). Every process it starts is
 stopped when it ends, also on Ctrl-C or SIGTERM.
@@ -78,6 +78,7 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=2)
     ap.add_argument("--cycles", type=int, default=1)
     ap.add_argument("--workers", type=int, default=2, help="cluster workers (one thread each)")
+    ap.add_argument("--repeats", type=int, default=1, help="rounds of the three, in alternating order")
     ap.add_argument("--noop", type=int, default=200, help="no-op trials for the overhead")
     ap.add_argument("--out", type=Path, default=Path("out/bench-cluster"))
     args = ap.parse_args()
@@ -87,32 +88,43 @@ def main() -> None:
 
     trials = [Trial(s, 1, scheme, seed, 0.6, args.cycles, 1)
               for s in args.shapes.split(",") for scheme in PHASE_SCHEMES for seed in range(args.seeds)]
-    out = args.out
-    for name in ("local-1", f"local-{os.cpu_count()}"):
-        if (out / name).exists():  # a fresh run each time: kept trials would not run
-            for f in (out / name / "trials").glob("*.json"):
-                f.unlink()
-    report = {"benchmark": "cluster", "machine": platform.machine(), "cpus": os.cpu_count(),
+    out, cpus = args.out, os.cpu_count() or 1
+    report = {"benchmark": "cluster", "machine": platform.machine(), "cpus": cpus,
               "python": platform.python_version(), "experiment": "phase-schemes",
-              "shapes": args.shapes, "seeds": args.seeds, "cycles": args.cycles, "trials": len(trials)}
-    report["local_1"] = local(trials, out / "local-1", 1)
-    report["local_pool"] = local(trials, out / f"local-{os.cpu_count()}", os.cpu_count())
+              "shapes": args.shapes, "seeds": args.seeds, "cycles": args.cycles, "trials": len(trials),
+              "load_average_at_start": os.getloadavg()}
+    runs = {"local_1": [], "local_pool": [], "cluster": []}
     t0 = time.perf_counter()
     with LoopbackCluster(out / "cluster", workers=args.workers,
                          env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}) as c:
         report["cluster_start_s"] = time.perf_counter() - t0
-        run = on_cluster(c.address, trials, _run_trial, args.workers)
-        report["same_results"] = _speeds(run.pop("results")) == report["local_1"]["speeds"]
-        report["cluster"] = run
-        idle = run["wall_s"] - run["trial_s_sum"] / args.workers
-        report["cluster"]["beyond_trials_per_trial_s"] = idle / len(trials)
+
+        def run(which: str) -> dict:
+            if which == "cluster":
+                r = on_cluster(c.address, trials, _run_trial, args.workers)
+                r["speeds"] = _speeds(r.pop("results"))
+                r["beyond_trials_per_trial_s"] = (r["wall_s"] - r["trial_s_sum"] / args.workers) / len(trials)
+                return r
+            workers = 1 if which == "local_1" else cpus
+            for f in (out / which / "trials").glob("*.json"):
+                f.unlink()  # a fresh run each time: kept trials would not run
+            return local(trials, out / which, workers)
+
+        for k in range(args.repeats):  # alternating order: a machine that slows down favours neither
+            for which in (list(runs) if k % 2 == 0 else list(runs)[::-1]):
+                runs[which].append(run(which))
         nothing = on_cluster(c.address, [Noop(k) for k in range(args.noop)], noop, args.workers)
-        nothing.pop("results")
-        report["noop"] = {"trials": args.noop, "wall_s": nothing["wall_s"],
-                          "overhead_per_trial_ms": 1000 * nothing["wall_s"] / args.noop,
-                          "on_worker_ms_mean": 1000 * nothing["trial_s_mean"]}
-    for k in ("local_1", "local_pool"):
-        report[k].pop("speeds")
+    report["same_results"] = all(r["speeds"] == runs["local_1"][0]["speeds"] for rs in runs.values() for r in rs)
+    for rs in runs.values():
+        for r in rs:
+            r.pop("speeds")
+    for which, rs in runs.items():
+        report[which] = {"wall_s_median": statistics.median(r["wall_s"] for r in rs),
+                         "trials_per_min_median": statistics.median(r["trials_per_min"] for r in rs), "runs": rs}
+    report["noop"] = {"trials": args.noop, "wall_s": nothing["wall_s"],
+                      "overhead_per_trial_ms": 1000 * nothing["wall_s"] / args.noop,
+                      "on_worker_ms_mean": 1000 * nothing["trial_s_mean"]}
+    report["load_average_at_end"] = os.getloadavg()
     write_json(out / "results.json", report)
     print(json.dumps(report, indent=1))
 
