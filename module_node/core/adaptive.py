@@ -116,6 +116,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from module_node.core.compass import NONE
+from module_node.core.draws import pick
 from module_node.core.direction import (
     GRID_EPS, BatchState, DirectionParams, Reading, best_candidates, max_of_others, own_outlier,
 )
@@ -288,13 +289,13 @@ def adaptive_update(state: AdaptiveState, reading: Reading, offers: AdaptiveOffe
                     params: AdaptiveParams, rng: np.random.Generator) -> AdaptiveState:
     """One update of every module in the batch; returns the new state.
 
-    The rng is drawn from the same amount on every call (B·(slots + 2) uniform values, to
-    pick among candidates equal in every respect), so a run is reproducible from its seed
-    whatever the data.
+    ``rng`` picks among candidates equal in every respect: keyed
+    :class:`~module_node.core.draws.Draws` draw only for rows that have such a tie; a
+    Generator is drawn from the same amount on every call (B·(slots + 2) uniform values),
+    so a run is reproducible from its seed whatever the data.
     """
     b, k = offers.present.shape
     stale_limit, max_age, margin = params.stale_limit, params.max_age, params.outlier_margin
-    pick_keys = rng.random((b, k + 2))
     rows = np.arange(b)
     me = state.id
 
@@ -415,7 +416,7 @@ def adaptive_update(state: AdaptiveState, reading: Reading, offers: AdaptiveOffe
     c_ok = c_ok & ~beaten
 
     top = best_candidates(c_ok, np.where(c_ok, c_conf, -np.inf), c_tie)
-    c = np.argmax(np.where(top, pick_keys, -1.0), axis=1)
+    c = pick(rng, top)
     any_ok = c_ok.any(axis=1)
     new_src = np.where(any_ok, c_src[rows, c], -1)
     new_dir = np.where(any_ok, c_dir[rows, c], NONE).astype(np.int64)

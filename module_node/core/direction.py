@@ -26,6 +26,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from module_node.core.compass import NONE
+from module_node.core.draws import normal_where, pick
 
 #: Default "much higher" margin. Adjacent modules' readings of the light field
 #: (module_node.sensing) differ by at most 0.30, steps included; 0.4 leaves room.
@@ -176,13 +177,12 @@ def direction_update(state: DirectionState, reading: Reading, offers: NeighbourO
                      params: DirectionParams, rng: np.random.Generator) -> DirectionState:
     """One update of §IV-B for a batch of modules; returns the new state.
 
-    The rng is drawn from the same amount on every call (B normal + B·(K+2) uniform values),
-    so a run is reproducible from its seed whatever the data.
+    ``rng``: keyed :class:`~module_node.core.draws.Draws` (what the engines pass: only the
+    rows that tie draw), or a Generator, drawn from the same amount on every call (B normal
+    + B·(K+2) uniform values), so a run is reproducible from its seed whatever the data.
     """
     b, k = offers.present.shape
     margin = params.outlier_margin
-    noise = rng.normal(0.0, params.tie_noise, size=b)
-    pick_keys = rng.random((b, k + 2))
 
     r_ok = reading.valid()
     r_conf = np.where(r_ok, reading.confidence, np.nan)
@@ -224,9 +224,10 @@ def direction_update(state: DirectionState, reading: Reading, offers: NeighbourO
     differ = (top & (cdir != first_dir)).any(axis=1)
     # A tie with a different direction that involves me: perturb my own tie value.
     mine = differ[:, None] & top[:, :2]
+    noise = normal_where(rng, 0.0, params.tie_noise, b, np.flatnonzero(differ))
     ctie[:, :2] = np.where(mine, ctie[:, :2] + noise[:, None], ctie[:, :2])
     top = best_candidates(ok, cconf, ctie)
-    c = np.argmax(np.where(top, pick_keys, -1.0), axis=1)
+    c = pick(rng, top)
     any_ok = ok.any(axis=1)
 
     new_tie = np.where(mine[:, 0], ctie[:, 0], state.tie)  # my perturbation is kept

@@ -73,38 +73,64 @@ class Draws:
         self._b = ids.shape[0]
         self._calls = 0
 
-    def _bits(self, size) -> np.ndarray:
+    def _bits(self, size, rows=None) -> np.ndarray:
         scalar = size is None
         shape = (self._b,) if scalar else ((size,) if np.ndim(size) == 0 else tuple(size))
         if shape[0] != self._b:
             raise ValueError(f"a draw's first axis is the batch ({self._b}), got shape {shape}")
         if scalar and self._b != 1:
             raise ValueError("a scalar draw needs a batch of one")
+        row = self._row if rows is None else self._row[rows]
         rest = int(np.prod(shape[1:], dtype=np.int64))
         idx = np.arange(rest, dtype=np.uint64)
         with np.errstate(over="ignore"):
-            k = key(self._row[:, None], self._calls, idx[None, :])
+            k = key(row[:, None], self._calls, idx[None, :])
         self._calls += 1
-        k = k.reshape(shape)
+        k = k.reshape((row.shape[0],) + shape[1:])
         return k[0] if scalar else k
 
-    def random(self, size=None):
-        u = uniforms(self._bits(size))
+    def random(self, size=None, rows=None):
+        """Uniform floats in [0, 1) of shape ``size``; ``rows``: only those rows of it (the
+        values those rows would have in the whole draw)."""
+        u = uniforms(self._bits(size, rows))
         return float(u) if size is None else u
 
-    def uniform(self, low=0.0, high=1.0, size=None):
-        u = low + (high - low) * uniforms(self._bits(size))
+    def uniform(self, low=0.0, high=1.0, size=None, rows=None):
+        u = low + (high - low) * uniforms(self._bits(size, rows))
         return float(u) if size is None else u
 
-    def normal(self, loc=0.0, scale=1.0, size=None):
+    def normal(self, loc=0.0, scale=1.0, size=None, rows=None):
         """Box–Muller from two keyed uniforms per value (the cosine half only: each value
         stands alone, so none depends on a neighbour's)."""
-        k = self._bits(size)
+        k = self._bits(size, rows)
         with np.errstate(over="ignore"):
             u1 = 1.0 - uniforms(k)  # (0, 1]: log is finite
             u2 = uniforms(_mix(k ^ _GOLDEN))
         z = loc + scale * np.sqrt(-2.0 * np.log(u1)) * np.cos(2.0 * np.pi * u2)
         return float(z) if size is None else z
+
+
+def normal_where(rng, loc: float, scale: float, b: int, rows: np.ndarray) -> np.ndarray:
+    """B normal values of which only ``rows`` are used: keyed draws compute just those (the
+    rest 0); a :class:`numpy.random.Generator` draws all B, as it always has."""
+    if isinstance(rng, Draws):
+        out = np.zeros(b)
+        out[rows] = rng.normal(loc, scale, size=b, rows=rows)
+        return out
+    return rng.normal(loc, scale, size=b)
+
+
+def pick(rng, top: np.ndarray) -> np.ndarray:
+    """For each row of ``top`` (B, n) bool, the index of one of its True entries, each as
+    likely (one uniform key per entry, the largest wins). Keyed draws compute keys only for
+    rows with more than one True; a Generator draws B·n keys, as it always has."""
+    if not isinstance(rng, Draws):
+        return np.argmax(np.where(top, rng.random(top.shape), -1.0), axis=1)
+    c = np.argmax(top, axis=1)
+    multi = np.flatnonzero(top.sum(axis=1) > 1)
+    keys = rng.random(top.shape, rows=multi)
+    c[multi] = np.argmax(np.where(top[multi], keys, -1.0), axis=1)
+    return c
 
 
 def lost(seed: int, receiver, sender, seq, loss: float, sending: int = 0) -> np.ndarray:
@@ -117,4 +143,4 @@ def lost(seed: int, receiver, sender, seq, loss: float, sending: int = 0) -> np.
 
 
 __all__ = ["STREAM_ROUND", "STREAM_START", "STREAM_PHASE", "STREAM_SENSOR", "STREAM_LINK",
-           "Draws", "key", "uniforms", "lost"]
+           "Draws", "key", "uniforms", "normal_where", "pick", "lost"]
