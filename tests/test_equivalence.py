@@ -209,7 +209,7 @@ def test_sweep_groups_give_the_one_by_one_sweep():
     b = batch_of(shape, light, "async", 3, direction="adaptive", phase_rule="accelerated")
     one_by_one = engine.levels
     try:
-        engine.levels = lambda fleet, pos: [np.array([m]) for m in np.argsort(pos, kind="stable")]
+        engine.levels = lambda fleet, pos, modules=None: [np.array([m]) for m in np.argsort(pos, kind="stable")]
         for _ in range(25):
             b.iterate()
     finally:
@@ -259,3 +259,14 @@ def test_a_still_field_skips_only_what_changes_nothing():
         np.testing.assert_array_equal(getattr(a.state, f), getattr(b.state, f))
     np.testing.assert_array_equal(a.pub_i, b.pub_i)
     np.testing.assert_array_equal(a.pub_f, b.pub_f)
+
+
+def test_levels_of_some_robots_are_those_robots_levels():
+    from orchestrator.engines.batch import levels
+
+    fleet = Fleet.of([resolve_shape("fig4"), resolve_shape("random-30"), resolve_shape("L")])
+    pos = fleet.positions(np.random.default_rng(1))
+    some = np.flatnonzero(fleet.robot != 1)
+    whole = levels(fleet, pos)
+    part = levels(fleet, pos, some)
+    assert [g[np.isin(g, some)].tolist() for g in whole if np.isin(g, some).any()] == [g.tolist() for g in part]

@@ -93,23 +93,31 @@ def agreement(fleet: Fleet, direction: np.ndarray) -> np.ndarray:
     return (lo == hi) & (lo != 0)
 
 
-def levels(fleet: Fleet, pos: np.ndarray) -> list[np.ndarray]:
+def levels(fleet: Fleet, pos: np.ndarray, modules: np.ndarray | None = None) -> list[np.ndarray]:
     """An async sweep (module at ``pos`` in its robot's order, each seeing the latest values)
     as groups that update together: a module's group is one more than that of its
     latest-updating earlier neighbour, so no two neighbours share a group and every earlier
     neighbour's new value is already out. The sweep's result does not depend on this
-    grouping, since every draw is keyed by module and round."""
+    grouping, since every draw is keyed by module and round. ``modules``: only these (whole
+    robots), in groups of global indices."""
     nb = fleet.neighbours
+    if modules is not None:  # the same on the robots taking part, renumbered
+        local = np.full(fleet.modules, -1, np.int64)
+        local[modules] = np.arange(modules.size)
+        nb = np.where(nb[modules] >= 0, local[nb[modules]], -1)
+        pos = pos[modules]
     j = np.where(nb >= 0, nb, 0)
     earlier = (nb >= 0) & (pos[j] < pos[:, None])
-    lvl = np.zeros(fleet.modules, np.int64)
+    lvl = np.zeros(len(nb), np.int64)
     while True:
         new = np.where(earlier, lvl[j] + 1, 0).max(axis=1, initial=0)
         if np.array_equal(new, lvl):
             break
         lvl = new
     order = np.argsort(lvl, kind="stable")
-    return np.split(order, np.cumsum(np.bincount(lvl))[:-1])
+    if modules is not None:
+        order = modules[order]
+    return np.split(order, np.cumsum(np.bincount(lvl, minlength=1))[:-1])
 
 
 class Rounds:
@@ -332,9 +340,7 @@ class Rounds:
         pos = self.fleet.positions(self.schedule)
         when = it - 1 + (pos + 1) / self.fleet.sizes[self.fleet.robot]
         before = self.seq.copy()
-        for rows in levels(self.fleet, pos):
-            if live is not None:
-                rows = rows[live[rows]]
+        for rows in levels(self.fleet, pos, None if live is None else np.flatnonzero(live)):
             self._round(rows, when[rows])
         # A module that waited the whole iteration (a neighbour not heard yet) sends its
         # state again, as the protocol's repeat does while it has sent nothing new: else
