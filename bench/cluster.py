@@ -82,7 +82,10 @@ def main() -> None:
     ap.add_argument("--noop", type=int, default=200, help="no-op trials for the overhead")
     ap.add_argument("--out", type=Path, default=Path("out/bench-cluster"))
     args = ap.parse_args()
-    signal.signal(signal.SIGTERM, _interrupted)  # stopped as by Ctrl-C: every process stopped
+    # SIGTERM stops it as Ctrl-C does (also where the shell started it with SIGINT ignored):
+    # every process it started is stopped on the way out.
+    signal.signal(signal.SIGTERM, _interrupted)
+    signal.signal(signal.SIGINT, _interrupted)
 
     from orchestrator.experiments.cluster import LoopbackCluster
 
@@ -130,4 +133,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except KeyboardInterrupt:
+        raise SystemExit("interrupted: every process it started was stopped") from None
