@@ -270,3 +270,12 @@ def test_levels_of_some_robots_are_those_robots_levels():
     whole = levels(fleet, pos)
     part = levels(fleet, pos, some)
     assert [g[np.isin(g, some)].tolist() for g in whole if np.isin(g, some).any()] == [g.tolist() for g in part]
+
+
+def test_positions_of_some_robots_are_those_robots_positions():
+    fleet = Fleet.of([resolve_shape("fig4"), resolve_shape("random-30"), resolve_shape("L")])
+    some = np.flatnonzero(fleet.robot != 1)
+    whole = fleet.positions(np.random.default_rng(2))
+    part = fleet.positions(np.random.default_rng(2), some)
+    np.testing.assert_array_equal(part[some], whole[some])
+    assert (part[fleet.robot == 1] == -1).all()

@@ -68,12 +68,15 @@ class Fleet:
     def per_robot_sum(self, x: np.ndarray) -> np.ndarray:
         return np.add.reduceat(x, self.starts, axis=-1)
 
-    def positions(self, rng: np.random.Generator) -> np.ndarray:
-        """A fresh random update order per robot: each module's position (M,) in its robot's."""
+    def positions(self, rng: np.random.Generator, modules: np.ndarray | None = None) -> np.ndarray:
+        """A fresh random update order per robot: each module's position (M,) in its robot's.
+        ``modules`` (whole robots): only theirs are ordered (the others' are −1); the draw
+        is the same."""
         keys = rng.random(self.modules)
-        order = np.lexsort((keys, self.robot))
-        pos = np.empty(self.modules, np.int64)
-        pos[order] = np.arange(self.modules) - self.starts[self.robot[order]]
+        pos = np.full(self.modules, -1, np.int64)
+        idx = np.arange(self.modules) if modules is None else modules
+        order = idx[np.lexsort((keys[idx], self.robot[idx]))]
+        pos[order] = np.arange(order.size) - np.searchsorted(self.robot[order], self.robot[order])
         return pos
 
 
@@ -284,10 +287,14 @@ class Rounds:
 
     # ---- one round of some modules ----------------------------------------------------
     def _round(self, rows: np.ndarray, now: np.ndarray) -> None:
-        keep = self.alive[rows] & ~self.frozen[rows]
-        rows, now = rows[keep], np.broadcast_to(now, keep.shape)[keep]
+        everyone = self.alive.all() and not self.frozen.any()  # nobody dead or faulty
+        if not everyone:
+            keep = self.alive[rows] & ~self.frozen[rows]
+            rows, now = rows[keep], np.broadcast_to(now, keep.shape)[keep]
         jr = self.j[rows]
-        present = (self.nb[rows] >= 0) & self.alive[jr]
+        present = self.nb[rows] >= 0
+        if not everyone:
+            present &= self.alive[jr]
         if self.loss and self.mode == "async":
             ready = async_ready(present, self.heard[rows])
             rows, now, present, jr = rows[ready], now[ready], present[ready], jr[ready]
@@ -337,10 +344,11 @@ class Rounds:
             rows = np.arange(self.fleet.modules) if live is None else np.flatnonzero(live)
             self._round(rows, np.full(rows.size, float(it)))
             return
-        pos = self.fleet.positions(self.schedule)
+        running = None if live is None else np.flatnonzero(live)
+        pos = self.fleet.positions(self.schedule, running)
         when = it - 1 + (pos + 1) / self.fleet.sizes[self.fleet.robot]
         before = self.seq.copy()
-        for rows in levels(self.fleet, pos, None if live is None else np.flatnonzero(live)):
+        for rows in levels(self.fleet, pos, running):
             self._round(rows, when[rows])
         # A module that waited the whole iteration (a neighbour not heard yet) sends its
         # state again, as the protocol's repeat does while it has sent nothing new: else
