@@ -50,6 +50,8 @@ def test_a_worker_is_told_what_differs_from_the_client():
     other = {**ours, "fingerprint": "0123456789abcdef"}
     assert "code fingerprint 0123456789abcdef" in differences(other, ours)[0]
     assert differences({**ours, "python": "3.12.0"}, ours) == [f"Python 3.12.0 (here {ours['python']})"]
+    both = differences({**other, "python": "3.12.0"}, ours)
+    assert len(both) == 2 and "code fingerprint" in both[0] and both[1].startswith("Python 3.12.0"), both
 
 
 @pytest.mark.parametrize("name, cluster, said", [

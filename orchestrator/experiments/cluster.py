@@ -58,11 +58,13 @@ def differences(theirs: dict, ours: dict) -> list[str]:
         other = theirs.get("libraries", {}).get(lib, "none")
         if other != mine:
             said.append(f"{lib} {other} (here {mine})")
-    if theirs.get("python") != ours["python"]:
-        said.append(f"Python {theirs.get('python')} (here {ours['python']})")
+    # The fingerprint covers the libraries' versions too: it says something of its own only
+    # where they are the same.
     if theirs.get("fingerprint") != ours["fingerprint"] and not said:
         said.append(f"code fingerprint {theirs.get('fingerprint')} (here {ours['fingerprint']}): "
                     "its amorph source differs from this checkout's")
+    if theirs.get("python") != ours["python"]:
+        said.append(f"Python {theirs.get('python')} (here {ours['python']})")
     return said
 
 
