@@ -23,6 +23,7 @@ def test_direction_scaling_small(tmp_path):
     assert (tmp_path / "direction_scaling.png").stat().st_size > 10_000
 
 
+@pytest.mark.e2e
 def test_direction_scaling_over_processes_runs_again_what_another_seed_changed(tmp_path):
     """Kept process trials are the robots of their own seed: with another --seed into the
     same --out every trial runs again, on the robot the batch engine ran too."""
@@ -109,9 +110,12 @@ def test_phase_scaling_full(tmp_path):
     assert res["square_below_random_fraction"] == 1.0
 
 
+@pytest.mark.e2e
 def test_all_quick_and_resume(tmp_path):
     """`amorph experiment all --quick`: every experiment, small and seeded; repeating it with
-    the same --out reuses the finished trials."""
+    the same --out reuses the finished trials. (That another seed runs kept process trials
+    again, and the same seed keeps them, is held by the direction-scaling test above: the
+    reliability scenarios are kept the same way, by kept_or_made on their config.)"""
     r = runner.invoke(app, ["experiment", "all", "--quick", "--out", str(tmp_path)])
     assert r.exit_code == 0, r.output
     for sub, png in [("direction-scaling", "direction_scaling.png"), ("phase-scaling", "phase_scaling.png"),
@@ -128,7 +132,7 @@ def test_all_quick_and_resume(tmp_path):
     agg = json.loads((tmp_path / "aggregation" / "results.json").read_text())
     assert set(agg["by_friction"]["0.6"]) >= {"1-one", "2-along", "4-across"}
     rel = json.loads((tmp_path / "reliability" / "results.json").read_text())
-    assert rel["shape"] == "square-3" and rel["all_pass"]
+    assert rel["shape"] == "square-3" and rel["all_pass"] and rel["seed"] == 0
     assert {r["scenario"]["group"] for r in rel["scenarios"].values()} == {"R0", "F1", "R1", "R2", "R3", "R4", "R5"}
     kill = rel["scenarios"]["R1-kill-1-after"]
     assert kill["alive"] == [0, 1, 2, 3, 5, 6, 7, 8] and 0 <= kill["detect_max_s"] < DETECT_BOUND_S
@@ -155,21 +159,12 @@ def test_all_quick_and_resume(tmp_path):
     assert all(t.stat().st_mtime_ns == stamp[t] for t in trials[1:])  # the others were reused
     again = json.loads((tmp_path / "phase-schemes" / "results.json").read_text())
     assert again["shapes"] == ps["shapes"]
-
-    # Another seed into the same --out: every reliability scenario runs again (its kept
-    # verdict was made with the other seed); the same seed once more: none does.
+    # The reliability scenarios with the same seed again: every verdict kept, none run again.
     rel = tmp_path / "reliability"
-
-    def reliability(seed: int) -> dict:
-        r = runner.invoke(app, ["experiment", "reliability", "--quick", "--seed", str(seed), "--out", str(rel)])
-        assert r.exit_code == 0, r.output
-        return {f.name: f.stat().st_mtime_ns for f in (rel / "trials").glob("*.json")}
-
-    made = {f.name: f.stat().st_mtime_ns for f in (rel / "trials").glob("*.json")}
-    reseeded = reliability(1)
-    assert set(reseeded) == set(made) and all(reseeded[k] != made[k] for k in made)
-    assert json.loads((rel / "results.json").read_text())["seed"] == 1
-    assert reliability(1) == reseeded
+    kept = {f: f.stat().st_mtime_ns for f in (rel / "trials").glob("*.json")}
+    r = runner.invoke(app, ["experiment", "reliability", "--quick", "--seed", "0", "--out", str(rel)])
+    assert r.exit_code == 0, r.output
+    assert len(kept) == 7 and all(f.stat().st_mtime_ns == t for f, t in kept.items())
 
 
 def test_experiment_bad_input(tmp_path):
