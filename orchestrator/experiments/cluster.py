@@ -26,7 +26,7 @@ from concurrent.futures import CancelledError
 from pathlib import Path
 from typing import Callable, Iterator
 
-from distributed import Client, get_worker
+from distributed import Client, KilledWorker, get_worker
 
 from orchestrator.config import ConfigError
 from orchestrator.experiments import trials as trials_common
@@ -212,6 +212,10 @@ def _result(future, address: str, kept: int, total: int):
         return future.result()
     except WorkerMismatch as exc:
         raise ConfigError(str(exc)) from None
+    except KilledWorker as exc:
+        raise trials_common.ClusterError(
+            f"Dask gave up a trial whose workers died while running it ({exc}); "
+            f"{kept} of the {total} trials sent had come back") from None
     except (CancelledError, OSError, TimeoutError) as exc:  # Dask's cancelled futures are the first
         raise _lost(address, kept, total, exc) from None
 
