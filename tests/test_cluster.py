@@ -18,8 +18,7 @@ import pytest
 from tests.helpers import ROOT, amorph, start_amorph, wait_for
 
 
-# phase-schemes --quick's preset, as options (the command has no --quick).
-PHASE_SCHEMES = ("phase-schemes", "--shapes", "pair-along,L", "--cycles", "1", "--seeds", "1")
+PHASE_SCHEMES = ("phase-schemes", "--quick")
 PHOTOTAXIS = ("phototaxis", "--quick")
 # The commands' environment: a local run must not be sent to a cluster by $AMORPH_CLUSTER.
 ENV = {k: v for k, v in os.environ.items() if k != "AMORPH_CLUSTER"}

@@ -122,14 +122,21 @@ def phase_scaling(
 
 @command("phase-schemes")
 def phase_schemes(
+    ctx: typer.Context,
     out: OutOpt,
     shapes: Annotated[str, typer.Option(help="Comma-separated built-in names or shape files.")] = ",".join(PhaseSchemes.shapes),
     cycles: CyclesOpt = PhaseSchemes.cycles,
     seeds: SeedsOpt = PhaseSchemes.seeds,
     friction: FrictionOpt = PhaseSchemes.friction,
+    quick: Annotated[bool, typer.Option(help="pair-along and L, one cycle, one seed (the test suite runs it).")] = False,
     cluster: ClusterOpt = None,
 ):
     """Fig. 7A / 8A: speed with coordinated (Alg. 1), synchronized and random phases."""
+    if quick:
+        refuse_given(on_command_line(ctx, "shapes", "cycles", "seeds", "friction"),
+                     "cannot be given with --quick (it runs its own small preset)")
+        _run(PRESETS["phase-schemes"].quick, out, cluster)
+        return
     _run(PhaseSchemes(_shape_list(shapes), cycles, seeds, friction), out, cluster)
 
 
