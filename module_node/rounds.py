@@ -76,7 +76,8 @@ def faulty_reading(direction: int, confidence: float, fault, seed: int, module: 
 
 def round_update(rule: DirectionRule, params, phase_rule: str, alpha, coordinated, state,
                  reading: Reading, offers, held: dict, phase, phase_prev,
-                 estimate: DiameterEstimate | None, ids, rounds, seed: int, lag=None, still: bool = False):
+                 estimate: DiameterEstimate | None, ids, rounds, seed: int, lag=None, still: bool = False,
+                 walking=None):
     """One round of modules ``ids`` (B,), computing their round ``rounds`` (B,).
 
     ``offers``: the direction rule's offers of each face's neighbour (its dataclass, (B, 4)
@@ -85,18 +86,21 @@ def round_update(rule: DirectionRule, params, phase_rule: str, alpha, coordinate
     the phase is updated at all (the scheme). ``lag`` (B, 4), the accelerated rule's.
     ``still``: the caller knows the direction update leaves every value a neighbour reads
     as it is (the paper's rule where every module of the robot reads one direction at one
-    confidence: all hold it, no tie, no outlier), so only its update count moves.
+    confidence: all hold it, no tie, no outlier), so only its update count moves (``state``
+    may then be None: the caller counts, and gives the direction each module walks as
+    ``walking``), and ``offers`` need hold only ``present``.
     Returns (state, phase, phase_prev, estimate), the inputs untouched.
     """
     if still:
-        state = dataclasses.replace(state, seq=state.seq + 1)
+        state = None if state is None else dataclasses.replace(state, seq=state.seq + 1)
     else:
         state = rule.update(state, reading, offers, params, Draws(seed, STREAM_ROUND, ids, rounds))
     coordinated = np.broadcast_to(np.asarray(coordinated, bool), np.shape(phase))
     if not coordinated.any():
         return state, phase, phase_prev, estimate
     new, est = phase_step(
-        phase_rule, phase, held["phase"], desired_offsets(getattr(state, rule.walks)), offers.present, alpha,
+        phase_rule, phase, held["phase"], desired_offsets(getattr(state, rule.walks) if walking is None else walking),
+        offers.present, alpha,
         phi_prev=phase_prev, estimate=estimate, ids=np.atleast_1d(ids),
         neighbour_estimate=[held.get(f) for f in ESTIMATE_FIELDS], neighbour_step=held.get("step"), lag=lag)
     if coordinated.all():

@@ -240,25 +240,26 @@ def test_levels_never_put_neighbours_together():
 def test_a_still_field_skips_only_what_changes_nothing():
     """Fig. 11's robots (every module reads one direction alike) skip the direction update:
     phases and every published direction field are those of the full update."""
-    from orchestrator.engines.batch import PhaseRun
 
     shape = resolve_shape("random-30")
     runs = []
-    for still in (True, False):
+    for still in (None, False):
         rng = np.random.default_rng(4)
-        r = PhaseRun(Fleet.of([shape, shape]), rng.uniform(0, 6, 2 * shape.n), np.repeat([2, 3], shape.n),
-                     0.2, "async", rng, "accelerated", 0.3)
-        assert r.still
-        r.still = still
+        d = np.repeat([2, 3], shape.n)
+        r = Rounds(Fleet.of([shape, shape]), Reading.of(d, np.full(d.shape, 0.5)), "async", phase_rule="accelerated",
+                   alpha=0.2, phase0=rng.uniform(0, 6, 2 * shape.n), seeds=[5, 6], loss=0.3, schedule=rng,
+                   still=still)
+        assert r.still == (still is None)
         for _ in range(30):
             r.iterate()
         runs.append(r)
     a, b = runs
     np.testing.assert_array_equal(a.phi, b.phi)
+    np.testing.assert_array_equal(a.estimate.diameter, b.estimate.diameter)
     for f in ("direction", "confidence", "tie", "seq"):
         np.testing.assert_array_equal(getattr(a.state, f), getattr(b.state, f))
-    np.testing.assert_array_equal(a.pub_i, b.pub_i)
-    np.testing.assert_array_equal(a.pub_f, b.pub_f)
+    for f in a.fields:
+        np.testing.assert_array_equal(a.published(f), b.published(f))
 
 
 def test_levels_of_some_robots_are_those_robots_levels():

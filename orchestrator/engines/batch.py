@@ -151,7 +151,7 @@ class Rounds:
     def __init__(self, fleet: Fleet, reading: Reading, mode: str, *, rule: DirectionRule = PAPER,
                  params: DirectionParams | None = None, phase_rule: str = "paper", alpha=None,
                  phases: str = "coordinated", phase0=None, seeds=0, loss: float = 0.0, faults=None,
-                 schedule: np.random.Generator | None = None):
+                 schedule: np.random.Generator | None = None, still: bool | None = None):
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
         if phase_rule not in PHASE_RULES:
@@ -188,8 +188,11 @@ class Rounds:
         r0 = self.start_reading
         lo_c, hi_c = (np.minimum.reduceat(r0.confidence, fleet.starts), np.maximum.reduceat(r0.confidence, fleet.starts))
         lo_d, hi_d = (np.minimum.reduceat(r0.direction, fleet.starts), np.maximum.reduceat(r0.direction, fleet.starts))
-        self.still = (rule.name == "paper" and not self.faults and bool(r0.valid().all())
-                      and bool(((lo_c == hi_c) & (lo_d == hi_d)).all()))
+        can = (rule.name == "paper" and not self.faults and bool(r0.valid().all())
+               and bool(((lo_c == hi_c) & (lo_d == hi_d)).all()))
+        if still and not can:
+            raise ValueError("still: only for the paper's rule where every module of a robot reads alike")
+        self.still = can if still is None else still
         self.state = initial_state(rule, self.start_reading, self.ids, self.params, self.seed)
         self.phi = (np.array(phase0, dtype=float) if phase0 is not None
                     else initial_phase(self.seed, self.ids, phases))
@@ -205,7 +208,9 @@ class Rounds:
         empty = rule.offers.empty(1)
         self._empty = {f: getattr(empty, f)[0, 0] for f in rule.carried}
         self._empty.update({f: -1 if f == "lead" else 0 for f in ESTIMATE_FIELDS}, phase=0.0, step=0.0)
-        fields = rule.carried + (PHASE_FIELDS[phase_rule] if self.coordinated else ())
+        # In a still field nobody reads the direction fields: only the phase travels.
+        carried = ("seq",) if self.still else rule.carried
+        fields = carried + (PHASE_FIELDS[phase_rule] if self.coordinated else ())
         # What a module holds of its neighbours, packed by kind so that a round's gather and
         # a message's scatter are one indexing each: (M, 4, fields) of int64 and of float64.
         self.int_fields = tuple(f for f in dict.fromkeys(fields) if np.asarray(self._empty[f]).dtype.kind in "iub")
@@ -310,8 +315,11 @@ class Rounds:
         hf = np.where(use[..., None], hf, self._empty_f)
         held = {f: hi[..., k] for k, f in enumerate(self.int_fields)}
         held.update({f: hf[..., k] for k, f in enumerate(self.float_fields)})
-        offers = self.rule.offers(present=use, id=np.where(use, self.ids[self.j[rows]], -1),
-                                  **{f: held[f] for f in self.rule.carried})
+        if self.still:
+            offers = _Present(use)
+        else:
+            offers = self.rule.offers(present=use, id=np.where(use, self.ids[jr], -1),
+                                      **{f: held[f] for f in self.rule.carried})
         lag = None
         if self.estimate is not None and self.mode == "async":
             lag = np.where(use, arrival_lags(self.updated_at[rows], at, self.interval[rows]), 0.0)
@@ -319,16 +327,21 @@ class Rounds:
             lag = np.zeros(use.shape)
         rounds = self.seq[rows] + 1
         state, phi, prev, est = round_update(
-            self.rule, self.params, self.phase_rule, self.alpha[rows], self.coordinated, self.state.take(rows),
-            self._perceive(rows, rounds), offers, held, self.phi[rows], self.prev[rows],
+            self.rule, self.params, self.phase_rule, self.alpha[rows], self.coordinated,
+            None if self.still else self.state.take(rows),
+            None if self.still else self._perceive(rows, rounds), offers, held, self.phi[rows], self.prev[rows],
             None if self.estimate is None else self.estimate.take(rows), self.ids[rows], rounds,
-            self.seed[rows], lag, still=self.still)
-        self.state.put(rows, state)
+            self.seed[rows], lag, still=self.still, walking=self.walking[rows] if self.still else None)
+        if self.still:
+            self.state.seq[rows] += 1
+        else:
+            self.state.put(rows, state)
         self.phi[rows], self.prev[rows] = phi, prev
         if est is not None:
             self.estimate.put(rows, est)
+            # the accelerated rule's async lags are measured in the module's own interval
+            self.interval[rows] = next_interval(self.interval[rows], now - self.updated_at[rows])
         self.seq[rows] = rounds
-        self.interval[rows] = next_interval(self.interval[rows], now - self.updated_at[rows])
         self.updated_at[rows] = now
         self._publish(rows, now)
 
@@ -415,6 +428,15 @@ class Rounds:
             nb = np.where(on, nb, -1)
         phi = self.published("phase") if phi0 is None else phi0
         return self.fleet.per_robot_sum(module_errors(phi, nb, desired_offsets(self.walking)))
+
+
+class _Present:
+    """Offers that say only who was heard (a still field's direction update reads no more)."""
+
+    __slots__ = ("present",)
+
+    def __init__(self, present):
+        self.present = present
 
 
 def _with_seq(state, rows, seq):
