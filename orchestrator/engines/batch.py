@@ -397,7 +397,7 @@ class Rounds:
             self.estimate.put(g, DiameterEstimate.fresh(self.ids[g]))
         live_nb = (self.nb[g] >= 0) & self.alive[self.j[g]]
         self.seq[g] = np.where(live_nb, self.seq[self.j[g]], 0).max(axis=1, initial=0)
-        self.state = _with_seq(self.state, g, self.seq[g])
+        self.state.seq[g] = self.seq[g]  # a module that joins a running robot takes its round
         now = float(self.iteration)
         self.updated_at[g], self.interval[g] = now, np.nan
         if self.loss:
@@ -437,13 +437,6 @@ class _Present:
 
     def __init__(self, present):
         self.present = present
-
-
-def _with_seq(state, rows, seq):
-    """``state`` with its rule's update count at ``rows`` set to ``seq`` (a module that joins
-    a running robot takes its round)."""
-    state.seq[rows] = seq
-    return state
 
 
 def _fleet_seeds(rng: np.random.Generator, robots: int) -> np.ndarray:
