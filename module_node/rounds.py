@@ -77,7 +77,7 @@ def faulty_reading(direction: int, confidence: float, fault, seed: int, module: 
 def round_update(rule: DirectionRule, params, phase_rule: str, alpha, coordinated, state,
                  reading: Reading, offers, held: dict, phase, phase_prev,
                  estimate: DiameterEstimate | None, ids, rounds, seed: int, lag=None, still: bool = False,
-                 walking=None):
+                 walking=None, settled: list | None = None):
     """One round of modules ``ids`` (B,), computing their round ``rounds`` (B,).
 
     ``offers``: the direction rule's offers of each face's neighbour (its dataclass, (B, 4)
@@ -89,12 +89,17 @@ def round_update(rule: DirectionRule, params, phase_rule: str, alpha, coordinate
     confidence: all hold it, no tie, no outlier), so only its update count moves (``state``
     may then be None: the caller counts, and gives the direction each module walks as
     ``walking``), and ``offers`` need hold only ``present``.
+    ``settled``: a list to which the rows whose direction update was a fixed point
+    (``rule.settled``; None for a rule without) are appended.
     Returns (state, phase, phase_prev, estimate), the inputs untouched.
     """
     if still:
         state = None if state is None else dataclasses.replace(state, seq=state.seq + 1)
     else:
-        state = rule.update(state, reading, offers, params, Draws(seed, STREAM_ROUND, ids, rounds))
+        draws = Draws(seed, STREAM_ROUND, ids, rounds)
+        old, state = state, rule.update(state, reading, offers, params, draws)
+        if settled is not None:
+            settled.append(None if rule.settled is None else rule.settled(old, state, draws.drawn))
     coordinated = np.broadcast_to(np.asarray(coordinated, bool), np.shape(phase))
     if not coordinated.any():
         return state, phase, phase_prev, estimate

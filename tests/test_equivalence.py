@@ -280,3 +280,76 @@ def test_positions_of_some_robots_are_those_robots_positions():
     part = fleet.positions(np.random.default_rng(2), some)
     np.testing.assert_array_equal(part[some], whole[some])
     assert (part[fleet.robot == 1] == -1).all()
+
+
+#: The direction alone (the modules keep their phases), under the paper's rule: there the
+#: batch engine counts a settled module without computing it (Rounds' ``skip``).
+DIRECTION_ONLY = ("sync", "async", "async-loss30", "sync-kill-restart", "async-kill-restart", "stuck-sensor",
+                  "noise-sensor")
+
+
+@pytest.mark.parametrize("scenario", DIRECTION_ONLY)
+def test_settled_modules_counted_not_computed_are_the_protocols_rounds(scenario):
+    mode, loss, faults, event = SCENARIOS[scenario]
+    shape, light, seed = resolve_shape("square-4"), parse_light("9,-1"), 5
+    d, c = perceive(face_readings(light, *grid_faces(shape.positions)))
+    batch = Rounds(Fleet.of([shape]), Reading.of(d, c), mode, phases="synchronized", seeds=seed, loss=loss,
+                   faults={f.module: f for f in map(parse_fault, faults)},
+                   schedule=np.random.default_rng([seed, 99]))
+    assert batch.skip
+    bus = BusRobot(shape, light, mode, seed, loss, faults, phases="synchronized")
+    counted = 0
+    for it in range(1, 21):
+        if event and it == event[0]:
+            batch.kill(event[2] % shape.n), bus.kill(event[2] % shape.n)
+        if event and it == event[1]:
+            batch.restart(event[2] % shape.n), bus.restart(event[2] % shape.n)
+        schedule = None
+        if mode == "async":
+            state = batch.schedule.bit_generator.state
+            pos = batch.fleet.positions(batch.schedule)
+            batch.schedule.bit_generator.state = state
+            schedule = it - 1 + (pos + 1) / shape.n
+        counted += int((batch.fixed & ~batch.dirty & batch.alive).sum())
+        batch.iterate()
+        bus.iterate(schedule)
+        alive = batch.alive
+        assert [p.seq for i, p in bus.bus.protocols.items() if alive[i]] == batch.seq[alive].tolist(), it
+        for f in ("direction", "confidence", "tie", "from_sensor", "pending_id"):
+            np.testing.assert_array_equal(bus.column(f)[alive], getattr(batch.state, f)[alive],
+                                          err_msg=f"{scenario}: {f} after iteration {it}")
+    assert counted > 0  # the skip was taken
+
+
+@pytest.mark.parametrize("mode,loss", [("sync", 0.0), ("async", 0.0), ("async", 0.3)])
+def test_counting_settled_modules_changes_no_value(mode, loss):
+    """Many random robots, with a stuck sensor, a noisy one and a module killed and
+    restarted: with the skip and without it, every module's state, count and published
+    message are the same after every iteration."""
+    from module_node.shapes import random_shape
+
+    rng = np.random.default_rng(7)
+    shapes = [random_shape(int(rng.integers(2, 60)), rng) for _ in range(40)]
+    fleet = Fleet.of(shapes)
+    pos = np.concatenate([s.positions for s in shapes])
+    d, c = perceive(face_readings(parse_light("3,-2"), *grid_faces(pos)))
+    faults = {f.module: f for f in map(parse_fault, ("sensor:5:stuck:1.0:north", "sensor:40:noise:0.1",
+                                                      "sensor:77:nan"))}
+    runs = [Rounds(fleet, Reading.of(d, c), mode, phases="synchronized", seeds=np.arange(40), loss=loss,
+                   faults=faults, schedule=np.random.default_rng(3), skip=skip) for skip in (True, False)]
+    counted = 0
+    for it in range(1, 31):
+        for r in runs:
+            if it == 5:
+                r.kill([12, 100])
+            if it == 11:
+                r.restart([12, 100])
+        a, b = runs
+        counted += int((a.fixed & ~a.dirty & a.alive).sum())
+        for r in runs:
+            r.iterate()
+        assert a.state.unchanged(b.state, but=()).all(), it
+        np.testing.assert_array_equal(a.seq, b.seq)
+        for f in a.fields:
+            np.testing.assert_array_equal(a.published(f), b.published(f))
+    assert counted > 1000

@@ -84,6 +84,19 @@ class BatchState:
         for f in fields(self):
             getattr(self, f.name)[idx] = getattr(sub, f.name)
 
+    def unchanged(self, other, but: tuple[str, ...] = ("seq",)) -> np.ndarray:
+        """(B,) rows equal in ``other`` on every field but ``but`` (NaN equals NaN)."""
+        same = np.ones(len(self.seq), bool)
+        for f in fields(self):
+            if f.name in but:
+                continue
+            a, b = getattr(self, f.name), getattr(other, f.name)
+            eq = a == b
+            if a.dtype.kind == "f":
+                eq |= np.isnan(a) & np.isnan(b)
+            same &= eq.reshape(len(same), -1).all(axis=1)
+        return same
+
 
 @dataclass(frozen=True)
 class DirectionState(BatchState):
@@ -227,7 +240,14 @@ def direction_update(state: DirectionState, reading: Reading, offers: NeighbourO
     noise = normal_where(rng, 0.0, params.tie_noise, b, np.flatnonzero(differ))
     ctie[:, :2] = np.where(mine, ctie[:, :2] + noise[:, None], ctie[:, :2])
     top = best_candidates(ok, cconf, ctie)
-    c = pick(rng, top)
+    # The best candidates share confidence and tie; where they share the direction too and
+    # would leave the value equally the module's own reading or not, which one is taken
+    # changes nothing, so the first is taken and nothing is drawn.
+    own = np.concatenate([state.from_sensor[:, None], np.ones((b, 1), bool), np.zeros((b, k), bool)], axis=1)
+    first = np.argmax(top, axis=1)[:, None]
+    alike = ~(top & ((cdir != np.take_along_axis(cdir, first, 1))
+                     | (own != np.take_along_axis(own, first, 1)))).any(axis=1)
+    c = pick(rng, top & ~(alike[:, None] & (np.arange(k + 2)[None, :] != first)))
     any_ok = ok.any(axis=1)
 
     new_tie = np.where(mine[:, 0], ctie[:, 0], state.tie)  # my perturbation is kept
@@ -245,6 +265,15 @@ def direction_update(state: DirectionState, reading: Reading, offers: NeighbourO
     )
 
 
+def direction_settled(old: DirectionState, new: DirectionState, drawn: np.ndarray) -> np.ndarray:
+    """Rows whose update was a fixed point of §IV-B: it changed nothing but the update count,
+    drew nothing, and waits for no suspect neighbour (the one input whose update count
+    matters). Such a row's next update, from the same reading and the same offers (their
+    counts aside), is the same computation again, so it changes nothing either: the batch
+    engine can count it without running it."""
+    return old.unchanged(new) & ~np.asarray(drawn, bool) & (new.pending_id < 0)
+
+
 def best_candidates(ok, conf, tie):
     """Mask of the candidates that are best by (confidence, tie)."""
     mc = conf.max(axis=1, keepdims=True)
@@ -255,4 +284,4 @@ def best_candidates(ok, conf, tie):
 
 __all__ = ["DEFAULT_OUTLIER_MARGIN", "DirectionParams", "Reading", "BatchState", "DirectionState",
            "NeighbourOffers", "initial_direction_state", "own_outlier", "max_of_others",
-           "best_candidates", "direction_update"]
+           "best_candidates", "direction_update", "direction_settled"]

@@ -62,9 +62,10 @@ def uniforms(k: np.ndarray) -> np.ndarray:
 class Draws:
     """The draws of modules ``ids`` (B,) in rounds ``rounds`` (B,) of ``stream``, under
     ``seed``. Each call of :meth:`random`, :meth:`uniform` or :meth:`normal` is keyed by how
-    many calls came before it."""
+    many calls came before it. ``drawn`` (B,) marks the rows that have drawn anything: an
+    update that drew nothing was a function of its inputs alone."""
 
-    __slots__ = ("_row", "_b", "_calls")
+    __slots__ = ("_row", "_b", "_calls", "drawn")
 
     def __init__(self, seed: int, stream: int, ids, rounds):
         ids = np.atleast_1d(np.asarray(ids, np.int64))
@@ -72,6 +73,7 @@ class Draws:
         self._row = key(seed, stream, ids, rounds)
         self._b = ids.shape[0]
         self._calls = 0
+        self.drawn = np.zeros(self._b, bool)
 
     def _bits(self, size, rows=None) -> np.ndarray:
         scalar = size is None
@@ -81,6 +83,7 @@ class Draws:
         if scalar and self._b != 1:
             raise ValueError("a scalar draw needs a batch of one")
         row = self._row if rows is None else self._row[rows]
+        self.drawn[slice(None) if rows is None else rows] = True
         rest = int(np.prod(shape[1:], dtype=np.int64))
         idx = np.arange(rest, dtype=np.uint64)
         with np.errstate(over="ignore"):

@@ -19,7 +19,7 @@ from module_node.core.adaptive import (
     AdaptiveOffers, AdaptiveParams, adaptive_update, initial_adaptive_state,
 )
 from module_node.core.direction import (
-    DirectionParams, NeighbourOffers, direction_update, initial_direction_state,
+    DirectionParams, NeighbourOffers, direction_settled, direction_update, initial_direction_state,
 )
 
 
@@ -33,6 +33,10 @@ class DirectionRule:
     #: Perception keeps the last brightest face while another only equals it on the grid
     #: (:func:`module_node.sensing.perceive`'s ``keep``): a settling filter of the adaptive rule.
     face_hysteresis: bool = False
+    #: (old, new, drawn) → rows whose update was a fixed point that lasts while their inputs
+    #: do (:func:`module_node.core.direction.direction_settled`); None where updates always
+    #: move something (the adaptive rule's stamps advance every update).
+    settled: Callable | None = None
 
     @property
     def carried(self) -> tuple[str, ...]:
@@ -49,7 +53,7 @@ class DirectionRule:
 
 RULES = {
     "paper": DirectionRule("paper", lambda reading, ids, params, rng: initial_direction_state(reading),
-                           direction_update, NeighbourOffers, "direction"),
+                           direction_update, NeighbourOffers, "direction", settled=direction_settled),
     "adaptive": DirectionRule("adaptive", initial_adaptive_state, adaptive_update, AdaptiveOffers, "heading",
                                face_hysteresis=True),
 }

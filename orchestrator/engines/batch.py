@@ -146,12 +146,19 @@ class Rounds:
     Modules can die, restart (from their start draws, no momentum, a fresh estimate,
     taking the round their neighbours are at) and be made faulty (``frozen`` plus ``lie``,
     what a frozen module publishes each iteration instead).
+
+    ``skip`` (by default wherever it is exact): a module whose last update was a fixed
+    point of its rule (``rule.settled``) and whose inputs have not changed since — no
+    neighbour's message it holds says anything new but its count, its sensor is sound — is
+    counted and not computed, when only the direction runs (the phase update moves every
+    round). The paper's rule settles behind its front, so a robot's rounds cost its front.
     """
 
     def __init__(self, fleet: Fleet, reading: Reading, mode: str, *, rule: DirectionRule = PAPER,
                  params: DirectionParams | None = None, phase_rule: str = "paper", alpha=None,
                  phases: str = "coordinated", phase0=None, seeds=0, loss: float = 0.0, faults=None,
-                 schedule: np.random.Generator | None = None, still: bool | None = None):
+                 schedule: np.random.Generator | None = None, still: bool | None = None,
+                 skip: bool | None = None):
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
         if phase_rule not in PHASE_RULES:
@@ -193,6 +200,12 @@ class Rounds:
         if still and not can:
             raise ValueError("still: only for the paper's rule where every module of a robot reads alike")
         self.still = can if still is None else still
+        can_skip = rule.settled is not None and not self.coordinated and not self.still
+        if skip and not can_skip:
+            raise ValueError("skip: only where the direction alone runs, under a rule that settles")
+        self.skip = can_skip if skip is None else bool(skip)
+        self.dirty = np.ones(m, bool)  # an input changed since the module's last computed update
+        self.fixed = np.zeros(m, bool)  # its last computed update was a fixed point
         self.state = initial_state(rule, self.start_reading, self.ids, self.params, self.seed)
         self.phi = (np.array(phase0, dtype=float) if phase0 is not None
                     else initial_phase(self.seed, self.ids, phases))
@@ -228,6 +241,7 @@ class Rounds:
             self.held_i = np.broadcast_to(self._empty_i, (m, 4, len(self.int_fields))).copy()
             self.held_f = np.broadcast_to(self._empty_f, (m, 4, len(self.float_fields))).copy()
         self._seq_at = self.int_fields.index("seq")
+        self._said_i = [k for k in range(len(self.int_fields)) if k != self._seq_at]  # all but the count
         self.heard = np.zeros((m, 4), bool)  # with loss: something is held of that face
         self.at = np.zeros((m, 4))  # with loss: when each held message arrived
         self._publish(np.arange(m), np.zeros(m))
@@ -262,13 +276,20 @@ class Rounds:
             out = np.where(self.frozen[rows], lies[f], out)
         return out
 
-    def _publish(self, rows: np.ndarray, now: np.ndarray) -> None:
+    def _publish(self, rows: np.ndarray, now: np.ndarray, quiet: bool = False) -> None:
         """Modules ``rows`` send their state; it lands with every live neighbour it is not
-        lost to."""
+        lost to. ``quiet``: only their count is new (they were counted, not computed)."""
         if rows.size == 0:
             return
-        self.pub_i[rows] = self._pack(self.int_fields, rows, np.int64)
-        self.pub_f[rows] = self._pack(self.float_fields, rows, float)
+        if quiet:
+            self.pub_i[rows, self._seq_at] = self.seq[rows]
+        else:
+            new_i = self._pack(self.int_fields, rows, np.int64)
+            new_f = self._pack(self.float_fields, rows, float)
+            if self.skip and not self.loss:  # what every live neighbour now holds of them
+                said = self._said(self.pub_i[rows], self.pub_f[rows], new_i, new_f)
+                self._stir(self.nb[rows][said])
+            self.pub_i[rows], self.pub_f[rows] = new_i, new_f
         self.sent_at[rows] = now
         if not self.loss:
             return
@@ -279,10 +300,24 @@ class Rounds:
         src, slot = np.nonzero(ok)
         q, t, sender = q[src, slot], t[src, slot], rows[src]
         repeat = self.heard[q, t] & (self.held_i[q, t, self._seq_at] == self.seq[sender])  # keeps its first arrival
+        if self.skip:
+            said = ~self.heard[q, t] | self._said(self.held_i[q, t], self.held_f[q, t], self.pub_i[sender],
+                                                  self.pub_f[sender])
+            self._stir(q[said])
         self.held_i[q, t] = self.pub_i[sender]
         self.held_f[q, t] = self.pub_f[sender]
         self.heard[q, t] = True
         self.at[q, t] = np.where(repeat, self.at[q, t], self.sent_at[sender])
+
+    def _said(self, old_i, old_f, new_i, new_f) -> np.ndarray:
+        """Rows of messages that say something new beside the count (NaN equals NaN)."""
+        f = (old_f != new_f) & ~(np.isnan(old_f) & np.isnan(new_f))
+        return (old_i[:, self._said_i] != new_i[:, self._said_i]).any(axis=1) | f.any(axis=1)
+
+    def _stir(self, modules) -> None:
+        """``modules`` (−1: none) hold something new: their next update is computed."""
+        modules = np.asarray(modules).ravel()
+        self.dirty[modules[modules >= 0]] = True
 
     def _pack(self, fields, rows, dtype) -> np.ndarray:
         out = np.empty((len(rows), len(fields)), dtype)
@@ -293,9 +328,21 @@ class Rounds:
     # ---- one round of some modules ----------------------------------------------------
     def _round(self, rows: np.ndarray, now: np.ndarray) -> None:
         everyone = self.alive.all() and not self.frozen.any()  # nobody dead or faulty
+        now = np.broadcast_to(now, rows.shape)
         if not everyone:
             keep = self.alive[rows] & ~self.frozen[rows]
-            rows, now = rows[keep], np.broadcast_to(now, keep.shape)[keep]
+            rows, now = rows[keep], now[keep]
+        if self.skip:
+            # Settled, with nothing new held and a sound sensor: only counted. (Such a
+            # module has heard every neighbour: it was computed since, and nobody left.)
+            idle = self.fixed[rows] & ~self.dirty[rows] & ~self._faulty[rows]
+            if idle.any():
+                quiet = rows[idle]
+                self.seq[quiet] += 1
+                self.state.seq[quiet] = self.seq[quiet]
+                self.updated_at[quiet] = now[idle]
+                self._publish(quiet, now[idle], quiet=True)
+                rows, now = rows[~idle], now[~idle]
         jr = self.j[rows]
         present = self.nb[rows] >= 0
         if not everyone:
@@ -326,12 +373,16 @@ class Rounds:
         elif self.estimate is not None:
             lag = np.zeros(use.shape)
         rounds = self.seq[rows] + 1
+        settled = [] if self.skip else None
         state, phi, prev, est = round_update(
             self.rule, self.params, self.phase_rule, self.alpha[rows], self.coordinated,
             None if self.still else self.state.take(rows),
             None if self.still else self._perceive(rows, rounds), offers, held, self.phi[rows], self.prev[rows],
             None if self.estimate is None else self.estimate.take(rows), self.ids[rows], rounds,
-            self.seed[rows], lag, still=self.still, walking=self.walking[rows] if self.still else None)
+            self.seed[rows], lag, still=self.still, walking=self.walking[rows] if self.still else None,
+            settled=settled)
+        if self.skip:
+            self.fixed[rows], self.dirty[rows] = settled[0], False
         if self.still:
             self.state.seq[rows] += 1
         else:
@@ -377,6 +428,7 @@ class Rounds:
         them gone and forget what they held of them."""
         g = np.atleast_1d(np.asarray(modules))
         self.alive[g] = False
+        self._stir(self.nb[g])
         if self.loss:
             self.heard[np.isin(self.nb, g)] = False
 
@@ -387,6 +439,8 @@ class Rounds:
         g = np.atleast_1d(np.asarray(modules))
         self.alive[g] = True
         self.restarts[g] += 1
+        self.fixed[g] = False
+        self._stir(g), self._stir(self.nb[g])
         self.seed[g] = restart_seed(self.robot_seed[g], self.restarts[g])
         zero = np.zeros(g.size, np.int64)
         self.state.put(g, initial_state(self.rule, self._perceive(g, zero), self.ids[g], self.params,
