@@ -118,7 +118,7 @@ import numpy as np
 from module_node.core.compass import NONE
 from module_node.core.draws import pick
 from module_node.core.direction import (
-    GRID_EPS, BatchState, DirectionParams, Reading, best_candidates, max_of_others, own_outlier,
+    GRID_EPS, BatchState, DirectionParams, Reading, best_candidates, own_outlier, suspect_reference,
 )
 
 #: K: updates without news before a held copy expires (see the module docstring).
@@ -335,7 +335,7 @@ def adaptive_update(state: AdaptiveState, reading: Reading, offers: AdaptiveOffe
     # Rule 2 (paper): exactly one neighbour reading far above mine (or, with no reading of
     # my own, far above every other neighbour's) is suspect; its offer must persist.
     offered = present & (offers.direction != NONE) & (offers.src >= 0) & ~echo
-    ref = np.where(r_ok[:, None], r_conf[:, None], max_of_others(nb_sensed))
+    ref = suspect_reference(r_ok, r_conf, nb_sensed)
     with np.errstate(invalid="ignore"):
         sus_nb = offered & np.isfinite(nb_sensed) & np.isfinite(ref) & (nb_sensed > ref + margin)
     gated = sus_nb.sum(axis=1) == 1

@@ -179,11 +179,20 @@ def max_of_others(x: np.ndarray) -> np.ndarray:
     x = np.where(np.isfinite(x), x, -np.inf)
     if x.shape[1] < 2:
         return np.full_like(x, -np.inf)
-    order = np.argsort(x, axis=1)
-    top1 = np.take_along_axis(x, order[:, -1:], 1)
-    top2 = np.take_along_axis(x, order[:, -2:-1], 1)
-    is_top = np.arange(x.shape[1])[None, :] == order[:, -1:]
+    first = np.argmax(x, axis=1)[:, None]  # the largest; another as large makes top2 = top1
+    is_top = np.arange(x.shape[1])[None, :] == first
+    top1 = np.take_along_axis(x, first, 1)
+    top2 = np.where(is_top, -np.inf, x).max(axis=1, keepdims=True)
     return np.where(is_top, top2, top1)
+
+
+def suspect_reference(r_ok, r_conf, nb_sensed) -> np.ndarray:
+    """Rule 2's yardstick per face (B, K): the module's own reading, or where it has none,
+    the best reading among its other neighbours (computed for those rows alone)."""
+    ref = np.repeat(np.asarray(r_conf, float)[:, None], nb_sensed.shape[1], axis=1)
+    blind = np.flatnonzero(~np.asarray(r_ok, bool))
+    ref[blind] = max_of_others(nb_sensed[blind])
+    return ref
 
 
 def direction_update(state: DirectionState, reading: Reading, offers: NeighbourOffers,
@@ -207,7 +216,7 @@ def direction_update(state: DirectionState, reading: Reading, offers: NeighbourO
 
     # Rule 2: exactly one neighbour reading far above mine (or, with no reading of my own,
     # far above every other neighbour's) is suspect; its offer must persist to be adopted.
-    ref = np.where(r_ok[:, None], r_conf[:, None], max_of_others(nb_sensed))
+    ref = suspect_reference(r_ok, r_conf, nb_sensed)
     with np.errstate(invalid="ignore"):
         suspect = offered & np.isfinite(nb_sensed) & np.isfinite(ref) & (nb_sensed > ref + margin)
     gated = suspect.sum(axis=1) == 1
@@ -239,7 +248,8 @@ def direction_update(state: DirectionState, reading: Reading, offers: NeighbourO
     mine = differ[:, None] & top[:, :2]
     noise = normal_where(rng, 0.0, params.tie_noise, b, np.flatnonzero(differ))
     ctie[:, :2] = np.where(mine, ctie[:, :2] + noise[:, None], ctie[:, :2])
-    top = best_candidates(ok, cconf, ctie)
+    tied = np.flatnonzero(differ)  # only a perturbed tie can change the best
+    top[tied] = best_candidates(ok[tied], cconf[tied], ctie[tied])
     # The best candidates share confidence and tie; where they share the direction too and
     # would leave the value equally the module's own reading or not, which one is taken
     # changes nothing, so the first is taken and nothing is drawn.
@@ -283,5 +293,5 @@ def best_candidates(ok, conf, tie):
 
 
 __all__ = ["DEFAULT_OUTLIER_MARGIN", "DirectionParams", "Reading", "BatchState", "DirectionState",
-           "NeighbourOffers", "initial_direction_state", "own_outlier", "max_of_others",
+           "NeighbourOffers", "initial_direction_state", "own_outlier", "max_of_others", "suspect_reference",
            "best_candidates", "direction_update", "direction_settled"]
