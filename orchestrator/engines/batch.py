@@ -112,11 +112,12 @@ def levels(fleet: Fleet, pos: np.ndarray, modules: np.ndarray | None = None) -> 
     j = np.where(nb >= 0, nb, 0)
     earlier = (nb >= 0) & (pos[j] < pos[:, None])
     lvl = np.zeros(len(nb), np.int64)
-    while True:
-        new = np.where(earlier, lvl[j] + 1, 0).max(axis=1, initial=0)
-        if np.array_equal(new, lvl):
-            break
-        lvl = new
+    # In sweep order every earlier neighbour's group is known: one pass per position.
+    by_pos = np.argsort(pos, kind="stable")
+    ends = np.searchsorted(pos[by_pos], np.arange(int(pos.max(initial=-1)) + 2))
+    for p in range(1, len(ends) - 1):
+        rows = by_pos[ends[p]:ends[p + 1]]
+        lvl[rows] = np.where(earlier[rows], lvl[j[rows]] + 1, 0).max(axis=1, initial=0)
     order = np.argsort(lvl, kind="stable")
     if modules is not None:
         order = modules[order]
