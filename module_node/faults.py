@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from module_node.core.compass import parse_direction
+from module_node.core.compass import FACE_ANGLES, parse_direction
 
 
 class FaultSpecError(ValueError):
@@ -135,6 +135,19 @@ def _number(text: str, token: str, what: str) -> float:
         return float(token)
     except ValueError:
         raise FaultSpecError(f"fault {text!r}: {what} {token!r} is not a number") from None
+
+
+def fault_bearing(bearing: float, fault: SensorFault | None) -> float:
+    """The light's bearing a module with ``fault`` reads, given the true one: a sensor stuck
+    toward a face says the light is straight out of that face; a NaN sensor tells nothing;
+    noise on the confidence leaves the bearing as it is."""
+    if fault is None or fault.kind in ("clear", "noise"):
+        return bearing
+    if fault.kind == "stuck":
+        return float(FACE_ANGLES[fault.direction]) if fault.direction else bearing
+    if fault.kind == "nan":
+        return math.nan
+    raise ValueError(f"unknown fault kind {fault.kind!r}")
 
 
 def apply_sensor_fault(direction: int, confidence: float, fault: SensorFault | None,

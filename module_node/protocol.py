@@ -48,7 +48,7 @@ from module_node.rounds import (
 )
 from module_node.core.direction import GRID_EPS
 from module_node.core.phase import HOP_LIMIT
-from module_node.sensing import STEP, UNDER_READING, covers, perceive
+from module_node.sensing import STEP, UNDER_READING, bearing, covers, perceive
 from module_node.wire.messages import (
     ActMsg, ClockMsg, FacesMsg, FaultMsg, SenseMsg, StateMsg, WireError,
 )
@@ -473,8 +473,9 @@ class ModuleProtocol:
         keep = self._face if self.rule.face_hysteresis else None
         d, c = perceive(np.array(self.raw), self.cfg.sensor_step, keep)
         self._face = int(d)
-        d, c = faulty_reading(int(d), float(c), self.fault, self.cfg.seed, self.me, round_)
-        self.reading = Reading.of(d, c)
+        d, c, b = faulty_reading(int(d), float(c), self.fault, self.cfg.seed, self.me, round_,
+                                 float(bearing(np.array(self.raw))))
+        self.reading = Reading.of(d, c, b)
         return self.reading
 
     def _present(self, now: float) -> list[_Neighbour]:
@@ -654,9 +655,11 @@ class ModuleProtocol:
         if self.estimate is not None:
             source.update({f: int(getattr(self.estimate, f)[0]) for f in ESTIMATE_FIELDS},
                           step=float(self.phase - self.phase_prev))
+        held_bearing = float(s.bearing[0])
         msg = StateMsg(self.me, int(self.seq), int(s.direction[0]), float(s.confidence[0]),
                        float(s.tie[0]), float(self.reading.confidence[0]) if ok else None,
-                       float(self.phase), heading=self.walking, under=self.under, **source)
+                       float(self.phase), heading=self.walking, under=self.under,
+                       bearing=None if math.isnan(held_bearing) else held_bearing, **source)
         self.latest_state = msg.to_wire()
         keep = self._recent[-2:-1] if self._recent and self._recent[-1][0] == msg.seq else self._recent[-1:]
         self._recent = keep + [(msg.seq, self.latest_state)]  # a repeat of a round replaces it

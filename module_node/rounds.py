@@ -24,7 +24,7 @@ import numpy as np
 from module_node.core import ESTIMATE_FIELDS, DiameterEstimate, Reading, desired_offsets, phase_step
 from module_node.core.draws import STREAM_PHASE, STREAM_ROUND, STREAM_SENSOR, STREAM_START, Draws
 from module_node.core.rules import DirectionRule
-from module_node.faults import apply_sensor_fault
+from module_node.faults import apply_sensor_fault, fault_bearing
 
 #: How a module picks its phase: Alg. 1 from a random start; all φ = 0 and never updated;
 #: a fixed random φ, never updated (the paper's comparisons, Fig. 7A/8A).
@@ -67,11 +67,13 @@ def initial_state(rule: DirectionRule, reading: Reading, ids, params, seed: int)
 
 
 def faulty_reading(direction: int, confidence: float, fault, seed: int, module: int,
-                   round_: int) -> tuple[int, float]:
-    """What a module's sensor with ``fault`` reports in round ``round_`` (0: the start)."""
+                   round_: int, bearing: float = math.nan) -> tuple[int, float, float]:
+    """What a module's sensor with ``fault`` reports in round ``round_`` (0: the start):
+    direction, confidence and the light's bearing."""
     if fault is None:
-        return direction, confidence
-    return apply_sensor_fault(direction, confidence, fault, Draws(seed, STREAM_SENSOR, [module], [round_]))
+        return direction, confidence, bearing
+    d, c = apply_sensor_fault(direction, confidence, fault, Draws(seed, STREAM_SENSOR, [module], [round_]))
+    return d, c, fault_bearing(bearing, fault)
 
 
 def round_update(rule: DirectionRule, params, phase_rule: str, alpha, coordinated, state,

@@ -8,7 +8,10 @@ differ by at most 0.30 (measured over 3000 random lights on a 20×20 square; bel
 A far light in a compass direction u (a sun) reads (1 + n·u)/2 on the face with normal n.
 
 A module's preferred direction is its brightest face; its confidence is that reading,
-rounded to the nearest value of the sensor's grid of :data:`STEP` (half up).
+rounded to the nearest value of the sensor's grid of :data:`STEP` (half up). The grid is
+for deciding which module is nearest the light. Where the light is, the module reads at the
+sensor's full resolution (:data:`SENSOR_RESOLUTION`): its :func:`bearing` is the direction of
+(east − west, north − south).
 """
 from __future__ import annotations
 
@@ -22,6 +25,11 @@ from module_node.core.direction import GRID_EPS
 
 LIGHT_SCALE = 2.5
 STEP = 0.05
+#: What a face sensor tells apart: one part in 4096 of its range (a 12-bit converter).
+SENSOR_RESOLUTION = 2.0**-12
+#: A bearing is told once east − west or north − south is at least this many steps of the
+#: resolution, so it is good to about 1/8 rad at worst and far better nearer the light.
+BEARING_STEPS = 8
 
 
 @dataclass(frozen=True)
@@ -158,6 +166,27 @@ def perceive(readings: np.ndarray, step: float = STEP, keep=None) -> tuple[np.nd
         kept = _on_grid(np.take_along_axis(r, slot[..., None], -1)[..., 0], step)
         best = np.where((keep != NONE) & (kept >= conf), slot, best)
     return (np.asarray(DIRECTIONS)[best]).astype(np.int64), np.round(conf, 10)
+
+
+def bearing(readings, resolution: float = SENSOR_RESOLUTION, steps: int = BEARING_STEPS) -> np.ndarray:
+    """The light's bearing from each module's face readings (..., 4) (slot order east, west,
+    north, south), radians counter-clockwise from east: the direction of (east − west,
+    north − south), each reading taken to the nearest step of ``resolution``. NaN where
+    both differences are below ``steps`` steps: the faces cannot tell where the light is
+    (it is too far, or right over the module).
+
+    For a point light the two differences are the light's offset from the module's centre,
+    each scaled by a factor that differs between them only by the light's distance across
+    the module, so the bearing is off by under a degree within a few modules. A light at
+    distance D reads east − west ≈ 2·s²/D³ straight out of a face (s = LIGHT_SCALE): eight
+    steps of the resolution at D ≈ 18.5 modules, and on a diagonal (each difference 1/√2
+    of that) at D ≈ 16.5. Beyond, the robot cannot follow the light.
+    """
+    q = np.round(np.asarray(readings, float) / resolution)
+    dx, dy = q[..., 0] - q[..., 1], q[..., 2] - q[..., 3]
+    with np.errstate(invalid="ignore"):
+        told = np.maximum(np.abs(dx), np.abs(dy)) >= steps
+    return np.where(told, np.arctan2(dy, dx), np.nan)
 
 
 #: A module has the light under it when every one of its four faces reads at least this (on

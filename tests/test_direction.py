@@ -243,3 +243,33 @@ def test_same_seed_same_result():
     np.testing.assert_array_equal(runs[0].state.direction, runs[1].state.direction)
     np.testing.assert_array_equal(runs[0].state.tie, runs[1].state.tie)
     assert runs[0].iterations[0] == runs[1].iterations[0]
+
+
+@pytest.mark.parametrize("mode", ["sync", "async"])
+@pytest.mark.parametrize("rule", ["paper", "adaptive"])
+def test_every_module_ends_on_the_winners_bearing(mode, rule):
+    """The bearing travels with the value: once the winner's value has reached every
+    module, each holds the bearing of the module whose reading won, never a stuck sensor's."""
+    from module_node.core.rules import RULES
+    from module_node.faults import SensorFault
+    from module_node.rounds import faulty_reading
+    from module_node.sensing import bearing, face_readings, grid_faces, perceive
+
+    shape = resolve_shape("square-5")
+    light = Light(7.3, 2.9)
+    raw = face_readings(light, *grid_faces(shape.positions))
+    d, c = perceive(raw)
+    b = bearing(raw)
+    stuck = SensorFault(12, "stuck", 1.0, 2)
+    d[12], c[12], b[12] = faulty_reading(int(d[12]), float(c[12]), stuck, 0, 12, 0, float(b[12]))
+    reading = Reading.of(d, c, b)
+    from orchestrator.engines.batch import direction_rounds
+
+    run = direction_rounds(Fleet.of([shape]), reading, mode, P, np.random.default_rng(3), RULES[rule])
+    for _ in range(3 * shape.diameter):  # the value, not only its face, has reached everyone
+        run.iterate()
+    held = run.state.bearing
+    honest = np.flatnonzero(np.arange(shape.n) != 12)
+    best = honest[c[honest] == c[honest].max()]
+    assert np.isfinite(held).all() and np.unique(held).size == 1
+    assert held[0] in b[best] and held[0] != b[12]

@@ -20,7 +20,7 @@ from module_node.core.rules import RULES
 from module_node.faults import parse_fault
 from module_node.protocol import ModuleProtocol, ProtocolConfig, Publish
 from module_node.rounds import restart_seed
-from module_node.sensing import face_readings, grid_faces, parse_light, perceive
+from module_node.sensing import bearing, face_readings, grid_faces, parse_light, perceive
 from module_node.shapes import resolve_shape
 from module_node.wire.messages import FacesMsg, SenseMsg, StateMsg
 from orchestrator.engines.batch import Fleet, Rounds
@@ -142,14 +142,15 @@ class BusRobot:
 def batch_of(shape, light, mode, seed, loss=0.0, faults=(), direction="paper", phase_rule="paper",
              alpha=0.2, params=None):
     rule = RULES[direction]
-    d, c = perceive(face_readings(light, *grid_faces(shape.positions)))
+    raw = face_readings(light, *grid_faces(shape.positions))
+    d, c = perceive(raw)
     parsed = [parse_fault(f) for f in faults]
-    return Rounds(Fleet.of([shape]), Reading.of(d, c), mode, rule=rule, params=params,
+    return Rounds(Fleet.of([shape]), Reading.of(d, c, bearing(raw)), mode, rule=rule, params=params,
                   phase_rule=phase_rule, alpha=alpha, seeds=seed, loss=loss,
                   faults={f.module: f for f in parsed}, schedule=np.random.default_rng([seed, 99]))
 
 
-FIELDS = ("direction", "confidence", "tie", "phase")
+FIELDS = ("direction", "confidence", "tie", "bearing", "phase")
 SCENARIOS = {
     # name: (mode, loss, faults, kill/restart at (iteration, module))
     "sync": ("sync", 0.0, (), None),
@@ -292,8 +293,9 @@ DIRECTION_ONLY = ("sync", "async", "async-loss30", "sync-kill-restart", "async-k
 def test_settled_modules_counted_not_computed_are_the_protocols_rounds(scenario):
     mode, loss, faults, event = SCENARIOS[scenario]
     shape, light, seed = resolve_shape("square-4"), parse_light("9,-1"), 5
-    d, c = perceive(face_readings(light, *grid_faces(shape.positions)))
-    batch = Rounds(Fleet.of([shape]), Reading.of(d, c), mode, phases="synchronized", seeds=seed, loss=loss,
+    raw = face_readings(light, *grid_faces(shape.positions))
+    d, c = perceive(raw)
+    batch = Rounds(Fleet.of([shape]), Reading.of(d, c, bearing(raw)), mode, phases="synchronized", seeds=seed, loss=loss,
                    faults={f.module: f for f in map(parse_fault, faults)},
                    schedule=np.random.default_rng([seed, 99]))
     assert batch.skip
@@ -315,7 +317,7 @@ def test_settled_modules_counted_not_computed_are_the_protocols_rounds(scenario)
         bus.iterate(schedule)
         alive = batch.alive
         assert [p.seq for i, p in bus.bus.protocols.items() if alive[i]] == batch.seq[alive].tolist(), it
-        for f in ("direction", "confidence", "tie", "from_sensor", "pending_id"):
+        for f in ("direction", "confidence", "tie", "from_sensor", "pending_id", "bearing"):
             np.testing.assert_array_equal(bus.column(f)[alive], getattr(batch.state, f)[alive],
                                           err_msg=f"{scenario}: {f} after iteration {it}")
     assert counted > 0  # the skip was taken
@@ -332,10 +334,11 @@ def test_counting_settled_modules_changes_no_value(mode, loss):
     shapes = [random_shape(int(rng.integers(2, 60)), rng) for _ in range(40)]
     fleet = Fleet.of(shapes)
     pos = np.concatenate([s.positions for s in shapes])
-    d, c = perceive(face_readings(parse_light("3,-2"), *grid_faces(pos)))
+    raw = face_readings(parse_light("3,-2"), *grid_faces(pos))
+    d, c = perceive(raw)
     faults = {f.module: f for f in map(parse_fault, ("sensor:5:stuck:1.0:north", "sensor:40:noise:0.1",
                                                       "sensor:77:nan"))}
-    runs = [Rounds(fleet, Reading.of(d, c), mode, phases="synchronized", seeds=np.arange(40), loss=loss,
+    runs = [Rounds(fleet, Reading.of(d, c, bearing(raw)), mode, phases="synchronized", seeds=np.arange(40), loss=loss,
                    faults=faults, schedule=np.random.default_rng(3), skip=skip) for skip in (True, False)]
     counted = 0
     for it in range(1, 31):

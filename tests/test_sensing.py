@@ -137,3 +137,46 @@ def test_face_hysteresis_keeps_a_face_that_still_reads_the_best_on_the_grid():
     assert list(perceive(r, keep=3)[0]) == [3, 3, 3]
     assert list(perceive(r, keep=np.array([0, 2, 4]))[0]) == [1, 3, 3]  # 0: none; a dimmer face is not kept
     assert list(perceive(r, keep=1)[1]) == list(perceive(r)[1]) == [0.95, 0.95, 1.0]
+
+
+def _true_bearing(light, positions):
+    return np.arctan2(light.y - positions[:, 1], light.x - positions[:, 0])
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.floats(0.0, 2 * math.pi), st.floats(2.0, 15.0))
+def test_bearing_points_at_the_light_to_a_degree(angle, distance):
+    from module_node.sensing import bearing, grid_faces
+
+    light = Light(distance * math.cos(angle), distance * math.sin(angle))
+    pos = np.zeros((1, 2))
+    got = bearing(face_readings(light, *grid_faces(pos)))[0]
+    err = (got - _true_bearing(light, pos)[0] + math.pi) % (2 * math.pi) - math.pi
+    # the sensor's resolution, not the method, bounds the error of a far light
+    assert abs(err) < math.radians(1.0 if distance <= 8 else 4.0), (got, angle, distance)
+
+
+def test_a_far_sun_reads_its_own_direction_and_a_light_out_of_reach_none():
+    from module_node.sensing import BEARING_STEPS, SENSOR_RESOLUTION, bearing, grid_faces
+
+    pos = np.zeros((1, 2))
+    assert bearing(face_readings(parse_light("north"), *grid_faces(pos)))[0] == pytest.approx(math.pi / 2)
+    assert bearing(face_readings(parse_light("west"), *grid_faces(pos)))[0] == pytest.approx(math.pi)
+    # east − west is eight steps of the resolution about 18.5 modules out of a face, and
+    # about 16.5 on a diagonal
+    assert 2 * 2.5**2 / 18.5**3 == pytest.approx(BEARING_STEPS * SENSOR_RESOLUTION, rel=0.05)
+    for d, near, far in ((1.0, 17.5, 20.0), (math.sqrt(0.5), 15.5, 18.0)):
+        got = [bearing(face_readings(Light(x * d, x * math.sqrt(1 - d * d)), *grid_faces(pos)))[0] for x in (near, far)]
+        assert got[0] == pytest.approx(math.acos(d), abs=0.1) and math.isnan(got[1]), (d, got)
+    # right over the module: every face alike, nothing to tell
+    assert math.isnan(bearing(face_readings(Light(0.0, 0.0), *grid_faces(pos)))[0])
+
+
+def test_a_faulty_sensor_reads_the_bearing_it_claims():
+    from module_node.faults import fault_bearing
+
+    assert fault_bearing(0.3, None) == 0.3
+    assert fault_bearing(0.3, SensorFault(0, "noise", 0.1)) == 0.3
+    assert fault_bearing(0.3, SensorFault(0, "stuck", 1.0, 2)) == pytest.approx(math.pi)  # west
+    assert fault_bearing(0.3, SensorFault(0, "stuck", 1.0)) == 0.3
+    assert math.isnan(fault_bearing(0.3, SensorFault(0, "nan")))

@@ -177,6 +177,7 @@ class AdaptiveState(BatchState):
     who was last heard on each face and at which count; ``silent``: updates with nothing
     heard. ``pending_*``: rule 2.
     ``heading``: the direction to walk; ``run``: updates ``direction`` has lasted.
+    ``bearing``: the light's bearing as the held value's source read it (NaN: none told).
     """
 
     id: np.ndarray
@@ -212,6 +213,7 @@ class AdaptiveState(BatchState):
     pending_tie: np.ndarray
     heading: np.ndarray
     run: np.ndarray
+    bearing: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -220,7 +222,8 @@ class AdaptiveOffers:
 
     ``present`` is False for an empty face, a neighbour not heard from, or a lost message.
     Then the neighbour's held value (``direction`` … ``age``), its tombstone (``gone_src``,
-    ``gone_stamp``), its own ``sensed`` reading (NaN if none) and its update count ``seq``.
+    ``gone_stamp``), its own ``sensed`` reading (NaN if none), its update count ``seq``, and
+    the ``bearing`` that goes with its value.
     """
 
     present: np.ndarray
@@ -236,6 +239,7 @@ class AdaptiveOffers:
     gone_stamp: np.ndarray
     sensed: np.ndarray
     seq: np.ndarray
+    bearing: np.ndarray
 
     @staticmethod
     def empty(batch: int, slots: int = 4) -> "AdaptiveOffers":
@@ -246,7 +250,7 @@ class AdaptiveOffers:
             return np.full((batch, slots), fill)
 
         return AdaptiveOffers(np.zeros((batch, slots), bool), i(-1), i(), f(), f(), i(-1), i(), i(),
-                              i(), i(-1), i(-1), f(np.nan), i())
+                              i(), i(-1), i(-1), f(np.nan), i(), f(np.nan))
 
 
 def initial_adaptive_state(reading: Reading, ids, params: AdaptiveParams, rng: np.random.Generator,
@@ -275,7 +279,8 @@ def initial_adaptive_state(reading: Reading, ids, params: AdaptiveParams, rng: n
         heard_id=np.full((b, slots), -1, np.int64), heard_seq=np.full((b, slots), -1, np.int64), silent=z.copy(),
         pending_id=none.copy(),
         pending_seq=z.copy(), pending_src=none.copy(), pending_direction=z.copy(),
-        pending_confidence=np.zeros(b), pending_tie=np.zeros(b), heading=d0.copy(), run=np.ones(b, np.int64))
+        pending_confidence=np.zeros(b), pending_tie=np.zeros(b), heading=d0.copy(), run=np.ones(b, np.int64),
+        bearing=np.where(ok, reading.bearing, np.nan))
 
 
 def _stamp_of(src, keys_src, keys_stamp, valid):
@@ -404,6 +409,8 @@ def adaptive_update(state: AdaptiveState, reading: Reading, offers: AdaptiveOffe
     c_conf = np.concatenate([state.confidence[:, None], np.nan_to_num(rep_conf)[:, None], offers.confidence],
                             axis=1)
     c_tie = np.concatenate([state.tie[:, None], state.key[:, None], offers.tie], axis=1)
+    # The own reading's bearing is the latest: it is stamped anew every update.
+    c_bear = np.concatenate([state.bearing[:, None], reading.bearing[:, None], offers.bearing], axis=1)
 
     # Newest news of each source only: order its copies by (stamp ↓, q ↑, age ↑, slot ↑).
     n = c_ok.shape[1]
@@ -464,7 +471,7 @@ def adaptive_update(state: AdaptiveState, reading: Reading, offers: AdaptiveOffe
         pending_direction=np.where(fresh, s_dir, np.where(keep, state.pending_direction, 0)),
         pending_confidence=np.where(fresh, s_conf, np.where(keep, state.pending_confidence, 0.0)),
         pending_tie=np.where(fresh, s_tie, np.where(keep, state.pending_tie, 0.0)),
-        heading=heading, run=run,
+        heading=heading, run=run, bearing=chosen(c_bear, np.nan),
     )
 
 

@@ -17,6 +17,11 @@ _BY_NAME = {v: k for k, v in _NAMES.items()} | {"e": EAST, "w": WEST, "n": NORTH
 #: Unit outward normal of face k, indexed by k (row 0 is unused).
 FACE_VECTORS = np.array([[0.0, 0.0], [1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
 
+#: The angle of face k's normal, radians counter-clockwise from east, indexed by k (row 0:
+#: no direction, NaN).
+FACE_ANGLES = np.arctan2(FACE_VECTORS[:, 1], FACE_VECTORS[:, 0])
+FACE_ANGLES[NONE] = np.nan
+
 _OPPOSITE = np.array([NONE, WEST, EAST, SOUTH, NORTH])
 
 

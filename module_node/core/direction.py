@@ -53,16 +53,23 @@ class DirectionParams:
 
 @dataclass(frozen=True)
 class Reading:
-    """A module's own sensed (direction, confidence), shape (B,). A confidence that is not
+    """A module's own sensed (direction, confidence), shape (B,), and the light's ``bearing``
+    (radians from east, NaN: none told; all NaN if not given). A confidence that is not
     finite or not in [0, 1], or a direction outside 1-4, is no reading at all."""
 
     direction: np.ndarray
     confidence: np.ndarray
+    bearing: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.bearing is None:
+            object.__setattr__(self, "bearing", np.full(np.shape(self.confidence), np.nan))
 
     @staticmethod
-    def of(direction, confidence) -> "Reading":
-        return Reading(np.atleast_1d(np.asarray(direction, dtype=np.int64)),
-                       np.atleast_1d(np.asarray(confidence, dtype=float)))
+    def of(direction, confidence, bearing=None) -> "Reading":
+        direction = np.atleast_1d(np.asarray(direction, dtype=np.int64))
+        return Reading(direction, np.atleast_1d(np.asarray(confidence, dtype=float)),
+                       None if bearing is None else np.broadcast_to(np.asarray(bearing, float), direction.shape).copy())
 
     def valid(self) -> np.ndarray:
         c = self.confidence
@@ -116,6 +123,7 @@ class DirectionState(BatchState):
     pending_direction: np.ndarray
     pending_confidence: np.ndarray
     pending_tie: np.ndarray
+    bearing: np.ndarray  # the light's bearing where the held value was sensed (NaN: none told)
 
 
 @dataclass(frozen=True)
@@ -123,7 +131,7 @@ class NeighbourOffers:
     """What a module holds of each neighbour's latest state message, shape (B, K).
 
     ``present`` is False for an empty face or a neighbour not heard from (yet). ``sensed``
-    is the neighbour's own reading (NaN if it has none).
+    is the neighbour's own reading (NaN if it has none); ``bearing`` goes with the value.
     """
 
     present: np.ndarray
@@ -133,13 +141,15 @@ class NeighbourOffers:
     tie: np.ndarray
     sensed: np.ndarray
     seq: np.ndarray
+    bearing: np.ndarray
 
     @staticmethod
     def empty(batch: int, slots: int = 4) -> "NeighbourOffers":
         z = np.zeros((batch, slots))
         return NeighbourOffers(np.zeros((batch, slots), bool), np.full((batch, slots), -1),
                                np.zeros((batch, slots), np.int64), z, z.copy(),
-                               np.full((batch, slots), np.nan), np.zeros((batch, slots), np.int64))
+                               np.full((batch, slots), np.nan), np.zeros((batch, slots), np.int64),
+                               np.full((batch, slots), np.nan))
 
 
 def initial_direction_state(reading: Reading) -> DirectionState:
@@ -157,6 +167,7 @@ def initial_direction_state(reading: Reading) -> DirectionState:
         pending_direction=np.zeros(b, np.int64),
         pending_confidence=np.zeros(b),
         pending_tie=np.zeros(b),
+        bearing=np.where(ok, reading.bearing, np.nan),
     )
 
 
@@ -239,6 +250,7 @@ def direction_update(state: DirectionState, reading: Reading, offers: NeighbourO
     cdir = np.concatenate([state.direction[:, None], reading.direction[:, None], offers.direction], axis=1)
     cconf = np.concatenate([state.confidence[:, None], np.nan_to_num(r_conf)[:, None], offers.confidence], axis=1)
     ctie = np.concatenate([state.tie[:, None], np.zeros((b, 1)), offers.tie], axis=1)
+    cbear = np.concatenate([state.bearing[:, None], reading.bearing[:, None], offers.bearing], axis=1)
     cconf = np.where(ok, cconf, -np.inf)
 
     top = best_candidates(ok, cconf, ctie)
@@ -250,13 +262,15 @@ def direction_update(state: DirectionState, reading: Reading, offers: NeighbourO
     ctie[:, :2] = np.where(mine, ctie[:, :2] + noise[:, None], ctie[:, :2])
     tied = np.flatnonzero(differ)  # only a perturbed tie can change the best
     top[tied] = best_candidates(ok[tied], cconf[tied], ctie[tied])
-    # The best candidates share confidence and tie; where they share the direction too and
-    # would leave the value equally the module's own reading or not, which one is taken
-    # changes nothing, so the first is taken and nothing is drawn.
+    # The best candidates share confidence and tie; where they share the direction and the
+    # bearing too and would leave the value equally the module's own reading or not, which
+    # one is taken changes nothing, so the first is taken and nothing is drawn.
     own = np.concatenate([state.from_sensor[:, None], np.ones((b, 1), bool), np.zeros((b, k), bool)], axis=1)
     first = np.argmax(top, axis=1)[:, None]
+    b0 = np.take_along_axis(cbear, first, 1)
     alike = ~(top & ((cdir != np.take_along_axis(cdir, first, 1))
-                     | (own != np.take_along_axis(own, first, 1)))).any(axis=1)
+                     | (own != np.take_along_axis(own, first, 1))
+                     | ((cbear != b0) & ~(np.isnan(cbear) & np.isnan(b0))))).any(axis=1)
     c = pick(rng, top & ~(alike[:, None] & (np.arange(k + 2)[None, :] != first)))
     any_ok = ok.any(axis=1)
 
@@ -272,6 +286,7 @@ def direction_update(state: DirectionState, reading: Reading, offers: NeighbourO
         pending_direction=np.where(gated & renew, s_dir, np.where(gated, state.pending_direction, 0)),
         pending_confidence=np.where(gated & renew, s_conf, np.where(gated, state.pending_confidence, 0.0)),
         pending_tie=np.where(gated & renew, s_tie, np.where(gated, state.pending_tie, 0.0)),
+        bearing=np.where(any_ok, cbear[rows, c], np.nan),
     )
 
 

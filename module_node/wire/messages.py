@@ -184,7 +184,9 @@ class StateMsg(Message):
     (−1: none, as Alg. 1 keeps none), ``hop``, ``beat``, ``far``, ``dhat``; see
     :func:`module_node.core.phase.estimate_update`. A robot that rests where the light is
     under it carries ``under``, the hops to the nearest module the light is under (−1: none
-    known; see :data:`module_node.protocol.ARRIVALS`)."""
+    known; see :data:`module_node.protocol.ARRIVALS`). ``bearing`` goes with the value held:
+    the light's bearing, radians from east, where the value was sensed (None: none told; see
+    :func:`module_node.sensing.bearing`)."""
 
     TYPE: ClassVar[str] = "state"
     module: int
@@ -208,6 +210,7 @@ class StateMsg(Message):
     far: int = 0
     dhat: int = 0
     under: int = -1
+    bearing: float | None = None
 
     @classmethod
     def _fill(cls, d):
@@ -226,7 +229,8 @@ class StateMsg(Message):
         ("gone_src", dict(lo=-1, hi=_ID["hi"], integer=True)),
         ("gone_stamp", dict(lo=-1, hi=_SEQ["hi"], integer=True)), ("step", _PHASE),
         ("lead", dict(lo=-1, hi=_ID["hi"], integer=True)), ("hop", _HOPS), ("beat", _SEQ),
-        ("far", _HOPS), ("dhat", _HOPS), ("under", dict(lo=-1, hi=_HOPS["hi"], integer=True)))
+        ("far", _HOPS), ("dhat", _HOPS), ("under", dict(lo=-1, hi=_HOPS["hi"], integer=True)),
+        ("bearing", dict(lo=-math.pi, hi=math.pi, optional=True)))
 
     @classmethod
     def _check(cls, d):

@@ -31,7 +31,7 @@ from module_node.rounds import (
     PHASE_FIELDS, PHASE_SCHEMES, arrival_lags, async_ready, faulty_reading, initial_phase,
     initial_state, next_interval, restart_seed, round_update,
 )
-from module_node.sensing import sense_grid
+from module_node.sensing import bearing, face_readings, grid_faces, perceive
 from module_node.shapes import Shape
 from orchestrator.summary import FaultRecord, Snapshot, Summary, finite_or_none, module_records
 
@@ -251,11 +251,12 @@ class Rounds:
     def _perceive(self, rows: np.ndarray, rounds: np.ndarray) -> Reading:
         d = self.reading.direction[rows]
         c = self.reading.confidence[rows].astype(float)
+        b = self.reading.bearing[rows]
         for k in np.flatnonzero(self._faulty[rows]):
             g = rows[k]
-            d[k], c[k] = faulty_reading(int(d[k]), float(c[k]), self.faults[int(g)], int(self.seed[g]),
-                                        int(self.ids[g]), int(rounds[k]))
-        out = Reading(d, c)
+            d[k], c[k], b[k] = faulty_reading(int(d[k]), float(c[k]), self.faults[int(g)], int(self.seed[g]),
+                                              int(self.ids[g]), int(rounds[k]), float(b[k]))
+        out = Reading(d, c, b)
         self.sensed[rows] = np.where(out.valid(), out.confidence, np.nan)
         return out
 
@@ -601,8 +602,9 @@ def run_phase(fleet: Fleet, phase0: np.ndarray, direction: np.ndarray, alpha: np
 
 def true_readings(config) -> Reading:
     """Every module's reading of ``config.light`` before any sensor fault."""
-    d, c = sense_grid(config.light, config.shape.positions)
-    return Reading.of(d, c.astype(float))
+    raw = face_readings(config.light, *grid_faces(config.shape.positions))
+    d, c = perceive(raw)
+    return Reading.of(d, c.astype(float), bearing(raw))
 
 
 def run_batch(config) -> Summary:
