@@ -43,8 +43,8 @@ from module_node.core.rules import DIRECTION_RULES, RULES
 from module_node.core.gait import CYCLE_SECONDS, MAX_EXTENSION
 from module_node.faults import FaultSpecError, SensorFault, parse_fault
 from module_node.rounds import (
-    PHASE_SCHEMES, SEED_LIMIT, arrival_lags, faulty_reading, initial_phase, initial_state,
-    next_interval, round_update,
+    GAITS, PHASE_SCHEMES, SEED_LIMIT, arrival_lags, faulty_reading, field_count, initial_phase, initial_state,
+    next_interval, phase_fields, round_update,
 )
 from module_node.core.direction import GRID_EPS
 from module_node.core.phase import HOP_LIMIT
@@ -132,6 +132,7 @@ class ProtocolConfig:
     phase_rule: str = _one_of("paper", PHASE_RULES)  # Alg. 1, or the accelerated rule (module_node.core.phase)
     params: DirectionParams = field(default_factory=DirectionParams)  # AdaptiveParams for "adaptive"
     phases: str = _one_of("coordinated", PHASE_SCHEMES)
+    gait: str = _one_of("paper", GAITS)  # one phase (Eqs. 4–5), or two fields toward any heading
     initial_phase: float | None = None
     faults: tuple[SensorFault, ...] = ()
     sensor_step: float = STEP
@@ -286,6 +287,7 @@ class ModuleProtocol:
         self.state = None  # DirectionState, batch of one; None until started
         self.phase = 0.0
         self.phase_prev = 0.0  # the phase before the last update (momentum of the accelerated rule)
+        self.phase_y = self.phase_y_prev = 0.0  # the heading gait's second field, φy (φx is ``phase``)
         self.estimate: DiameterEstimate | None = None  # the accelerated rule's diameter estimate
         self._updated_at: float | None = None  # when the phase was last set
         self._interval: float | None = None  # mean time between own updates (async lags)
@@ -486,8 +488,9 @@ class ModuleProtocol:
     def _start(self, now: float) -> None:
         cfg = self.cfg
         self.state = initial_state(self.rule, self._perceive(0), [self.me], cfg.params, cfg.seed)
-        self.phase = float(initial_phase(cfg.seed, [self.me], cfg.phases, cfg.initial_phase)[0])
-        self.phase_prev = self.phase  # no momentum at the start
+        phi = initial_phase(cfg.seed, [self.me], cfg.phases, cfg.initial_phase, field_count(cfg.gait))
+        self.phase, self.phase_y = (float(phi[0]), 0.0) if phi.ndim == 1 else map(float, phi[0])
+        self.phase_prev, self.phase_y_prev = self.phase, self.phase_y  # no momentum at the start
         if self.cfg.phase_rule == "accelerated":
             self.estimate = DiameterEstimate.fresh([self.me])
         self._updated_at = now
@@ -501,8 +504,8 @@ class ModuleProtocol:
         field of the rule's offers is the message field of that name; and each neighbour's
         phase (with, for the accelerated rule, its step and estimate fields), (1, 4) each."""
         o = self.rule.offers.empty(1)
-        carried = ("phase",) if self.estimate is None else ("phase", "step") + ESTIMATE_FIELDS
-        nb = {f: np.full((1, 4), -1 if f == "lead" else 0, dtype=float if f in ("phase", "step") else np.int64)
+        carried = phase_fields(self.cfg.phase_rule, self.cfg.gait)
+        nb = {f: np.full((1, 4), -1 if f == "lead" else 0, dtype=np.int64 if f in ESTIMATE_FIELDS else float)
               for f in carried}
         for slot, nid in enumerate(self.faces):
             m = msgs.get(nid)
@@ -531,11 +534,16 @@ class ModuleProtocol:
         if self.estimate is not None and cfg.phases == "coordinated":
             lags = self._arrival_lags(msgs) if lags is None else lags
             lag = np.array([[lags.get(nid, 0.0) for nid in self.faces]])
+        two = cfg.gait != "paper"
+        phi = np.array([[self.phase, self.phase_y]] if two else [self.phase])
+        was = np.array([[self.phase_prev, self.phase_y_prev]] if two else [self.phase_prev])
         self.state, phase, prev, self.estimate = round_update(
             self.rule, cfg.params, cfg.phase_rule, cfg.alpha, cfg.phases == "coordinated", self.state,
-            self._perceive(r), offers, nb, np.array([self.phase]), np.array([self.phase_prev]),
-            self.estimate, [self.me], [r], cfg.seed, lag)
-        self.phase, self.phase_prev = float(phase[0]), float(prev[0])
+            self._perceive(r), offers, nb, phi, was, self.estimate, [self.me], [r], cfg.seed, lag)
+        if two:
+            (self.phase, self.phase_y), (self.phase_prev, self.phase_y_prev) = map(float, phase[0]), map(float, prev[0])
+        else:
+            self.phase, self.phase_prev = float(phase[0]), float(prev[0])
         if self.cfg.arrival == "under":
             self.covers = covers(self.raw, self.cfg.sensor_step, held=self.covers and self.resting)
             self.under = under_hops(self.covers, [m.under for m in msgs.values()], self.cfg.under_hop_cap)
@@ -560,7 +568,7 @@ class ModuleProtocol:
         newest = max((nb.latest.seq for nb in present if nb.latest is not None), default=r)
         if newest > r + 1:  # we fell behind (restarted, or were hung): take the round
             self.seq = newest
-            self.phase_prev = self.phase  # no momentum across the rounds it skipped
+            self.phase_prev, self.phase_y_prev = self.phase, self.phase_y  # no momentum across the rounds it skipped
             self._publish(now)
             return True
         msgs, waiting = {}, []
@@ -654,11 +662,11 @@ class ModuleProtocol:
         source = {f: int(getattr(s, f)[0]) for f in SOURCE_FIELDS if hasattr(s, f)}
         if self.estimate is not None:
             source.update({f: int(getattr(self.estimate, f)[0]) for f in ESTIMATE_FIELDS},
-                          step=float(self.phase - self.phase_prev))
+                          step=float(self.phase - self.phase_prev), step_y=float(self.phase_y - self.phase_y_prev))
         held_bearing = float(s.bearing[0])
         msg = StateMsg(self.me, int(self.seq), int(s.direction[0]), float(s.confidence[0]),
                        float(s.tie[0]), float(self.reading.confidence[0]) if ok else None,
-                       float(self.phase), heading=self.walking, under=self.under,
+                       float(self.phase), heading=self.walking, under=self.under, phase_y=float(self.phase_y),
                        bearing=None if math.isnan(held_bearing) else held_bearing, **source)
         self.latest_state = msg.to_wire()
         keep = self._recent[-2:-1] if self._recent and self._recent[-1][0] == msg.seq else self._recent[-1:]

@@ -21,7 +21,8 @@ import math
 
 import numpy as np
 
-from module_node.core import ESTIMATE_FIELDS, DiameterEstimate, Reading, desired_offsets, phase_step
+from module_node.core import ESTIMATE_FIELDS, DiameterEstimate, Reading, desired_offsets, estimate_update, field_step
+from module_node.core.compass import EAST, NORTH
 from module_node.core.draws import STREAM_PHASE, STREAM_ROUND, STREAM_SENSOR, STREAM_START, Draws
 from module_node.core.rules import DirectionRule
 from module_node.faults import apply_sensor_fault, fault_bearing
@@ -29,8 +30,35 @@ from module_node.faults import apply_sensor_fault, fault_bearing
 #: How a module picks its phase: Alg. 1 from a random start; all φ = 0 and never updated;
 #: a fixed random φ, never updated (the paper's comparisons, Fig. 7A/8A).
 PHASE_SCHEMES = ("coordinated", "synchronized", "random")
-#: The phase fields a state message carries beside the direction rule's, by phase rule.
+#: How a module walks: ``paper`` — one phase, whose offsets follow the direction walked
+#: (Eqs. 4–5), so a turn starts the phases over; ``heading`` — two phase fields with fixed
+#: offsets, φx driving the north and south links (the east/west gait: π across east/west
+#: neighbours, 0 across north/south ones) and φy the east and west links (the north/south
+#: gait, the other way round), both coordinated every round, so the robot walks toward any
+#: heading and turns at no cost (:func:`module_node.core.gait.heading_setpoints`).
+GAITS = ("paper", "heading")
+#: The heading gait's fields: the travel whose offsets each wants, and the state message
+#: fields of its phase and its last step (the accelerated rule's).
+FIELD_DIRECTIONS = (EAST, NORTH)
+PHASE_KEYS = ("phase", "phase_y")
+STEP_KEYS = ("step", "step_y")
+#: The phase fields a state message carries beside the direction rule's, by phase rule
+#: (the paper's gait: one field; see :func:`phase_fields`).
 PHASE_FIELDS = {"paper": ("phase",), "accelerated": ("phase", "step") + ESTIMATE_FIELDS}
+
+
+def phase_fields(phase_rule: str, gait: str = "paper") -> tuple[str, ...]:
+    """The phase fields a state message carries under ``phase_rule`` and ``gait``."""
+    if gait not in GAITS:
+        raise ValueError(f"gait must be one of {GAITS}, got {gait!r}")
+    n = 1 if gait == "paper" else len(FIELD_DIRECTIONS)
+    out = PHASE_KEYS[:n] + (STEP_KEYS[:n] if phase_rule == "accelerated" else ())
+    return out + (ESTIMATE_FIELDS if phase_rule == "accelerated" else ())
+
+
+def field_count(gait: str) -> int:
+    """How many phase fields a module of ``gait`` keeps."""
+    return 1 if gait == "paper" else len(FIELD_DIRECTIONS)
 #: Seeds are whole numbers 0 ≤ seed < SEED_LIMIT: a signed 64-bit int, which msgpack's and
 #: JSON's readers, numpy and typer all hold (2^64 would not fit a signed int64).
 SEED_LIMIT = 2**63
@@ -50,15 +78,17 @@ def restart_seed(seed, restarts):
     return int(out) if out.ndim == 0 else out
 
 
-def initial_phase(seed: int, ids, scheme: str, given: float | None = None) -> np.ndarray:
-    """Each module's phase before any round (B,): ``given``, 0 (synchronized), or a
-    uniform draw in [0, 2π) of its own."""
+def initial_phase(seed: int, ids, scheme: str, given: float | None = None, fields: int = 1) -> np.ndarray:
+    """Each module's phase before any round, (B,) for one field and (B, fields) for more:
+    ``given``, 0 (synchronized), or a uniform draw in [0, 2π) of its own (a second field's
+    draw beside the first's, which stays what it is with one field)."""
     ids = np.atleast_1d(np.asarray(ids, np.int64))
+    shape = ids.shape if fields == 1 else (ids.shape[0], fields)
     if given is not None:
-        return np.full(ids.shape, float(given))
+        return np.full(shape, float(given))
     if scheme == "synchronized":
-        return np.zeros(ids.shape)
-    return Draws(seed, STREAM_PHASE, ids, 0).uniform(0.0, 2.0 * math.pi, size=ids.shape[0])
+        return np.zeros(shape)
+    return Draws(seed, STREAM_PHASE, ids, 0).uniform(0.0, 2.0 * math.pi, size=shape)
 
 
 def initial_state(rule: DirectionRule, reading: Reading, ids, params, seed: int):
@@ -84,8 +114,9 @@ def round_update(rule: DirectionRule, params, phase_rule: str, alpha, coordinate
 
     ``offers``: the direction rule's offers of each face's neighbour (its dataclass, (B, 4)
     fields, ``present`` marking the faces heard); ``held``: the phase fields of
-    :data:`PHASE_FIELDS` as (B, 4) arrays; ``coordinated`` (B,) bool or a bool: whether
-    the phase is updated at all (the scheme). ``lag`` (B, 4), the accelerated rule's.
+    :func:`phase_fields` as (B, 4) arrays; ``phase``, ``phase_prev``: (B,) under the paper's
+    gait, (B, 2) — φx, φy — under the heading gait; ``coordinated`` (B,) bool or a bool:
+    whether the phase is updated at all (the scheme). ``lag`` (B, 4), the accelerated rule's.
     ``still``: the caller knows the direction update leaves every value a neighbour reads
     as it is (the paper's rule where every module of the robot reads one direction at one
     confidence: all hold it, no tie, no outlier), so only its update count moves (``state``
@@ -102,18 +133,27 @@ def round_update(rule: DirectionRule, params, phase_rule: str, alpha, coordinate
         old, state = state, rule.update(state, reading, offers, params, draws)
         if settled is not None:
             settled.append(None if rule.settled is None else rule.settled(old, state, draws.drawn))
-    coordinated = np.broadcast_to(np.asarray(coordinated, bool), np.shape(phase))
+    coordinated = np.broadcast_to(np.asarray(coordinated, bool), np.shape(phase)[:1])
     if not coordinated.any():
         return state, phase, phase_prev, estimate
-    new, est = phase_step(
-        phase_rule, phase, held["phase"], desired_offsets(getattr(state, rule.walks) if walking is None else walking),
-        offers.present, alpha,
-        phi_prev=phase_prev, estimate=estimate, ids=np.atleast_1d(ids),
-        neighbour_estimate=[held.get(f) for f in ESTIMATE_FIELDS], neighbour_step=held.get("step"), lag=lag)
+    if np.ndim(phase) == 1:  # the paper's gait: offsets of the direction walked
+        offsets = [desired_offsets(getattr(state, rule.walks) if walking is None else walking)]
+        phi, prev = np.asarray(phase, float)[:, None], np.asarray(phase_prev, float)[:, None]
+    else:  # the heading gait: each field's own, whichever way the robot walks
+        offsets = [desired_offsets(np.full(np.shape(phase)[0], d)) for d in FIELD_DIRECTIONS]
+        phi, prev = np.asarray(phase, float), np.asarray(phase_prev, float)
+    est = estimate
+    if phase_rule == "accelerated":  # one estimate a round, whatever the fields
+        est = estimate_update(estimate, np.atleast_1d(ids), offers.present, *[held.get(f) for f in ESTIMATE_FIELDS])
+    new = np.stack([field_step(phase_rule, phi[:, f], held[PHASE_KEYS[f]], offsets[f], offers.present, alpha,
+                               phi_prev=prev[:, f], diameter=None if est is None else est.diameter,
+                               neighbour_step=held.get(STEP_KEYS[f]), lag=lag)
+                    for f in range(phi.shape[1])], axis=1).reshape(np.shape(phase))
     if coordinated.all():
         return state, new, np.array(phase, float), est
-    new = np.where(coordinated, new, phase)
-    prev = np.where(coordinated, phase, phase_prev)
+    wide = coordinated.reshape((-1,) + (1,) * (np.ndim(phase) - 1))
+    new = np.where(wide, new, phase)
+    prev = np.where(wide, phase, phase_prev)
     if est is not None and estimate is not None:
         est = _where(coordinated, est, estimate)
     return state, new, prev, est
@@ -148,5 +188,7 @@ def arrival_lags(updated_at, arrived_at, interval):
     return np.where(np.isfinite(lag) & (interval > 0), lag, 0.0)
 
 
-__all__ = ["SEED_LIMIT", "RESTART_SEED_STEP", "restart_seed", "PHASE_SCHEMES", "PHASE_FIELDS", "INTERVAL_SMOOTHING", "initial_phase", "initial_state",
+__all__ = ["SEED_LIMIT", "RESTART_SEED_STEP", "restart_seed", "PHASE_SCHEMES", "PHASE_FIELDS", "GAITS",
+           "FIELD_DIRECTIONS", "PHASE_KEYS", "STEP_KEYS", "phase_fields", "field_count",
+           "INTERVAL_SMOOTHING", "initial_phase", "initial_state",
            "faulty_reading", "round_update", "async_ready", "next_interval", "arrival_lags"]

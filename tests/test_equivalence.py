@@ -134,23 +134,23 @@ class BusRobot:
 
     def column(self, f: str) -> np.ndarray:
         ps = self.bus.protocols
-        if f == "phase":
-            return np.array([ps[i].phase for i in range(self.shape.n)])
+        if f in ("phase", "phase_y"):
+            return np.array([getattr(ps[i], f) for i in range(self.shape.n)])
         return np.array([getattr(ps[i].state, f)[0] for i in range(self.shape.n)])
 
 
 def batch_of(shape, light, mode, seed, loss=0.0, faults=(), direction="paper", phase_rule="paper",
-             alpha=0.2, params=None):
+             alpha=0.2, params=None, gait="paper"):
     rule = RULES[direction]
     raw = face_readings(light, *grid_faces(shape.positions))
     d, c = perceive(raw)
     parsed = [parse_fault(f) for f in faults]
     return Rounds(Fleet.of([shape]), Reading.of(d, c, bearing(raw)), mode, rule=rule, params=params,
                   phase_rule=phase_rule, alpha=alpha, seeds=seed, loss=loss,
-                  faults={f.module: f for f in parsed}, schedule=np.random.default_rng([seed, 99]))
+                  faults={f.module: f for f in parsed}, schedule=np.random.default_rng([seed, 99]), gait=gait)
 
 
-FIELDS = ("direction", "confidence", "tie", "bearing", "phase")
+FIELDS = ("direction", "confidence", "tie", "bearing", "phase", "phase_y")
 SCENARIOS = {
     # name: (mode, loss, faults, kill/restart at (iteration, module))
     "sync": ("sync", 0.0, (), None),
@@ -164,21 +164,30 @@ SCENARIOS = {
 }
 #: Every scenario with the adaptive rule and the accelerated one (the most a message
 #: carries); sync and async with each other pair of rules too.
-CELLS = ([(s, "adaptive", "accelerated") for s in SCENARIOS]
-         + [(s, d, p) for s in ("sync", "async") for d, p in
-            (("paper", "paper"), ("paper", "accelerated"), ("adaptive", "paper"))])
+CELLS = ([(s, "adaptive", "accelerated", "paper") for s in SCENARIOS]
+         + [(s, d, p, "paper") for s in ("sync", "async") for d, p in
+            (("paper", "paper"), ("paper", "accelerated"), ("adaptive", "paper"))]
+         # the heading gait: two phase fields, each with both phase rules, and through loss
+         # and a restart with the accelerated one
+         + [(s, "adaptive", p, "heading") for s in ("sync", "async") for p in ("paper", "accelerated")]
+         + [(s, "adaptive", "accelerated", "heading") for s in ("async-loss30", "sync-kill-restart")])
 
 
-@pytest.mark.parametrize("scenario,direction,phase_rule", CELLS, ids=["-".join(c) for c in CELLS])
-def test_batch_engine_is_the_protocols_rounds(scenario, direction, phase_rule):
+def _batch_column(batch, f):
+    return {"phase": batch.phi, "phase_y": batch.phi_y}.get(f, None) if f.startswith("phase") else getattr(batch.state, f)
+
+
+@pytest.mark.parametrize("scenario,direction,phase_rule,gait", CELLS, ids=["-".join(c) for c in CELLS])
+def test_batch_engine_is_the_protocols_rounds(scenario, direction, phase_rule, gait):
     mode, loss, faults, event = SCENARIOS[scenario]
     shape, light, seed = resolve_shape("fig4"), parse_light("5.8,-2"), 11
-    batch = batch_of(shape, light, mode, seed, loss, faults, direction, phase_rule)
+    batch = batch_of(shape, light, mode, seed, loss, faults, direction, phase_rule, gait=gait)
     bus = BusRobot(shape, light, mode, seed, loss, faults, alpha=0.2, direction=direction,
-                   phase_rule=phase_rule)
+                   phase_rule=phase_rule, gait=gait)
     for f in FIELDS:
-        np.testing.assert_allclose(bus.column(f), batch.state.confidence if f == "confidence" else
-                                   batch.phi if f == "phase" else getattr(batch.state, f), atol=1e-9)
+        np.testing.assert_allclose(bus.column(f), _batch_column(batch, f), atol=1e-9)
+    if gait == "paper":
+        assert not bus.column("phase_y").any()
     for it in range(1, 21):
         if event and it == event[0]:
             batch.kill(event[2]), bus.kill(event[2])
@@ -195,8 +204,7 @@ def test_batch_engine_is_the_protocols_rounds(scenario, direction, phase_rule):
         alive = batch.alive
         assert [p.seq for i, p in bus.bus.protocols.items() if alive[i]] == batch.seq[alive].tolist(), it
         for f in FIELDS:
-            mine = batch.phi if f == "phase" else getattr(batch.state, f)
-            np.testing.assert_allclose(bus.column(f)[alive], mine[alive], rtol=0, atol=1e-9,
+            np.testing.assert_allclose(bus.column(f)[alive], _batch_column(batch, f)[alive], rtol=0, atol=1e-9,
                                        err_msg=f"{scenario}: {f} after iteration {it}")
 
 

@@ -15,7 +15,7 @@ from module_node.core.direction import (
 from module_node.core.phase import (
     AlphaError, check_alpha, default_alpha, desired_offsets, module_errors, phase_update,
     phase_error, t_min, PHASE_RULES, ESTIMATE_FIELDS, DiameterEstimate, accelerated_update,
-    estimate_update, phase_step,
+    estimate_update, field_step, phase_step,
 )
 
 __all__ = [
@@ -26,5 +26,5 @@ __all__ = [
     "direction_update", "own_outlier",
     "AlphaError", "check_alpha", "default_alpha", "desired_offsets", "module_errors", "phase_update",
     "phase_error", "t_min", "PHASE_RULES", "ESTIMATE_FIELDS", "DiameterEstimate",
-    "accelerated_update", "estimate_update", "phase_step",
+    "accelerated_update", "estimate_update", "field_step", "phase_step",
 ]

@@ -348,6 +348,18 @@ def phase_step(rule: str, phi, neighbour_phi, offsets, present, alpha, *, phi_pr
     if rule != "accelerated":
         raise ValueError(f"phase rule must be one of {PHASE_RULES}, got {rule!r}")
     estimate = estimate_update(estimate, ids, present, *neighbour_estimate)
-    new = accelerated_update(phi, neighbour_phi, offsets, present, alpha, phi_prev,
-                             estimate.diameter, neighbour_step=neighbour_step, lag=lag)
-    return new, estimate
+    return field_step(rule, phi, neighbour_phi, offsets, present, alpha, phi_prev=phi_prev,
+                      diameter=estimate.diameter, neighbour_step=neighbour_step, lag=lag), estimate
+
+
+def field_step(rule: str, phi, neighbour_phi, offsets, present, alpha, *, phi_prev=None, diameter=None,
+               neighbour_step=None, lag=None) -> np.ndarray:
+    """One update of one phase field under ``rule``, the estimate already updated (its
+    ``diameter``): a module with two fields updates its estimate once a round and then
+    each field (:func:`module_node.rounds.round_update`)."""
+    if rule == "paper":
+        return phase_update(phi, neighbour_phi, offsets, present, alpha)
+    if rule != "accelerated":
+        raise ValueError(f"phase rule must be one of {PHASE_RULES}, got {rule!r}")
+    return accelerated_update(phi, neighbour_phi, offsets, present, alpha, phi_prev, diameter,
+                              neighbour_step=neighbour_step, lag=lag)

@@ -186,7 +186,8 @@ class StateMsg(Message):
     under it carries ``under``, the hops to the nearest module the light is under (−1: none
     known; see :data:`module_node.protocol.ARRIVALS`). ``bearing`` goes with the value held:
     the light's bearing, radians from east, where the value was sensed (None: none told; see
-    :func:`module_node.sensing.bearing`)."""
+    :func:`module_node.sensing.bearing`). Under the heading gait ``phase`` is φx and
+    ``phase_y`` φy, with ``step_y`` its last step (see :data:`module_node.rounds.GAITS`)."""
 
     TYPE: ClassVar[str] = "state"
     module: int
@@ -211,6 +212,8 @@ class StateMsg(Message):
     dhat: int = 0
     under: int = -1
     bearing: float | None = None
+    phase_y: float = 0.0
+    step_y: float = 0.0
 
     @classmethod
     def _fill(cls, d):
@@ -230,7 +233,7 @@ class StateMsg(Message):
         ("gone_stamp", dict(lo=-1, hi=_SEQ["hi"], integer=True)), ("step", _PHASE),
         ("lead", dict(lo=-1, hi=_ID["hi"], integer=True)), ("hop", _HOPS), ("beat", _SEQ),
         ("far", _HOPS), ("dhat", _HOPS), ("under", dict(lo=-1, hi=_HOPS["hi"], integer=True)),
-        ("bearing", dict(lo=-math.pi, hi=math.pi, optional=True)))
+        ("bearing", dict(lo=-math.pi, hi=math.pi, optional=True)), ("phase_y", _PHASE), ("step_y", _PHASE))
 
     @classmethod
     def _check(cls, d):

@@ -28,7 +28,8 @@ from module_node.protocol import MODES, STREAM_SCHEDULE
 from module_node.core.phase import TARGET_RATIO
 from module_node.core.rules import RULES, DirectionRule
 from module_node.rounds import (
-    PHASE_FIELDS, PHASE_SCHEMES, arrival_lags, async_ready, faulty_reading, initial_phase,
+    FIELD_DIRECTIONS, GAITS, PHASE_KEYS, PHASE_SCHEMES, arrival_lags, async_ready, faulty_reading, field_count,
+    initial_phase, phase_fields,
     initial_state, next_interval, restart_seed, round_update,
 )
 from module_node.sensing import bearing, face_readings, grid_faces, perceive
@@ -159,7 +160,7 @@ class Rounds:
                  params: DirectionParams | None = None, phase_rule: str = "paper", alpha=None,
                  phases: str = "coordinated", phase0=None, seeds=0, loss: float = 0.0, faults=None,
                  schedule: np.random.Generator | None = None, still: bool | None = None,
-                 skip: bool | None = None):
+                 skip: bool | None = None, gait: str = "paper"):
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
         if phase_rule not in PHASE_RULES:
@@ -171,7 +172,10 @@ class Rounds:
         if loss and mode == "sync":
             raise ValueError("message loss applies to async rounds: a sync module waits at its barrier "
                              "until a lost message is sent again")
+        if gait not in GAITS:
+            raise ValueError(f"gait must be one of {GAITS}, got {gait!r}")
         self.fleet, self.mode, self.rule, self.phase_rule, self.loss = fleet, mode, rule, phase_rule, loss
+        self.gait = gait
         self.params = rule.params(params if params is not None else DirectionParams())
         m = fleet.modules
         self.nb = fleet.neighbours
@@ -208,9 +212,11 @@ class Rounds:
         self.dirty = np.ones(m, bool)  # an input changed since the module's last computed update
         self.fixed = np.zeros(m, bool)  # its last computed update was a fixed point
         self.state = initial_state(rule, self.start_reading, self.ids, self.params, self.seed)
-        self.phi = (np.array(phase0, dtype=float) if phase0 is not None
-                    else initial_phase(self.seed, self.ids, phases))
-        self.prev = self.phi.copy()  # no momentum at the start
+        phi = (np.array(phase0, dtype=float) if phase0 is not None
+               else initial_phase(self.seed, self.ids, phases, fields=field_count(gait)))
+        # φ (the heading gait's φx) and the heading gait's φy, each (M,)
+        self.phi, self.phi_y = (phi, np.zeros(m)) if phi.ndim == 1 else (phi[:, 0].copy(), phi[:, 1].copy())
+        self.prev, self.prev_y = self.phi.copy(), self.phi_y.copy()  # no momentum at the start
         self.estimate = DiameterEstimate.fresh(self.ids) if phase_rule == "accelerated" else None
         self.seq = np.zeros(m, np.int64)
         self.updated_at = np.zeros(m)
@@ -221,10 +227,11 @@ class Rounds:
         self.lie = None  # fn(run) -> {field: value}: what the frozen modules publish instead
         empty = rule.offers.empty(1)
         self._empty = {f: getattr(empty, f)[0, 0] for f in rule.carried}
-        self._empty.update({f: -1 if f == "lead" else 0 for f in ESTIMATE_FIELDS}, phase=0.0, step=0.0)
+        self._empty.update({f: -1 if f == "lead" else 0 for f in ESTIMATE_FIELDS}, phase=0.0, step=0.0,
+                           phase_y=0.0, step_y=0.0)
         # In a still field nobody reads the direction fields: only the phase travels.
         carried = ("seq",) if self.still else rule.carried
-        fields = carried + (PHASE_FIELDS[phase_rule] if self.coordinated else ())
+        fields = carried + (phase_fields(phase_rule, gait) if self.coordinated else ())
         # What a module holds of its neighbours, packed by kind so that a round's gather and
         # a message's scatter are one indexing each: (M, 4, fields) of int64 and of float64.
         self.int_fields = tuple(f for f in dict.fromkeys(fields) if np.asarray(self._empty[f]).dtype.kind in "iub")
@@ -270,6 +277,10 @@ class Rounds:
             out = self.phi[rows]
         elif f == "step":
             out = self.phi[rows] - self.prev[rows]
+        elif f == "phase_y":
+            out = self.phi_y[rows]
+        elif f == "step_y":
+            out = self.phi_y[rows] - self.prev_y[rows]
         elif f in ESTIMATE_FIELDS:
             out = getattr(self.estimate, f)[rows]
         else:
@@ -376,10 +387,13 @@ class Rounds:
             lag = np.zeros(use.shape)
         rounds = self.seq[rows] + 1
         settled = [] if self.skip else None
+        two = self.gait != "paper"
+        phi = np.stack([self.phi[rows], self.phi_y[rows]], 1) if two else self.phi[rows]
+        was = np.stack([self.prev[rows], self.prev_y[rows]], 1) if two else self.prev[rows]
         state, phi, prev, est = round_update(
             self.rule, self.params, self.phase_rule, self.alpha[rows], self.coordinated,
             None if self.still else self.state.take(rows),
-            None if self.still else self._perceive(rows, rounds), offers, held, self.phi[rows], self.prev[rows],
+            None if self.still else self._perceive(rows, rounds), offers, held, phi, was,
             None if self.estimate is None else self.estimate.take(rows), self.ids[rows], rounds,
             self.seed[rows], lag, still=self.still, walking=self.walking[rows] if self.still else None,
             settled=settled)
@@ -389,7 +403,10 @@ class Rounds:
             self.state.seq[rows] += 1
         else:
             self.state.put(rows, state)
-        self.phi[rows], self.prev[rows] = phi, prev
+        if two:
+            self.phi[rows], self.phi_y[rows], self.prev[rows], self.prev_y[rows] = phi[:, 0], phi[:, 1], prev[:, 0], prev[:, 1]
+        else:
+            self.phi[rows], self.prev[rows] = phi, prev
         if est is not None:
             self.estimate.put(rows, est)
             # the accelerated rule's async lags are measured in the module's own interval
@@ -447,8 +464,13 @@ class Rounds:
         zero = np.zeros(g.size, np.int64)
         self.state.put(g, initial_state(self.rule, self._perceive(g, zero), self.ids[g], self.params,
                                         self.seed[g]))
-        self.phi[g] = initial_phase(self.seed[g], self.ids[g], self.phases) if phase is None else phase
-        self.prev[g] = self.phi[g]
+        phi = (initial_phase(self.seed[g], self.ids[g], self.phases, fields=field_count(self.gait)) if phase is None
+               else np.asarray(phase, float))
+        if phi.ndim == 2:
+            self.phi[g], self.phi_y[g] = phi[:, 0], phi[:, 1]
+        else:
+            self.phi[g] = phi
+        self.prev[g], self.prev_y[g] = self.phi[g], self.phi_y[g]
         if self.estimate is not None:
             self.estimate.put(g, DiameterEstimate.fresh(self.ids[g]))
         live_nb = (self.nb[g] >= 0) & self.alive[self.j[g]]
@@ -472,18 +494,23 @@ class Rounds:
         """The direction each module walks in (the adaptive rule settles it: ``heading``)."""
         return getattr(self.state, self.rule.walks)
 
-    def errors(self, without: np.ndarray | None = None, phi0: np.ndarray | None = None) -> np.ndarray:
+    def errors(self, without: np.ndarray | None = None, phi0: np.ndarray | None = None, field: int = 0) -> np.ndarray:
         """ε per robot over the links between live modules, with the phases they publish
         (or ``phi0``) and the offsets of the direction each walks (``without``: a mask (M,)
-        of modules whose links are left out)."""
+        of modules whose links are left out). Under the heading gait, ε of ``field`` (0: φx,
+        1: φy) with that field's fixed offsets."""
         nb = self.nb
         if without is not None or not self.alive.all():
             on = (nb >= 0) & self.alive[:, None] & self.alive[self.j]
             if without is not None:
                 on &= ~without[:, None] & ~without[self.j]
             nb = np.where(on, nb, -1)
-        phi = self.published("phase") if phi0 is None else phi0
-        return self.fleet.per_robot_sum(module_errors(phi, nb, desired_offsets(self.walking)))
+        if self.gait == "paper":
+            phi, walk = self.published("phase"), self.walking
+        else:
+            phi, walk = self.published(PHASE_KEYS[field]), np.full(self.fleet.modules, FIELD_DIRECTIONS[field])
+        phi = phi if phi0 is None else phi0
+        return self.fleet.per_robot_sum(module_errors(phi, nb, desired_offsets(walk)))
 
 
 class _Present:

@@ -1,0 +1,49 @@
+"""The heading gait's two phase fields (module_node.rounds.GAITS): each coordinated in
+every round with its own fixed offsets, whichever way the robot walks."""
+import math
+
+import numpy as np
+import pytest
+
+from module_node.core import Reading
+from module_node.core.phase import TARGET_RATIO
+from module_node.rounds import initial_phase, phase_fields
+from module_node.shapes import resolve_shape
+from orchestrator.engines.batch import Fleet, Rounds
+
+
+def _run(shape, direction, mode, phase_rule, gait="heading", seed=3):
+    d = np.full(shape.n, direction)
+    return Rounds(Fleet.of([shape]), Reading.of(d, np.full(shape.n, 0.5)), mode, phase_rule=phase_rule,
+                  alpha=0.2, seeds=seed, schedule=np.random.default_rng(seed), gait=gait)
+
+
+@pytest.mark.parametrize("phase_rule", ["paper", "accelerated"])
+@pytest.mark.parametrize("mode", ["sync", "async"])
+def test_both_fields_reach_their_offsets_whatever_the_direction(mode, phase_rule):
+    shape = resolve_shape("comb")
+    runs = [_run(shape, d, mode, phase_rule) for d in (1, 3)]  # walking east, walking north
+    eps0 = [[r.errors(field=f)[0] for f in (0, 1)] for r in runs]
+    assert min(min(e) for e in eps0) > 0
+    for _ in range(120):
+        for r in runs:
+            r.iterate()
+    for r, e0 in zip(runs, eps0):
+        for f in (0, 1):
+            assert r.errors(field=f)[0] < TARGET_RATIO * e0[f], (f, r.errors(field=f)[0], e0[f])
+    # The fields' offsets do not depend on the direction: the same seed gives the same phases.
+    np.testing.assert_allclose(runs[0].phi, runs[1].phi, atol=1e-12)
+    np.testing.assert_allclose(runs[0].phi_y, runs[1].phi_y, atol=1e-12)
+
+
+def test_the_paper_gait_keeps_one_field_and_its_first_draw():
+    shape = resolve_shape("fig4")
+    one = _run(shape, 1, "sync", "paper", gait="paper")
+    two = _run(shape, 1, "sync", "paper")
+    np.testing.assert_array_equal(one.phi, two.phi)  # φx is the paper gait's φ as drawn
+    assert not one.phi_y.any() and two.phi_y.any()
+    assert phase_fields("paper") == ("phase",)
+    assert phase_fields("accelerated", "heading")[:4] == ("phase", "phase_y", "step", "step_y")
+    drawn = initial_phase(5, np.arange(4), "coordinated", fields=2)
+    assert drawn.shape == (4, 2) and np.array_equal(drawn[:, 0], initial_phase(5, np.arange(4), "coordinated"))
+    assert ((0 <= drawn) & (drawn < 2 * math.pi)).all()
