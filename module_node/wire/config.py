@@ -292,6 +292,8 @@ HELP = {
     "band": "reading hysteresis: a change this large is offered at once (0: off)",
     "dwell": "reading hysteresis: a smaller change once it has lasted this many updates",
     "phases": "coordinated: Alg. 1 from a random start; synchronized: all 0; random: fixed random",
+    "gait": "paper: one phase, offsets of the direction walked; heading: two phase fields with fixed "
+            "offsets, walking toward the light's bearing",
     "initial_phase": "a fixed start phase",
     "faults": "sensor fault spec at start (repeatable)",
     "sensor_step": "the step of the sensor grid readings are rounded to",
