@@ -10,8 +10,10 @@ from __future__ import annotations
 import re
 from collections import deque
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cache, cached_property
+from itertools import chain
 from pathlib import Path
+from typing import Iterable, Sequence
 
 import numpy as np
 
@@ -40,14 +42,18 @@ class Shape:
     def n(self) -> int:
         return len(self.cells)
 
+    def _cache(self, **values: np.ndarray) -> Shape:
+        """Give cached properties values worked out elsewhere (what they would compute),
+        read-only as theirs are; a value already cached stays."""
+        for key, value in values.items():
+            value.setflags(write=False)
+            self.__dict__.setdefault(key, value)  # where cached_property keeps it
+        return self
+
     @cached_property
     def neighbours(self) -> np.ndarray:
         """(N, 4) neighbour ids by face slot, −1 where the face is free."""
-        index = {rc: i for i, rc in enumerate(self.cells)}
-        out = np.full((self.n, 4), -1, dtype=np.int64)
-        for i, (r, c) in enumerate(self.cells):
-            for s, (dr, dc) in enumerate(FACE_STEPS):
-                out[i, s] = index.get((r + dr, c + dc), -1)
+        out = _neighbours([self.cells])[0]
         out.setflags(write=False)
         return out
 
@@ -101,23 +107,10 @@ class Shape:
 
     @cached_property
     def eccentricities(self) -> np.ndarray:
-        """Eccentricity of every module: BFS from all sources at once, one hop a step."""
-        n, nb = self.n, self.neighbours
-        reached = np.eye(n, dtype=bool)
-        frontier = reached.copy()
-        ecc = np.zeros(n, dtype=np.int64)
-        safe = np.where(nb >= 0, nb, 0)
-        step = 0
-        while frontier.any():
-            step += 1
-            # A node is newly reached from source s if one of its neighbours was on s's frontier.
-            nxt = (frontier[:, safe] & (nb >= 0)[None]).any(axis=2) & ~reached
-            ecc[nxt.any(axis=1)] = step
-            reached |= nxt
-            frontier = nxt
-        return ecc
+        """Eccentricity of every module: the most hops from it to a module of its part."""
+        return _eccentricities([self.neighbours])[0]
 
-    @property
+    @cached_property
     def diameter(self) -> int:
         """Graph diameter of the module graph (0 for one module)."""
         return int(self.eccentricities.max())
@@ -129,6 +122,92 @@ class Shape:
         for r, c in self.cells:
             grid[r][c] = "#"
         return "\n".join("".join(row) for row in grid)
+
+
+def cache_graphs(shapes: Iterable[Shape]) -> None:
+    """Work out the neighbours and eccentricities of many shapes in one pass over all of
+    them, into each shape's cache: what its own properties would give, at a fraction of the
+    cost for thousands of small shapes."""
+    todo = [s for s in shapes if "eccentricities" not in s.__dict__]
+    bare = [s for s in todo if "neighbours" not in s.__dict__]
+    for s, nb in zip(bare, _neighbours([s.cells for s in bare])):
+        s._cache(neighbours=nb)
+    for s, ecc in zip(todo, _eccentricities([s.neighbours for s in todo])):
+        s.__dict__["eccentricities"] = ecc  # writable, as the property's own
+
+
+def _neighbours(shapes_cells: list) -> list[np.ndarray]:
+    """Of each shape's ``cells``, the (N, 4) ids on each module's faces (−1 free); of two
+    modules in one cell, the later. All shapes' cells are placed apart on one grid and
+    found by a sorted search there."""
+    sizes = np.array([len(cells) for cells in shapes_cells], dtype=np.int64)
+    rc = np.fromiter(chain.from_iterable(chain.from_iterable(shapes_cells)), dtype=np.int64,
+                     count=2 * int(sizes.sum())).reshape(-1, 2)
+    if not len(rc):
+        return [np.full((0, 4), -1, dtype=np.int64) for _ in shapes_cells]
+    first = (np.cumsum(sizes) - sizes)[sizes > 0]  # each non-empty shape's first module
+    shape_of = np.repeat(np.arange(len(first)), sizes[sizes > 0])
+    # Each shape from row, col 1 on, so that every face is at row, col ≥ 0 …
+    rc -= np.minimum.reduceat(rc, first, axis=0)[shape_of] - 1
+    width = int(rc[:, 1].max()) + 2
+    tall = np.maximum.reduceat(rc[:, 0], first) + 2
+    # … and below the one before: a face is dr * width + dc away and stays in its shape.
+    code = ((np.cumsum(tall) - tall)[shape_of] + rc[:, 0]) * width + rc[:, 1]
+    order = np.argsort(code, kind="stable")
+    sorted_code = code[order]
+    face = code[:, None] + np.array([dr * width + dc for dr, dc in FACE_STEPS])
+    # The last of equal codes (the later id); a face before every code gets −1, which
+    # reads the last code: not equal.
+    at = np.searchsorted(sorted_code, face, side="right") - 1
+    nb = np.where(sorted_code[at] == face, order[at] - first[shape_of][:, None], -1)
+    return np.split(nb, np.cumsum(sizes)[:-1])
+
+
+def _eccentricities(neighbours: list[np.ndarray]) -> list[np.ndarray]:
+    """Of each shape's neighbours array (N, 4), the eccentricity of every module: BFS from
+    every module of every shape at once, shapes that need as many 64-bit words together."""
+    sizes = np.array([len(nb) for nb in neighbours], dtype=np.int64)
+    ecc = np.zeros(int(sizes.sum()), dtype=np.int64)
+    words = (sizes + 63) // 64
+    for w in np.unique(words[sizes > 0]):
+        group = words == w
+        ecc[np.repeat(group, sizes)] = _bitset_bfs([neighbours[t] for t in np.flatnonzero(group)], int(w))
+    return np.split(ecc, np.cumsum(sizes)[:-1])
+
+
+def _bitset_bfs(neighbours: list[np.ndarray], words: int) -> np.ndarray:
+    """Eccentricities of the modules of shapes of at most 64 · ``words`` modules, one after
+    another. Module i's row holds, one bit a module of its shape, the modules within k hops
+    of it, in ``words`` planes of uint64 (plane p: modules 64p to 64p + 63); a step ORs the
+    row with its neighbours' rows. A row grows at every step until it holds the module's
+    part, and then never again: the eccentricity is the number of steps it grew. Only the
+    rows that may still grow are stepped (those that stopped are dropped a batch at a time:
+    a row stepped again reads the same)."""
+    sizes = np.array([len(nb) for nb in neighbours], dtype=np.int64)
+    total = int(sizes.sum())
+    first = np.repeat(np.cumsum(sizes) - sizes, sizes)  # each row's shape's first row
+    nb = np.concatenate(neighbours)
+    faces = np.where(nb >= 0, nb + first[:, None], total).T.copy()  # row `total` is empty
+    rows = np.arange(total)
+    local = rows - first
+    planes = np.zeros((words, total + 1), dtype=np.uint64)
+    planes[local >> 6, rows] = np.left_shift(np.uint64(1), (local & 63).astype(np.uint64))
+    ecc = np.zeros(total, dtype=np.int64)
+    while rows.size:
+        news, grew = [], np.zeros(rows.size, dtype=bool)
+        for plane in planes:
+            now = plane.take(rows)
+            new = now | plane.take(faces[0])
+            for f in faces[1:]:
+                new |= plane.take(f)
+            grew |= new != now
+            news.append(new)
+        for plane, new in zip(planes, news):  # every new row read before any is written
+            plane[rows] = new
+        ecc[rows] += grew
+        if 4 * np.count_nonzero(grew) < 3 * rows.size:
+            rows, faces = rows[grew], faces[:, grew]
+    return ecc
 
 
 def parse_shape(text: str, name: str = "<shape>", source: str | None = None,
@@ -231,25 +310,181 @@ def rows_filled(n: int, width: int | None = None) -> Shape:
 def random_shape(n: int, rng: np.random.Generator, name: str | None = None) -> Shape:
     """A connected shape of n modules grown one cell at a time from a seed cell, each new
     cell drawn uniformly from the free cells that touch the shape."""
-    if n < 1:
+    return random_shapes([n], [rng], [name])[0]
+
+
+def random_shapes(sizes: Sequence[int], rngs: Sequence[np.random.Generator],
+                  names: Sequence[str | None] | None = None) -> list[Shape]:
+    """``random_shape(n, rng, name)`` of each n, rng (and name) in turn: the same shapes,
+    the generators left alike; grown one after another, then made into shapes at once."""
+    sizes = [int(n) for n in sizes]
+    if any(n < 1 for n in sizes):
         raise ValueError("a random shape needs at least one module")
-    cells = {(0, 0)}
-    frontier = list(FACE_STEPS)  # free cells touching the shape, each listed once
-    listed = set(frontier)
-    while len(cells) < n:
-        k = int(rng.integers(len(frontier)))
-        frontier[k], frontier[-1] = frontier[-1], frontier[k]
-        pick = frontier.pop()
-        cells.add(pick)
-        for dr, dc in FACE_STEPS:
-            q = (pick[0] + dr, pick[1] + dc)
-            if q not in cells and q not in listed:
-                listed.add(q)
-                frontier.append(q)
-    r0 = min(r for r, _ in cells)
-    c0 = min(c for _, c in cells)
-    ordered = tuple(sorted((r - r0, c - c0) for r, c in cells))
-    return Shape(name or f"random-{n}", ordered)
+    grown = [_grow(n, rng) for n, rng in zip(sizes, rngs, strict=True)]
+    # Cell codes (see _grow) made ≥ 0, below w², and placed shape after shape: sorted, they
+    # are each shape's cells in reading order.
+    n = np.array(sizes, dtype=np.int64)
+    w = 2 * n + 3
+    span = int((w * w).max())
+    total = int(n.sum())
+    base = np.repeat(np.arange(len(sizes)) * span, n)
+    key = np.fromiter(chain.from_iterable(grown), dtype=np.int64, count=total)
+    key += np.repeat(n * (w + 1), n) + base
+    key.sort()
+    w_of = np.repeat(w, n)
+    rows, cols = np.divmod(key - base, w_of)
+    first = np.cumsum(n) - n
+    rows -= np.repeat(rows[first], n)  # the first cell is on the top row
+    cols -= np.repeat(np.minimum.reduceat(cols, first), n)
+    # Two of each shape's properties, cheap to work out here: its positions and neighbours
+    # (a face is dr · w + dc away and stays in the shape's span).
+    positions = np.empty((total, 2))
+    positions[:, 0], positions[:, 1] = cols, -rows
+    dr, dc = np.array(FACE_STEPS).T
+    face = key[:, None] + w_of[:, None] * dr + dc
+    at = np.minimum(np.searchsorted(key, face), total - 1)
+    nb = np.where(key[at] == face, at - np.repeat(first, n)[:, None], -1)
+    rows, cols, names = rows.tolist(), cols.tolist(), names or [None] * len(sizes)
+    out = []
+    for size, a, name in zip(sizes, first.tolist(), names, strict=True):
+        b = a + size
+        shape = Shape(name or f"random-{size}", tuple(zip(rows[a:b], cols[a:b])))
+        out.append(shape._cache(positions=positions[a:b], neighbours=nb[a:b]))
+    return out
+
+
+def _grow(n: int, rng: np.random.Generator) -> set[int]:
+    """The cells of a random shape of n modules as codes row · w + col, w = 2n + 3 (cells
+    are less than n from the seed cell at 0, so a face is ±1 or ±w away)."""
+    w = 2 * n + 3
+    s0, s1, s2, s3 = steps = tuple(dr * w + dc for dr, dc in FACE_STEPS)
+    frontier = list(steps)  # free cells touching the shape, each listed once; never fewer than 4
+    seen = {0, *steps}  # the shape and its frontier
+    add, push, pop = seen.add, frontier.append, frontier.pop
+    draws = _Draws(rng, n - 1)
+    word, reject = draws.word, draws.reject
+    for _ in range(n - 1):
+        k = len(frontier)
+        m = word() * k  # k = int(rng.integers(k)), as _Draws says
+        if m & _LOW32 < k:
+            m = reject(m, k)
+        k = m >> 32
+        pick = frontier[k]
+        frontier[k] = frontier[-1]  # the last cell takes the pick's place
+        pop()
+        q = pick + s0
+        if q not in seen:
+            add(q)
+            push(q)
+        q = pick + s1
+        if q not in seen:
+            add(q)
+            push(q)
+        q = pick + s2
+        if q not in seen:
+            add(q)
+            push(q)
+        q = pick + s3
+        if q not in seen:
+            add(q)
+            push(q)
+    draws.done(n - 1)
+    return seen.difference(frontier)
+
+
+_LOW32 = 0xFFFFFFFF  # the low half of a 64-bit product
+
+
+class _Draws:
+    """``int(rng.integers(k))`` for 1 < k < 2³², draw after draw, split so that a loop
+    does the common case itself::
+
+        m = draws.word() * k
+        if m & _LOW32 < k:
+            m = draws.reject(m, k)
+        drawn = m >> 32
+
+    and calls ``draws.done(draws made)`` after the last. This is numpy's rule for such a
+    bound (Lemire's method on 32-bit words, ``buffered_bounded_lemire_uint32`` in its
+    distributions.c): a new word while m's low half is below (2³² − k) mod k. PCG64,
+    numpy's default, makes two words of each 64-bit output, low half first, and keeps the
+    high half in its state (``has_uint32``, ``uinteger``) for the next word: here the
+    outputs for ``count`` draws (no fewer than will be made) are taken at once, and done()
+    leaves the generator as the calls would. A call of rng.integers costs microseconds, most of a random shape's time.
+    On any other generator (or a numpy that draws otherwise, see :func:`_pcg64_agrees`)
+    every word is 0, so every draw goes to reject(), which calls rng.integers.
+    """
+
+    def __init__(self, rng: np.random.Generator, count: int, checked: bool = False):
+        self.rng = rng
+        if not (type(rng) is np.random.Generator and type(rng.bit_generator) is np.random.PCG64
+                and (checked or _pcg64_agrees())):
+            self.word, self.bits = int, None  # int() is 0
+            return
+        self.bits = rng.bit_generator
+        self.saved = self.bits.state
+        self.kept = self.saved["has_uint32"]
+        self.words = [self.saved["uinteger"]] if self.kept else []
+        self.drawn = self.extra = 0  # raw outputs drawn; words taken by rejections
+        self._more((count - self.kept + 1) // 2)
+        self.word = iter(self.words).__next__  # sees the words _more appends
+
+    def _more(self, raws: int) -> None:
+        if raws > 0:
+            self.words.extend(self.bits.random_raw(raws).astype("<u8", copy=False).view("<u4").tolist())
+            self.drawn += raws
+
+    def reject(self, m: int, k: int) -> int:
+        if self.bits is None:
+            return int(self.rng.integers(k)) << 32
+        least = (0x100000000 - k) % k
+        while m & _LOW32 < least:
+            self._more(1)  # the words drawn were for count draws only; done() puts back any unused
+            self.extra += 1
+            m = self.word() * k
+        return m
+
+    def done(self, draws: int) -> None:
+        """Leave the generator as ``draws`` calls would have: the raw outputs whose words
+        were used drawn (no more), and the unused high half of the last one kept."""
+        if self.bits is None:
+            return
+        bits, used = self.bits, draws + self.extra
+        fresh = used - self.kept  # words taken from raw outputs
+        raws = (fresh + 1) // 2
+        if used == 0 or raws != self.drawn:  # more drawn than used: again from the start
+            bits.state = self.saved
+            if used == 0:
+                return
+            bits.random_raw(raws)
+        state = bits.state
+        state["has_uint32"] = fresh % 2
+        if fresh:
+            state["uinteger"] = self.words[used] if fresh % 2 else self.words[used - 1]
+        bits.state = state
+
+
+@cache
+def _pcg64_agrees() -> bool:
+    """Whether :class:`_Draws` on PCG64 gives the numbers this numpy's ``rng.integers``
+    gives and leaves the generator alike: with a word kept at the start or not, fewer draws
+    than expected, and bounds that reject half their words."""
+    bounds = [2, 3, 5, 7, 100, 2**31 + 1, 2**32 - 1, 2**31 + 1, 6] * 3
+    for kept in (False, True):
+        for expected in (len(bounds), len(bounds) + 5):
+            calls, raw = (np.random.Generator(np.random.PCG64(2024)) for _ in range(2))
+            if kept:
+                calls.integers(3), raw.integers(3)
+            draws, got = _Draws(raw, expected, checked=True), []
+            for k in bounds:
+                m = draws.word() * k
+                got.append((draws.reject(m, k) if m & _LOW32 < k else m) >> 32)
+            draws.done(len(bounds))
+            if (got != [int(calls.integers(k)) for k in bounds]
+                    or calls.bit_generator.state != raw.bit_generator.state
+                    or calls.integers(1000, size=3).tolist() != raw.integers(1000, size=3).tolist()):
+                return False
+    return True
 
 
 #: The largest parametric shapes: a robot of 10,000 modules runs in the batch engine.

@@ -17,8 +17,8 @@ import numpy as np
 
 from orchestrator.conformance import expected_directions
 from module_node.core import DirectionParams, Reading
-from module_node.sensing import Light, sense_grid
-from module_node.shapes import Shape, random_shape
+from module_node.sensing import Light, face_readings, grid_faces, perceive
+from module_node.shapes import Shape, cache_graphs, random_shapes
 from orchestrator.config import check_processes_fit, direction_iteration_cap
 from module_node.core.rules import RULES
 from module_node.protocol import MODES
@@ -41,31 +41,67 @@ class Trial:
 
 def make_trial(rng: np.random.Generator, params: DirectionParams, sizes=SIZES,
                outlier_share: float = OUTLIER_SHARE) -> Trial:
-    n = int(rng.integers(sizes[0], sizes[1] + 1))
-    shape = random_shape(n, rng)
-    lo, hi = shape.positions.min(axis=0) - 3, shape.positions.max(axis=0) + 3
-    light = Light(*rng.uniform(lo, hi))
-    d, c = sense_grid(light, shape.positions)
-    outlier = None
-    if rng.random() < outlier_share:
-        nb = shape.neighbours
-        nb_max = np.where(nb >= 0, c[np.where(nb >= 0, nb, 0)], -np.inf).max(axis=1)
-        eligible = np.flatnonzero((nb >= 0).any(axis=1) & (nb_max < 1.0 - params.outlier_margin))
-        if eligible.size:
-            outlier = int(rng.choice(eligible))
-            d[outlier] = int(rng.integers(1, 5))
-            c[outlier] = 1.0
-    return Trial(shape, light, d, c, outlier)
+    """A trial drawn from ``rng``: its size, its shape, its light, then its outlier."""
+    return _make([rng], params, sizes, outlier_share)[0]
 
 
 def make_trials(trials: int, seed: int, params: DirectionParams, sizes=SIZES, progress=None,
                 outlier_share: float = OUTLIER_SHARE) -> list[Trial]:
-    seeds = np.random.SeedSequence(seed).spawn(trials)
+    """Trial t is :func:`make_trial` on a generator of its own (the t-th child of
+    ``seed``); the trials are made a hundred at a time, and then the graphs of all their
+    shapes measured at once (the diameters the rows report)."""
+    rngs = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(trials)]
+    made: list[Trial] = []
+    for start in range(0, trials, 100):
+        made += _make(rngs[start:start + 100], params, sizes, outlier_share)
+        if progress:
+            progress("generate", len(made), trials)
+    cache_graphs(t.shape for t in made)
+    return made
+
+
+def _make(rngs, params: DirectionParams, sizes, outlier_share: float) -> list[Trial]:
+    """:func:`make_trial` on each of ``rngs``, every step for all of them at once where
+    numpy can: each generator still gives its draws in the same order."""
+    if not rngs:
+        return []
+    shapes = random_shapes([int(rng.integers(sizes[0], sizes[1] + 1)) for rng in rngs], rngs)
+    n = [shape.n for shape in shapes]
+    first = np.cumsum(n) - n
+    positions = np.concatenate([shape.positions for shape in shapes])
+    lo = np.minimum.reduceat(positions, first).tolist()
+    hi = np.maximum.reduceat(positions, first).tolist()
+    # A light over the robot's box grown by 3: the numbers of rng.uniform(lo, hi) on the
+    # arrays, which draws x then y by the same rule as these two calls, in a third of the time.
+    lights = [Light(np.float64(rng.uniform(x0 - 3, x1 + 3)), np.float64(rng.uniform(y0 - 3, y1 + 3)))
+              for rng, (x0, y0), (x1, y1) in zip(rngs, lo, hi)]
+    # Sensed all at once, to the numbers sense_grid gives one robot at a time: the same
+    # face centres less the light, here held as an x plane and a y plane, so that
+    # face_readings' sum over (x, y) adds two planes instead of many pairs.
+    centres, normals = grid_faces(positions)
+    at = np.repeat(np.array([[light.x, light.y] for light in lights]), n, axis=0)
+    to_light = np.empty((2,) + centres.shape[:2])
+    for axis in (0, 1):
+        np.subtract(centres[..., axis], at[:, axis, None], out=to_light[axis])
+    d_all, c_all = perceive(face_readings(Light(0.0, 0.0), to_light.transpose(1, 2, 0), normals))
+    # Who may be the outlier (every neighbour reads below 1 − margin), from the readings
+    # before any outlier: it depends on nothing drawn.
+    nb = np.concatenate([shape.neighbours for shape in shapes])
+    has = nb >= 0
+    nb_max = np.where(has, c_all[np.where(has, nb + np.repeat(first, n)[:, None], 0)], -np.inf).max(axis=1)
+    may = has.any(axis=1) & (nb_max < 1.0 - params.outlier_margin)
     made = []
-    for t in range(trials):
-        made.append(make_trial(np.random.default_rng(seeds[t]), params, sizes, outlier_share))
-        if progress and (t % 100 == 0 or t == trials - 1):
-            progress("generate", t + 1, trials)
+    for rng, shape, light, start in zip(rngs, shapes, lights, first.tolist()):
+        end = start + shape.n
+        d, c = d_all[start:end], c_all[start:end]
+        outlier = None
+        if rng.random() < outlier_share:
+            eligible = np.flatnonzero(may[start:end])
+            if eligible.size:
+                outlier = int(rng.choice(eligible))
+                d[outlier] = int(rng.integers(1, 5))
+                c[outlier] = 1.0
+        made.append(Trial(shape, light, d, c, outlier))
     return made
 
 
