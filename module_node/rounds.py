@@ -59,6 +59,15 @@ def phase_fields(phase_rule: str, gait: str = "paper") -> tuple[str, ...]:
 def field_count(gait: str) -> int:
     """How many phase fields a module of ``gait`` keeps."""
     return 1 if gait == "paper" else len(FIELD_DIRECTIONS)
+
+
+def field_offsets(gait: str, field: int, walking) -> np.ndarray:
+    """The desired offsets (B, 4) of phase field ``field`` for modules walking ``walking``
+    (B,): the paper's gait, those of the direction walked; the heading gait, the field's own."""
+    walking = np.atleast_1d(np.asarray(walking, np.int64))
+    if gait == "paper":
+        return desired_offsets(walking)
+    return desired_offsets(np.full(walking.shape, FIELD_DIRECTIONS[field]))
 #: Seeds are whole numbers 0 ≤ seed < SEED_LIMIT: a signed 64-bit int, which msgpack's and
 #: JSON's readers, numpy and typer all hold (2^64 would not fit a signed int64).
 SEED_LIMIT = 2**63
@@ -140,7 +149,7 @@ def round_update(rule: DirectionRule, params, phase_rule: str, alpha, coordinate
         offsets = [desired_offsets(getattr(state, rule.walks) if walking is None else walking)]
         phi, prev = np.asarray(phase, float)[:, None], np.asarray(phase_prev, float)[:, None]
     else:  # the heading gait: each field's own, whichever way the robot walks
-        offsets = [desired_offsets(np.full(np.shape(phase)[0], d)) for d in FIELD_DIRECTIONS]
+        offsets = [field_offsets("heading", f, np.zeros(np.shape(phase)[0])) for f in range(len(FIELD_DIRECTIONS))]
         phi, prev = np.asarray(phase, float), np.asarray(phase_prev, float)
     est = estimate
     if phase_rule == "accelerated":  # one estimate a round, whatever the fields
@@ -189,6 +198,6 @@ def arrival_lags(updated_at, arrived_at, interval):
 
 
 __all__ = ["SEED_LIMIT", "RESTART_SEED_STEP", "restart_seed", "PHASE_SCHEMES", "PHASE_FIELDS", "GAITS",
-           "FIELD_DIRECTIONS", "PHASE_KEYS", "STEP_KEYS", "phase_fields", "field_count",
+           "FIELD_DIRECTIONS", "PHASE_KEYS", "STEP_KEYS", "phase_fields", "field_count", "field_offsets",
            "INTERVAL_SMOOTHING", "initial_phase", "initial_state",
            "faulty_reading", "round_update", "async_ready", "next_interval", "arrival_lags"]

@@ -17,6 +17,7 @@ from module_node.faults import FaultSpecError, ProcessFault, SensorFault, parse_
 from module_node.link import LinkFaults
 from module_node.core.rules import DIRECTION_RULES, RULES
 from module_node.protocol import ARRIVALS, MODES, PHASE_SCHEMES, SEED_LIMIT, ProtocolConfig
+from module_node.rounds import GAITS
 from module_node.sensing import Light, LightPath, parse_light, parse_light_path
 from module_node.shapes import Shape, ShapeError, resolve_shape
 from sim_bridge.events import EventSpecError, TopologyEvent, check_events, parse_event
@@ -126,8 +127,11 @@ class ConsensusConfig:
     params: DirectionParams = field(default_factory=DirectionParams)
     direction: str = "paper"  # the direction rule (module_node.protocol.DIRECTION_RULES)
     phase_rule: str = "paper"  # the phase rule (module_node.core.phase.PHASE_RULES)
+    gait: str = "paper"  # one phase field, or the heading gait's two (module_node.rounds.GAITS)
 
     def __post_init__(self):
+        if self.gait not in GAITS:
+            raise ValueError(f"gait must be one of {GAITS}, got {self.gait!r}")
         if self.direction not in DIRECTION_RULES:
             raise ValueError(f"direction must be one of {DIRECTION_RULES}, got {self.direction!r}")
         if self.phase_rule not in PHASE_RULES:
@@ -180,7 +184,7 @@ class ConsensusConfig:
         """What every module of this run is told (module id and faults set per module)."""
         return ProtocolConfig(module=0, mode=self.mode, period=period, seed=self.seed,
                               alpha=self.effective_alpha, direction=self.direction, params=self.params,
-                              phase_rule=self.phase_rule, phases=phases, **clocked)
+                              phase_rule=self.phase_rule, phases=phases, gait=self.gait, **clocked)
 
 
 @dataclass(frozen=True)
@@ -284,7 +288,7 @@ def shape_of(spec: str, parts: bool = False, option: str = "--shape") -> Shape:
 def consensus_config(shape: str | Shape, mode: str = "sync", light: str = "east",
                      faults=(), alpha: float | None = None, seed: int = 0,
                      outlier_margin: float = DEFAULT_OUTLIER_MARGIN, direction: str = "paper",
-                     phase_rule: str = "paper", parts: bool = False) -> ConsensusConfig:
+                     phase_rule: str = "paper", parts: bool = False, gait: str = "paper") -> ConsensusConfig:
     """A :class:`ConsensusConfig` from text: a shape name or file (or a Shape), a light
     ``X,Y`` or compass name, fault specs; ``parts``: the shape may hold several robots.
     Raises :class:`ConfigError`."""
@@ -307,11 +311,13 @@ def consensus_config(shape: str | Shape, mode: str = "sync", light: str = "east"
         raise ConfigError(f"--direction: expected one of {', '.join(DIRECTION_RULES)}, got {direction!r}")
     if phase_rule not in PHASE_RULES:
         raise ConfigError(f"--phase-rule: expected one of {', '.join(PHASE_RULES)}, got {phase_rule!r}")
+    if gait not in GAITS:
+        raise ConfigError(f"--gait: expected one of {', '.join(GAITS)}, got {gait!r}")
     if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < SEED_LIMIT:
         raise ConfigError(f"--seed: expected a whole number 0 ≤ seed < 2^63, got {seed!r}")
     try:
         return ConsensusConfig(shape=s, mode=mode, light=lt, faults=fs, alpha=alpha, seed=seed,
-                               params=params, direction=direction, phase_rule=phase_rule)
+                               params=params, direction=direction, phase_rule=phase_rule, gait=gait)
     except AlphaError as exc:
         raise ConfigError(f"--alpha: {exc}") from None
 

@@ -47,3 +47,34 @@ def test_the_paper_gait_keeps_one_field_and_its_first_draw():
     drawn = initial_phase(5, np.arange(4), "coordinated", fields=2)
     assert drawn.shape == (4, 2) and np.array_equal(drawn[:, 0], initial_phase(5, np.arange(4), "coordinated"))
     assert ((0 <= drawn) & (drawn < 2 * math.pi)).all()
+
+
+@pytest.mark.e2e
+@pytest.mark.parametrize("shape,seed,fault", [("fig4", 2, "sensor:3:stuck:1.0:north"),  # φx comes in step last
+                                              ("T", 0, "sensor:1:noise:0.05")])  # φy does
+def test_module_processes_run_the_batch_engines_two_fields(tmp_path, shape, seed, fault):
+    """`amorph consensus --gait heading`: module processes over zenoh (sync) start from the
+    batch engine's phases and count the same rounds to agree and to bring both fields in step."""
+    import uuid
+
+    from typer.testing import CliRunner
+
+    from orchestrator.cli import app
+    from tests.helpers import read_json
+
+    def consensus(out, *args):
+        r = CliRunner().invoke(app, ["consensus", "--out", str(out), "--no-live", *map(str, args)])
+        assert r.exit_code == 0, r.output
+        return read_json(out / "summary.json")
+
+    common = ["--shape", shape, "--light", "5,-2", "--seed", seed, "--gait", "heading", "--phase-rule", "accelerated",
+              "--fault", fault]
+    batch = consensus(tmp_path / "batch", "--engine", "batch", *common)
+    proc = consensus(tmp_path / "proc", "--engine", "processes", "--robot", "t" + uuid.uuid4().hex[:10],
+                     "--period", 0.02, "--timeout", 120, *common)
+    assert proc["status"] == "converged" and batch["phase_t_min"] > 0
+    assert proc["phase_error_ratio"] < 0.05  # of the slower field, when the run stopped
+    for k in ("agreed_direction", "direction_iterations", "phase_t_min"):
+        assert proc[k] == batch[k], k
+    for mine, theirs in zip(proc["modules"], batch["modules"]):
+        assert abs(mine["initial"]["phase"] - theirs["initial"]["phase"]) <= 1e-9

@@ -18,6 +18,7 @@ from module_node.core import PHASE_RULES
 from module_node.core.direction import DEFAULT_OUTLIER_MARGIN
 from module_node.core.rules import DIRECTION_RULES
 from module_node.protocol import MODES, SEED_LIMIT
+from module_node.rounds import GAITS
 from orchestrator.config import ConfigError
 from orchestrator.output import remove_if_empty
 
@@ -44,6 +45,13 @@ DIRECTION_HELP = ("The direction rule. paper: §IV-B's max-consensus, right whil
 
 
 PhaseRule = choice_enum("PhaseRule", PHASE_RULES)
+
+
+Gait = choice_enum("Gait", GAITS)
+GAIT_HELP = ("How the modules keep their phases. paper: one phase whose offsets follow the direction "
+             "walked (Eqs. 4–5: a turn starts the phases over); heading: two phase fields, φx and φy, "
+             "each coordinated every round with fixed offsets, so both stay in step whichever way the "
+             "robot walks (docs/protocol.md §7.3). Then t_min is that of the slower field.")
 
 
 PHASE_RULE_HELP = ("The phase rule. paper: Alg. 1, about 1.2·N updates on squares (the paper's "

@@ -9,7 +9,7 @@ import typer
 
 from orchestrator.cli.common import (
     DEFAULT_MARGIN, DIRECTION_HELP, PHASE_RULE_HELP, AlphaOpt, ConnectOpt, Direction, Engine, EndpointsOpt, FaultOpt, LightOpt, MarginOpt, Mode,
-    OutOpt, PhaseRule, SecureOpt, SeedOpt, ShapeOpt, ZConfOpt, bad_input, check_robot_id, check_secure, config_errors,
+    GAIT_HELP, Gait, OutOpt, PhaseRule, SecureOpt, SeedOpt, ShapeOpt, ZConfOpt, bad_input, check_robot_id, check_secure, config_errors,
     endpoints, err, out_dir, parse_ids, refuse_given, run_errors, say, zenoh_config_file,
 )
 from orchestrator.cli.run import EXTERNAL_HELP, EXTERNAL_WAIT_HELP, EXTERNAL_WAIT_S, external_ids
@@ -32,6 +32,7 @@ def consensus(
     outlier_margin: MarginOpt = DEFAULT_MARGIN,
     direction: Annotated[Direction, typer.Option(help=DIRECTION_HELP)] = Direction.paper,
     phase_rule: Annotated[PhaseRule, typer.Option(help=PHASE_RULE_HELP)] = PhaseRule.paper,
+    gait: Annotated[Gait, typer.Option(help=GAIT_HELP)] = Gait.paper,
     timeout: Annotated[float, typer.Option(min=0.1, help="processes: give up after this many seconds (agreed: false).")] = TIMEOUT_S,
     hold: Annotated[float, typer.Option(min=0.0, help="processes: keep the robot running this long after convergence.")] = 0.0,
     period: Annotated[float, typer.Option(min=0.001, max=10.0, help="processes: seconds between a module's updates (async: mean; sync: at least).")] = PERIOD_S,
@@ -54,7 +55,7 @@ def consensus(
 
     with config_errors():
         config = api.consensus_config(shape, mode.value, light, fault or (), alpha, seed, outlier_margin,
-                                      direction.value, phase_rule.value)
+                                      direction.value, phase_rule.value, gait=gait.value)
     if engine is Engine.batch and config.process_faults:
         raise bad_input(f"--fault {config.process_faults[0].spec()}: process faults need --engine processes")
     if engine is Engine.batch and secure:

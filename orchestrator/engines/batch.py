@@ -21,14 +21,14 @@ import numpy as np
 
 from module_node.core import (
     ESTIMATE_FIELDS, PHASE_RULES, DiameterEstimate, DirectionParams, Reading, default_alpha,
-    desired_offsets, module_errors,
+    module_errors,
 )
 from module_node.core.draws import lost
 from module_node.protocol import MODES, STREAM_SCHEDULE
 from module_node.core.phase import TARGET_RATIO
 from module_node.core.rules import RULES, DirectionRule
 from module_node.rounds import (
-    FIELD_DIRECTIONS, GAITS, PHASE_KEYS, PHASE_SCHEMES, arrival_lags, async_ready, faulty_reading, field_count,
+    GAITS, PHASE_KEYS, PHASE_SCHEMES, arrival_lags, async_ready, faulty_reading, field_count, field_offsets,
     initial_phase, phase_fields,
     initial_state, next_interval, restart_seed, round_update,
 )
@@ -505,12 +505,8 @@ class Rounds:
             if without is not None:
                 on &= ~without[:, None] & ~without[self.j]
             nb = np.where(on, nb, -1)
-        if self.gait == "paper":
-            phi, walk = self.published("phase"), self.walking
-        else:
-            phi, walk = self.published(PHASE_KEYS[field]), np.full(self.fleet.modules, FIELD_DIRECTIONS[field])
-        phi = phi if phi0 is None else phi0
-        return self.fleet.per_robot_sum(module_errors(phi, nb, desired_offsets(walk)))
+        phi = self.published(PHASE_KEYS[field]) if phi0 is None else phi0
+        return self.fleet.per_robot_sum(module_errors(phi, nb, field_offsets(self.gait, field, self.walking)))
 
 
 class _Present:
@@ -634,6 +630,12 @@ def true_readings(config) -> Reading:
     return Reading.of(d, c.astype(float), bearing(raw))
 
 
+def _ratio(run: Rounds, field: int, phi0: np.ndarray) -> float:
+    """ε/ε(0) of one phase field of a one-robot run (0 if ε(0) is 0)."""
+    e0 = float(run.errors(phi0=phi0, field=field)[0])
+    return float(run.errors(field=field)[0]) / e0 if e0 > 0 else 0.0
+
+
 def run_batch(config) -> Summary:
     """One robot's rounds (``config`` a ConsensusConfig), as its module processes run them:
     direction consensus and phase coordination together in every round, from the start's
@@ -646,9 +648,10 @@ def run_batch(config) -> Summary:
     faults = {f.module: f for f in config.sensor_faults}  # the last fault given for a module wins
     run = Rounds(fleet, true_readings(config), config.mode, rule=rule, params=config.params,
                  phase_rule=config.phase_rule, alpha=config.effective_alpha, seeds=config.seed,
-                 faults=faults, schedule=np.random.default_rng([config.seed, STREAM_SCHEDULE]))
+                 faults=faults, schedule=np.random.default_rng([config.seed, STREAM_SCHEDULE]), gait=config.gait)
     start = run.start_reading
     phi0 = run.phi.copy()
+    starts = [phi0, run.phi_y.copy()][:field_count(config.gait)]
     agreed_at = t_min = None
     ratio = None
     for it in range(config.max_direction_iterations + config.max_phase_iterations + 1):
@@ -658,8 +661,7 @@ def run_batch(config) -> Summary:
             agreed_at = None  # agreement must hold to count
             continue
         agreed_at = it if agreed_at is None else agreed_at
-        e0 = float(run.errors(phi0=phi0)[0])
-        ratio = float(run.errors()[0]) / e0 if e0 > 0 else 0.0
+        ratio = max(_ratio(run, f, p0) for f, p0 in enumerate(starts))  # the field furthest from in step
         if ratio < TARGET_RATIO:
             t_min = it
             break

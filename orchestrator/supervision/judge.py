@@ -6,7 +6,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from module_node.core import desired_offsets, phase_error
+from module_node.core import phase_error
+from module_node.rounds import PHASE_KEYS, field_count, field_offsets
 from module_node.core.phase import TARGET_RATIO
 from module_node.shapes import components, topology
 from module_node.wire.messages import StateMsg
@@ -116,12 +117,15 @@ class Judge:
         nb = np.where(np.isin(self.nb, live), self.nb, -1)
         nb[[i for i in range(n) if i not in self.live]] = -1
         dirs = np.array([msgs[i].heading if i in msgs else 0 for i in range(n)])
-        offsets = desired_offsets(dirs)
-        phi = np.array([msgs[i].phase if i in msgs else 0.0 for i in range(n)])
-        phi0 = np.array([obs.first[i].phase if i in obs.first else 0.0 for i in range(n)])
-        e0 = float(phase_error(phi0, nb, offsets))
-        e = float(phase_error(phi, nb, offsets))
-        return True, (e / e0 if e0 > 0 else 0.0)
+        worst = 0.0  # the heading gait's two fields: the one furthest from in step
+        for f in range(field_count(self.cfg.gait)):
+            offsets = field_offsets(self.cfg.gait, f, dirs)
+            key = PHASE_KEYS[f]
+            phi = np.array([getattr(msgs[i], key) if i in msgs else 0.0 for i in range(n)])
+            phi0 = np.array([getattr(obs.first[i], key) if i in obs.first else 0.0 for i in range(n)])
+            e0 = float(phase_error(phi0, nb, offsets))
+            worst = max(worst, float(phase_error(phi, nb, offsets)) / e0 if e0 > 0 else 0.0)
+        return True, worst
 
     def current_ratio(self, obs: Observation) -> float | None:
         """ε/ε(0) of the latest phases, when every live component holds one direction."""
