@@ -40,7 +40,7 @@ from module_node.core import (
     step_setpoints,
 )
 from module_node.core.rules import DIRECTION_RULES, RULES
-from module_node.core.gait import CYCLE_SECONDS, MAX_EXTENSION
+from module_node.core.gait import CYCLE_SECONDS, HEADING_SCHEME, MAX_EXTENSION, step_heading_setpoints
 from module_node.faults import FaultSpecError, SensorFault, parse_fault
 from module_node.rounds import (
     GAITS, PHASE_SCHEMES, SEED_LIMIT, arrival_lags, faulty_reading, field_count, initial_phase, initial_state,
@@ -520,6 +520,16 @@ class ModuleProtocol:
         return o, nb
 
     @property
+    def heading_angle(self) -> float | None:
+        """The heading gait's heading: the light's bearing that came with the value this
+        module holds (radians from east), None where none was told. None under the paper's
+        gait, which walks a face (:attr:`walking`)."""
+        if self.cfg.gait == "paper" or self.state is None:
+            return None
+        b = float(self.state.bearing[0])
+        return None if math.isnan(b) else b
+
+    @property
     def walking(self) -> int:
         """The direction this module walks in (the adaptive rule settles it: ``heading``)."""
         return int(getattr(self.state, self.rule.walks)[0])
@@ -635,13 +645,17 @@ class ModuleProtocol:
                 self._next_round_tick = tick.tick + max(1, int(round(spread))) * tick.ticks
         d = self.walking
         self._rest_or_walk()
-        if self.resting:
+        heading = self.heading_angle
+        if self.resting or (self.cfg.gait == "heading" and heading is None):  # arrived, or no bearing told
             sp = np.zeros((tick.ticks, 8))
+        elif self.cfg.gait == "heading":
+            sp = step_heading_setpoints(tick.time, tick.dt, tick.ticks, self.phase, self.phase_y, heading,
+                                        self.cfg.cycle_seconds, self.cfg.gait_L, HEADING_SCHEME)
         else:
             sp = step_setpoints(tick.time, tick.dt, tick.ticks, self.phase, d, self.cfg.cycle_seconds,
                                 self.cfg.gait_L)
         self._out.append(Publish("act", ActMsg(self.me, tick.tick, tuple(float(x) for x in sp.ravel()),
-                                               d, float(self.phase), self.resting).to_wire()))
+                                               d, float(self.phase), self.resting, heading=heading).to_wire()))
         self._tick = None
 
     def _rest_or_walk(self) -> None:

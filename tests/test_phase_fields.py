@@ -7,6 +7,7 @@ import pytest
 
 from module_node.core import Reading
 from module_node.core.phase import TARGET_RATIO
+from module_node.faults import parse_fault
 from module_node.rounds import initial_phase, phase_fields
 from module_node.shapes import resolve_shape
 from orchestrator.engines.batch import Fleet, Rounds
@@ -78,3 +79,48 @@ def test_module_processes_run_the_batch_engines_two_fields(tmp_path, shape, seed
         assert proc[k] == batch[k], k
     for mine, theirs in zip(proc["modules"], batch["modules"]):
         assert abs(mine["initial"]["phase"] - theirs["initial"]["phase"]) <= 1e-9
+
+
+@pytest.mark.e2e
+def test_the_heading_gait_walks_toward_the_bearing_and_the_processes_walk_the_same_path(tmp_path):
+    """In the physics: the heading gait walks toward a light off the axes (the paper gait
+    walks a face), and module processes over zenoh walk the in-process engine's path to
+    1e-6 with it (same seed, sync, lockstep)."""
+    import uuid
+
+    from typer.testing import CliRunner
+
+    from module_node.sensing import parse_light
+    from orchestrator.cli import app
+    from orchestrator.config import ConsensusConfig, RunConfig
+    from orchestrator.engines.inprocess import run_in_process
+    from tests.helpers import read_json
+
+    def walked(out):
+        track = np.loadtxt(out / "trajectory.csv", delimiter=",", skiprows=1)
+        first, last = track[track[:, 0] == track[0, 0]], track[track[:, 0] == track[-1, 0]]
+        d = last[:, 2:4].mean(axis=0) - first[:, 2:4].mean(axis=0)
+        return math.degrees(math.atan2(d[1], d[0])), track
+
+    bearings = {}
+    for gait in ("paper", "heading"):
+        cc = ConsensusConfig(shape=resolve_shape("single"), light=parse_light("4,4"), seed=1, gait=gait)
+        run_in_process(RunConfig(consensus=cc, cycles=2, warmup=0), tmp_path / gait)
+        bearings[gait] = walked(tmp_path / gait)[0]
+    assert abs(bearings["heading"] - 45.0) < 10.0 and min(abs(bearings["paper"]), abs(bearings["paper"] - 90)) < 5.0
+
+    args = ["--shape", "L", "--light", "6,3", "--seed", 3, "--cycles", 1, "--warmup", 0, "--no-pictures",
+            "--gait", "heading", "--phase-rule", "accelerated", "--fault", "sensor:4:stuck:1.0:south"]
+    cc = ConsensusConfig(shape=resolve_shape("L"), light=parse_light("6,3"), seed=3, gait="heading",
+                         phase_rule="accelerated", direction="adaptive",
+                         faults=(parse_fault("sensor:4:stuck:1.0:south"),))
+    mine = run_in_process(RunConfig(consensus=cc, cycles=1, warmup=0), tmp_path / "mine").to_dict()
+    r = CliRunner().invoke(app, ["run", "--out", str(tmp_path / "theirs"), "--robot", "t" + uuid.uuid4().hex[:10],
+                                 *map(str, args)])
+    assert r.exit_code == 0, r.output
+    theirs = read_json(tmp_path / "theirs" / "summary.json")
+    for key in ("displacement_m", "lateral_drift_m"):
+        assert mine[key] == pytest.approx(theirs[key], abs=1e-6), key
+    np.testing.assert_allclose(walked(tmp_path / "mine")[1], walked(tmp_path / "theirs")[1], atol=1e-6, rtol=0)
+    heading = walked(tmp_path / "mine")[0]
+    assert 0.0 < heading < 90.0  # off the axes, toward the light's side

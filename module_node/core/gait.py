@@ -3,6 +3,9 @@
 Actuator x_{i,j} is the extension of link i's actuator at the end next to link j. A module
 has eight: two per link. For travel direction d, only the links in Γ(d) move; in each,
 the actuator at the front end follows f(θ+φ) and the one at the back end f(θ+φ−π/2).
+
+:func:`heading_setpoints` walks toward any heading with two phase fields: φx drives the
+east/west gait on the N/S links, φy the north/south gait on the E/W links, both at once.
 """
 from __future__ import annotations
 
@@ -79,3 +82,93 @@ def step_setpoints(t0: float, dt: float, ticks: int, phi, d, cycle_seconds: floa
     θ = 2π t / cycle_seconds. The module process and the in-process engine both call this."""
     theta = _TWO_PI * (t0 + dt * np.arange(ticks)) / cycle_seconds
     return setpoints(theta, phi, d, L)
+
+
+# ---- walking toward any heading (two phase fields) ----------------------------------------
+#: How :func:`heading_setpoints` shares a heading between the two gaits (see there).
+HEADING_SCHEMES = ("split", "full", "both", "shared")
+
+# A heading component this small is taken as zero, so that h = π/2 (cos h ≈ 6e-17) is the
+# paper's north gait exactly.
+_AXIS_EPS = 1e-9
+
+
+def heading_components(heading):
+    """(cos h, sin h) of a heading h (radians from east, counter-clockwise), with components
+    within 1e-9 of zero made exactly zero."""
+    h = np.asarray(heading, float)
+    c, s = np.cos(h), np.sin(h)
+    return np.where(np.abs(c) < _AXIS_EPS, 0.0, c), np.where(np.abs(s) < _AXIS_EPS, 0.0, s)
+
+
+def heading_amplitudes(theta, phi_x, phi_y, heading, scheme: str = "full"):
+    """(a_x, a_y) in [0, 1]: the share of L the east/west gait (N/S links, phase φx) and the
+    north/south gait (E/W links, phase φy) move with at θ, for heading h; each of the
+    broadcast shape of the four arguments.
+
+    ``split``: a_x = |cos h|, a_y = |sin h|. ``full``: the same divided by the larger, so the
+    dominant gait moves at full stroke. ``both``: 1 for every non-zero component.
+    ``shared``: whole cycles of one gait or the other, x-cycles in the proportion
+    |cos h| / (|cos h| + |sin h|), spread evenly (cycle k of a gait is its k-th since θ+φ = 0,
+    φ taken in [0, 2π), so a gait switches only where both its actuators rest).
+    """
+    theta, phi_x, phi_y, heading = np.broadcast_arrays(
+        *(np.asarray(a, float) for a in (theta, phi_x, phi_y, heading)))
+    c, s = heading_components(heading)
+    ax, ay = np.abs(c), np.abs(s)
+    if scheme == "split":
+        pass
+    elif scheme == "full":
+        top = np.maximum(ax, ay)
+        ax, ay = ax / top, ay / top
+    elif scheme == "both":
+        ax, ay = (ax > 0).astype(float), (ay > 0).astype(float)
+    elif scheme == "shared":
+        p = ax / (ax + ay)
+
+        def x_cycle(phi):  # is the gait with phase phi in an x-cycle at θ?
+            k = np.floor((theta + np.mod(phi, _TWO_PI)) / _TWO_PI)
+            return np.floor((k + 1) * p + 0.5) - np.floor(k * p + 0.5) >= 1
+
+        ax = np.where(x_cycle(phi_x), 1.0, 0.0) * (ax > 0)
+        ay = np.where(x_cycle(phi_y), 0.0, 1.0) * (ay > 0)
+    else:
+        raise ValueError(f"scheme must be one of {', '.join(HEADING_SCHEMES)}, got {scheme!r}")
+    shape = theta.shape
+    return np.broadcast_to(ax, shape).astype(float), np.broadcast_to(ay, shape).astype(float)
+
+
+def heading_setpoints(theta, phi_x, phi_y, heading, L: float, scheme: str = "full") -> np.ndarray:
+    """The eight setpoints (order :data:`ACTUATORS`) for walking toward heading h.
+
+    The N/S links walk the east gait if cos h > 0 (west if < 0) with phase φx, the E/W links
+    the north gait if sin h > 0 (south if < 0) with phase φy, each as in :func:`setpoints`
+    with its stroke scaled by :func:`heading_amplitudes`. On an axis (h = 0, π/2, π, 3π/2)
+    every scheme is the paper's gait for that direction. All arguments broadcast over a
+    batch: the result has shape (..., 8).
+
+    ``full`` walks best between the axes, and only with the two gaits a quarter cycle apart
+    in every module (φy − φx ≡ π/2 mod π); with φy − φx ≡ 0 it is 25-35 % slower at 45°
+    and bears 3-7° off (bench/gait_heading.py).
+    """
+    c, s = heading_components(heading)
+    ax, ay = heading_amplitudes(theta, phi_x, phi_y, heading, scheme)
+    dx = np.where(c < 0, WEST, EAST)
+    dy = np.where(s < 0, SOUTH, NORTH)
+    x = setpoints(theta, phi_x, dx, L) * ax[..., None]
+    y = setpoints(theta, phi_y, dy, L) * ay[..., None]
+    return x + y
+
+
+def step_heading_setpoints(t0: float, dt: float, ticks: int, phi_x, phi_y, heading, cycle_seconds: float,
+                           L: float, scheme: str = "split") -> np.ndarray:
+    """:func:`heading_setpoints` (ticks, 8) for the ticks of one control step, as
+    :func:`step_setpoints` gives the paper gait's."""
+    theta = _TWO_PI * (t0 + dt * np.arange(ticks)) / cycle_seconds
+    return heading_setpoints(theta, phi_x, phi_y, heading, L, scheme)
+
+
+#: The scheme the heading gait walks with (see :func:`heading_amplitudes`): the dominant
+#: gait at full stroke and the other in proportion, which walked fastest along every
+#: heading measured and within about 2° of it (bench/gait_heading.py, docs/benchmarks.md).
+HEADING_SCHEME = "full"

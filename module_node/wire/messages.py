@@ -302,7 +302,8 @@ class ActMsg(Message):
     """A module's actuator setpoints for the control step starting at ``tick``: eight per
     tick (order ``core.gait.ACTUATORS``), ticks one after the other (``ticks`` of them).
     ``direction`` is the one it walks (or would: ``resting`` says it has arrived at the
-    light and holds its actuators retracted)."""
+    light and holds its actuators retracted). Under the heading gait ``heading`` is the
+    bearing it walks toward (radians from east; None: none told, and it stands still)."""
 
     TYPE: ClassVar[str] = "act"
     module: int
@@ -311,6 +312,7 @@ class ActMsg(Message):
     direction: int
     phase: float
     resting: bool = False
+    heading: float | None = None
 
     @property
     def ticks(self) -> int:
@@ -326,7 +328,8 @@ class ActMsg(Message):
         return dict(module=_num(d["module"], "module", **_ID), tick=_num(d["tick"], "tick", **_SEQ),
                     setpoints=_steps(d["setpoints"], "setpoints"),
                     direction=_num(d["direction"], "direction", lo=0, hi=4, integer=True),
-                    phase=_num(d["phase"], "phase", **_PHASE), resting=_bool(d["resting"], "resting"))
+                    phase=_num(d["phase"], "phase", **_PHASE), resting=_bool(d["resting"], "resting"),
+                    heading=None if d.get("heading") is None else _num(d["heading"], "heading", lo=-math.pi, hi=math.pi))
 
 
 @dataclass(frozen=True)

@@ -12,7 +12,7 @@ from orchestrator.output import modules
 from module_node.protocol import ARRIVALS, PHASE_SCHEMES
 from orchestrator.config import DEFAULT_ARRIVE_AT, RUN_TIMEOUT_S
 from orchestrator.cli.common import (
-    DEFAULT_MARGIN, DIRECTION_HELP, LIGHT_HELP, PHASE_RULE_HELP, AlphaOpt, Direction, EndpointsOpt, FaultOpt, MarginOpt, Mode, OutOpt, PhaseRule, RobotOpt,
+    DEFAULT_MARGIN, DIRECTION_HELP, GAIT_HELP, LIGHT_HELP, PHASE_RULE_HELP, Gait, AlphaOpt, Direction, EndpointsOpt, FaultOpt, MarginOpt, Mode, OutOpt, PhaseRule, RobotOpt,
     SecureOpt, SeedOpt, ShapeOpt, bad_input, check_robot_id, check_secure, choice_enum, config_errors, endpoints,
     out_dir, parse_ids, progress_bar, run_errors, say,
 )
@@ -68,6 +68,9 @@ def run(
     outlier_margin: MarginOpt = DEFAULT_MARGIN,
     direction: Annotated[Direction, typer.Option(help=DIRECTION_HELP)] = Direction.adaptive,
     phase_rule: Annotated[PhaseRule, typer.Option(help=PHASE_RULE_HELP)] = PhaseRule.paper,
+    gait: Annotated[Gait, typer.Option(help=GAIT_HELP + " The heading gait walks toward the light's bearing "
+                                       "that came with the value the robot agrees on, and stands still "
+                                       "where no bearing was told.")] = Gait.paper,
     params: Annotated[Optional[Path], typer.Option(help="JSON file overriding body parameters (see sim_bridge/params.py).")] = None,
     engine: Annotated[RunEngine, typer.Option(help="processes: the physics process and one process per module over zenoh; inprocess: the same module protocols and physics in this process (sync, no process faults; the same path with the same seed).")] = RunEngine.processes,
     gui: Annotated[bool, typer.Option(help="Open PyBullet's window (needs a display).")] = False,
@@ -90,7 +93,7 @@ def run(
         raise bad_input("--light and --light-path: give one of them, a light that stays or a light that moves")
     with config_errors():
         cc = api.consensus_config(shape, mode.value, "east" if light is None else light, fault or (), alpha, seed, outlier_margin,
-                                  direction.value, phase_rule.value, parts)
+                                  direction.value, phase_rule.value, parts, gait.value)
         rc = api.run_config(cc, cycles, warmup, phases.value, friction, params, gui, light_path,
                             None if arrive_at == 0 else arrive_at, event or (), arrival.value)
     if gui and not os.environ.get("DISPLAY"):
