@@ -26,6 +26,7 @@ from module_node.core import DirectionParams
 from module_node.sensing import Light, sense_grid
 from module_node.shapes import FACE_STEPS, Shape
 from orchestrator.experiments import direction_scaling as ds
+from tests.test_trial_generation import plain_random_cells
 
 
 class OldShape(Shape):
@@ -59,22 +60,9 @@ class OldShape(Shape):
 
 
 def old_random_shape(n: int, rng: np.random.Generator) -> OldShape:
-    cells = {(0, 0)}
-    frontier = list(FACE_STEPS)
-    listed = set(frontier)
-    while len(cells) < n:
-        k = int(rng.integers(len(frontier)))
-        frontier[k], frontier[-1] = frontier[-1], frontier[k]
-        pick = frontier.pop()
-        cells.add(pick)
-        for dr, dc in FACE_STEPS:
-            q = (pick[0] + dr, pick[1] + dc)
-            if q not in cells and q not in listed:
-                listed.add(q)
-                frontier.append(q)
-    r0 = min(r for r, _ in cells)
-    c0 = min(c for _, c in cells)
-    return OldShape(f"random-{n}", tuple(sorted((r - r0, c - c0) for r, c in cells)))
+    # the growth as first written: the plain code tests/test_trial_generation.py holds the
+    # library to
+    return OldShape(f"random-{n}", plain_random_cells(n, rng))
 
 
 def old_make_trial(rng: np.random.Generator, params: DirectionParams, sizes=ds.SIZES,
