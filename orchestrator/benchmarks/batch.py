@@ -33,7 +33,7 @@ def current_offers(fleet: Fleet, state, sensed: np.ndarray, idx: np.ndarray):
     nb = fleet.neighbours[idx]
     j = np.where(nb >= 0, nb, 0)
     return NeighbourOffers(nb >= 0, nb, state.direction[j], state.confidence[j], state.tie[j],
-                           sensed[j], state.seq[j])
+                           sensed[j], state.seq[j], state.bearing[j])
 
 
 def one_at_a_time(trial: ds.Trial, mode: str, params: DirectionParams, rng) -> int:
