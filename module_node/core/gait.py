@@ -147,9 +147,10 @@ def heading_setpoints(theta, phi_x, phi_y, heading, L: float, scheme: str = "ful
     every scheme is the paper's gait for that direction. All arguments broadcast over a
     batch: the result has shape (..., 8).
 
-    ``full`` walks best between the axes, and only with the two gaits a quarter cycle apart
-    in every module (φy − φx ≡ π/2 mod π); with φy − φx ≡ 0 it is 25-35 % slower at 45°
-    and bears 3-7° off (bench/gait_heading.py).
+    ``full`` walks best between the axes (bench/gait_heading.py), and best with the two gaits
+    a quarter cycle apart in every module (φy − φx ≡ π/2 mod π): it then bears within 5° of
+    h (off toward the north/south axis) at up to 1.7 times the east gait's speed; with
+    φy − φx ≡ 0 it is 11-37 % slower and bears up to 9° off.
     """
     c, s = heading_components(heading)
     ax, ay = heading_amplitudes(theta, phi_x, phi_y, heading, scheme)
