@@ -161,15 +161,15 @@ def heading_setpoints(theta, phi_x, phi_y, heading, L: float, scheme: str = "ful
     return x + y
 
 
+#: The scheme the heading gait walks with (see :func:`heading_amplitudes`): the dominant
+#: gait at full stroke and the other in proportion, which walked fastest along every
+#: heading measured, 2° off it on average and at most 5° (bench/gait_heading.py).
+HEADING_SCHEME = "full"
+
+
 def step_heading_setpoints(t0: float, dt: float, ticks: int, phi_x, phi_y, heading, cycle_seconds: float,
-                           L: float, scheme: str = "split") -> np.ndarray:
+                           L: float, scheme: str = HEADING_SCHEME) -> np.ndarray:
     """:func:`heading_setpoints` (ticks, 8) for the ticks of one control step, as
     :func:`step_setpoints` gives the paper gait's."""
     theta = _TWO_PI * (t0 + dt * np.arange(ticks)) / cycle_seconds
     return heading_setpoints(theta, phi_x, phi_y, heading, L, scheme)
-
-
-#: The scheme the heading gait walks with (see :func:`heading_amplitudes`): the dominant
-#: gait at full stroke and the other in proportion, which walked fastest along every
-#: heading measured and within about 2° of it (bench/gait_heading.py, docs/benchmarks.md).
-HEADING_SCHEME = "full"
