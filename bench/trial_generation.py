@@ -23,10 +23,9 @@ from functools import cached_property
 import numpy as np
 
 from module_node.core import DirectionParams
-from module_node.sensing import Light, sense_grid
 from module_node.shapes import FACE_STEPS, Shape
 from orchestrator.experiments import direction_scaling as ds
-from tests.test_trial_generation import plain_random_cells
+from tests.test_trial_generation import plain_trial
 
 
 class OldShape(Shape):
@@ -59,29 +58,12 @@ class OldShape(Shape):
         return ecc
 
 
-def old_random_shape(n: int, rng: np.random.Generator) -> OldShape:
-    # the growth as first written: the plain code tests/test_trial_generation.py holds the
-    # library to
-    return OldShape(f"random-{n}", plain_random_cells(n, rng))
-
-
 def old_make_trial(rng: np.random.Generator, params: DirectionParams, sizes=ds.SIZES,
                    outlier_share: float = ds.OUTLIER_SHARE) -> ds.Trial:
-    n = int(rng.integers(sizes[0], sizes[1] + 1))
-    shape = old_random_shape(n, rng)
-    lo, hi = shape.positions.min(axis=0) - 3, shape.positions.max(axis=0) + 3
-    light = Light(*rng.uniform(lo, hi))
-    d, c = sense_grid(light, shape.positions)
-    outlier = None
-    if rng.random() < outlier_share:
-        nb = shape.neighbours
-        nb_max = np.where(nb >= 0, c[np.where(nb >= 0, nb, 0)], -np.inf).max(axis=1)
-        eligible = np.flatnonzero((nb >= 0).any(axis=1) & (nb_max < 1.0 - params.outlier_margin))
-        if eligible.size:
-            outlier = int(rng.choice(eligible))
-            d[outlier] = int(rng.integers(1, 5))
-            c[outlier] = 1.0
-    return ds.Trial(shape, light, d, c, outlier)
+    # the trial as first written: the plain code tests/test_trial_generation.py holds the
+    # library to
+    cells, light, d, c, outlier, _ = plain_trial(rng, params, sizes, outlier_share)
+    return ds.Trial(OldShape(f"random-{len(cells)}", cells), light, d, c, outlier)
 
 
 def old_make_trials(trials: int, seed: int, params: DirectionParams) -> list[ds.Trial]:
