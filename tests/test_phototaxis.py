@@ -1,7 +1,9 @@
 """Phototaxis while walking, on the adaptive direction rule: a robot reaches a light past a
 stuck sensor and rests there, reaches one off the axes and stays, turns round when the
-light jumps to its other side. The default suite runs one of each kind; the rest of the
-cases are marked slow (``scripts/test -m slow -k phototaxis``)."""
+light jumps to its other side. The default suite runs one of each kind (the stuck sensor:
+the ring over real processes here, and L's stuck front sensor in-process in the phototaxis
+experiment, tests/test_experiments.py); the rest of the cases are marked slow
+(``scripts/test -m slow -k phototaxis``)."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -49,9 +51,10 @@ def reached_and_rested(s, stay: float = 1.5) -> None:
 def test_the_ring_reaches_the_light_past_a_stuck_sensor_and_never_walks_west(tmp_path):
     """The run that failed on the paper's rule: module 3 (top row) stuck at 1.0 toward
     west, an outlier at the start; as the robot nears the light, honest readings come
-    close to it, and the paper's rule then followed it west for good. Real processes."""
+    close to it, and the paper's rule then followed it west for good. Real processes. Seed 0
+    rests at the light at 88 s, in cycle 9 of 12 (the paper's rule turns west at 33 s)."""
     assert RING.read_text() == "#####\n#...#\n#...#\n#####\n"
-    s = walk(tmp_path / "run", str(RING), "2,4", ["sensor:3:stuck:1.0:west"], engine="processes")
+    s = walk(tmp_path / "run", str(RING), "2,4", ["sensor:3:stuck:1.0:west"], cycles=12, engine="processes")
     reached_and_rested(s)
     track = centroid_track(tmp_path / "run")
     assert track[:, 1].min() - track[0, 1] > -0.5, "it walked west"
@@ -61,8 +64,8 @@ def test_the_ring_reaches_the_light_past_a_stuck_sensor_and_never_walks_west(tmp
 CASES = [(shape, where) for shape in ("fig4", "comb") for where in ("front", "middle", "back")]
 
 
-@pytest.mark.parametrize("shape, where", [pytest.param(*c, marks=() if c == ("fig4", "front") else pytest.mark.slow)
-                                         for c in CASES])
+@pytest.mark.slow
+@pytest.mark.parametrize("shape, where", CASES)
 def test_a_stuck_sensor_anywhere_in_the_robot_is_never_followed(tmp_path, shape, where):
     from module_node.shapes import resolve_shape
 
@@ -86,24 +89,25 @@ def test_a_light_off_the_axes_is_reached_and_the_robot_stays_there(tmp_path):
     reached_and_rested(s, stay=1.5)
 
 
-@pytest.mark.parametrize("shape", ["L", pytest.param("fig4", marks=pytest.mark.slow),
-                                   pytest.param("square-4", marks=pytest.mark.slow)])
-def test_the_robot_turns_round_when_the_light_jumps_to_its_other_side(tmp_path, shape):
-    """East of the robot for 40 s, then west of it: the robot heads east, turns round, and
-    walks at least 2 modules back west."""
+@pytest.mark.parametrize("shape, jump, cycles", [("L", 20, 10), pytest.param("fig4", 40, 14, marks=pytest.mark.slow),
+                                                 pytest.param("square-4", 40, 14, marks=pytest.mark.slow)])
+def test_the_robot_turns_round_when_the_light_jumps_to_its_other_side(tmp_path, shape, jump, cycles):
+    """East of the robot for ``jump`` seconds, then west of it: the robot heads east, turns
+    round, and walks at least 2 modules back west. (L, seed 0: 0.6 module east by 20 s,
+    turned at 24 s, 2.7 modules back west by the end of cycle 10.)"""
     from module_node.shapes import resolve_shape
 
     sh = resolve_shape(shape)
     x0, x1 = sh.positions[:, 0].min(), sh.positions[:, 0].max()
     cy = sh.positions[:, 1].mean()
-    path = f"{x1 + 4:g},{cy:g}@0;{x1 + 4:g},{cy:g}@40;{x0 - 6:g},{cy:g}@40.2"
-    s = walk(tmp_path, shape, "east", cycles=14, light_path=path)
+    path = f"{x1 + 4:g},{cy:g}@0;{x1 + 4:g},{cy:g}@{jump};{x0 - 6:g},{cy:g}@{jump + 0.2:g}"
+    s = walk(tmp_path, shape, "east", cycles=cycles, light_path=path)
     track = centroid_track(tmp_path)
-    east = track[track[:, 0] <= 40]
+    east = track[track[:, 0] <= jump]
     assert east[-1, 1] - east[0, 1] > 0.3, "it did not head east first"
     turn = east[-1, 1]
     assert track[-1, 1] <= turn - 2.0, (turn, track[-1, 1])
-    later = [h["direction"] for h in s.crawl.direction_history if h["t"] > 60]
+    later = [h["direction"] for h in s.crawl.direction_history if h["t"] > jump + 20]
     assert later.count(2) / len(later) > 0.8  # it walks west from then on
 
 
