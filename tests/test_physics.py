@@ -58,10 +58,11 @@ def test_coordinated_pair_beats_synchronized():
     assert coordinated >= 0.5 and coordinated > 3 * max(synchronized, 0.0), (coordinated, synchronized)
 
 
-@pytest.mark.parametrize("shape_name", ["comb", "ladder"])
+@pytest.mark.parametrize("shape_name", ["comb", pytest.param("ladder", marks=pytest.mark.slow)])
 def test_synchronized_phases_stall_where_modules_are_joined_by_connectors(shape_name):
     """Fig. 8A on shapes whose columns are odd and symmetric: with rigid ties between modules
-    they walked synchronized as one big module; the 2.5 N connectors slip instead."""
+    they walked synchronized as one big module; the 2.5 N connectors slip instead. The comb
+    (8 modules) by default; the ladder (13) is slow."""
     cells = resolve_shape(shape_name).cells
     coordinated, _ = crawl(shape_name, 1, [math.pi * (c % 2) for _, c in cells], cycles=3)
     synchronized, _ = crawl(shape_name, 1, [0.0] * len(cells), cycles=3)
@@ -205,17 +206,6 @@ def test_a_relative_out_that_starts_with_a_dash_is_a_folder_to_every_process(tmp
     assert s["cycles"] == 1 and (tmp_path / "-x" / "trajectory.csv").is_file()
 
 
-@pytest.mark.e2e
-def test_same_seed_same_trajectory_in_lockstep(tmp_path):
-    runs = []
-    for k in range(2):
-        amorph_run(tmp_path / str(k), "--shape", "pair-along", "--light", "5,0", "--cycles", 1,
-                   "--warmup", 0, "--seed", 7, "--mode", "sync", "--no-pictures")
-        runs.append(np.loadtxt(tmp_path / str(k) / "trajectory.csv", delimiter=",", skiprows=1))
-    assert runs[0].shape == runs[1].shape
-    np.testing.assert_allclose(runs[0], runs[1], atol=1e-6, rtol=0)
-
-
 @pytest.mark.parametrize("args, what", [
     (["--friction", "-1"], "--friction: must be a number > 0"),
     (["--params", "nosuch.json"], "--params: nosuch.json: cannot read JSON"),
@@ -280,13 +270,16 @@ def test_long_control_steps_reach_the_bridge(tmp_path):
 
 @pytest.mark.e2e
 def test_a_noisy_sensor_run_is_reproducible_from_its_seed(tmp_path):
-    """Noise is drawn once per round from the sensor's own stream; it used to draw from the
-    consensus stream on every sense message, whose number depends on the wall clock."""
+    """The same seed in lockstep (sync, the default) walks the same trajectory over real
+    processes, a noisy sensor included. Noise is drawn once per round from the sensor's own
+    stream; it used to draw from the consensus stream on every sense message, whose number
+    depends on the wall clock."""
     runs = []
     for k in range(2):
         amorph_run(tmp_path / str(k), "--shape", "square-2", "--fault", "sensor:1:noise:0.05",
-                   "--seed", 3, "--cycles", 1, "--warmup", 0, "--no-pictures")
+                   "--seed", 3, "--cycles", 1, "--warmup", 0, "--mode", "sync", "--no-pictures")
         runs.append(np.loadtxt(tmp_path / str(k) / "trajectory.csv", delimiter=",", skiprows=1))
+    assert runs[0].shape == runs[1].shape
     np.testing.assert_allclose(runs[0], runs[1], atol=1e-6, rtol=0)
 
 
