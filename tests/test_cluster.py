@@ -19,7 +19,9 @@ from tests.helpers import ROOT, amorph, start_amorph, wait_for
 
 
 PHASE_SCHEMES = ("phase-schemes", "--quick")
-PHOTOTAXIS = ("phototaxis", "--quick")
+# One module to one light: a phototaxis trial through the cluster as cheaply as it comes
+# (L's, the --quick ones, run in tests/test_experiments.py).
+PHOTOTAXIS = ("phototaxis", "--shapes", "single", "--placements", "near", "--faults", "none", "--seeds", "1")
 # The commands' environment: a local run must not be sent to a cluster by $AMORPH_CLUSTER.
 ENV = {k: v for k, v in os.environ.items() if k != "AMORPH_CLUSTER"}
 
@@ -118,7 +120,7 @@ def test_a_worker_on_changed_code_is_refused_by_name(cluster, tmp_path):
 def test_experiments_on_the_cluster_equal_the_local_run_though_a_worker_dies_mid_trial(cluster, tmp_path):
     from orchestrator.experiments.cluster import TOPIC
 
-    # phototaxis --quick: local, then on the cluster
+    # phototaxis: local, then on the cluster
     amorph("experiment", *PHOTOTAXIS, "--out", tmp_path / "photo-local", timeout=900, env=ENV)
     amorph("experiment", *PHOTOTAXIS, "--out", tmp_path / "photo-cluster", "--cluster", cluster.address,
            timeout=900, env=ENV)
