@@ -1,11 +1,16 @@
-"""Small seeded versions of the scaling experiments (Fig. 10, 11); the full ones are slow."""
+"""Small seeded versions of the scaling experiments (Fig. 10, 11), and every experiment's
+quick version through `amorph experiment all --quick`; the full ones are slow."""
 import json
+from pathlib import Path
 
 import pytest
 from typer.testing import CliRunner
 
+import orchestrator.cli.experiment as experiment_cli
 from orchestrator.cli import app
+from orchestrator.experiments.presets import PRESETS
 from orchestrator.experiments.reliability import DETECT_BOUND_S
+from tests.helpers import read_json
 
 runner = CliRunner()
 
@@ -110,61 +115,111 @@ def test_phase_scaling_full(tmp_path):
     assert res["square_below_random_fraction"] == 1.0
 
 
-@pytest.mark.e2e
-def test_all_quick_and_resume(tmp_path):
-    """`amorph experiment all --quick`: every experiment, small and seeded; repeating it with
-    the same --out reuses the finished trials. (That another seed runs kept process trials
-    again, and the same seed keeps them, is held by the direction-scaling test above: the
-    reliability scenarios are kept the same way, by kept_or_made on their config.)"""
-    r = runner.invoke(app, ["experiment", "all", "--quick", "--out", str(tmp_path)])
-    assert r.exit_code == 0, r.output
-    for sub, png in [("direction-scaling", "direction_scaling.png"), ("phase-scaling", "phase_scaling.png"),
-                     ("phase-schemes", "phase_schemes.png"), ("shapes", "shapes.png"),
-                     ("aggregation", "aggregation.png"), ("reliability", "reliability.png"),
-                     ("phototaxis", "phototaxis.png"), ("gathering", "gathering.png")]:
-        assert (tmp_path / sub / "results.json").is_file(), sub
-        assert (tmp_path / sub / png).stat().st_size > 5_000, sub
-    ps = json.loads((tmp_path / "phase-schemes" / "results.json").read_text())
+def _phase_schemes(out: Path) -> None:
+    """pair-along and L, coordinated faster than synchronized; the same command again with
+    one trial missing runs that one only and gives the same results."""
+    ps = read_json(out / "results.json")
     assert set(ps["shapes"]) == {"pair-along", "L"}
     for row in ps["shapes"].values():
         assert {"coordinated", "synchronized", "random"} <= set(row)
         assert row["coordinated"]["mean"] > row["synchronized"]["mean"]
-    agg = json.loads((tmp_path / "aggregation" / "results.json").read_text())
+    trials = sorted((out / "trials").glob("*.json"))
+    assert len(trials) == 6
+    stamp = {t: t.stat().st_mtime_ns for t in trials}
+    trials[0].unlink()
+    r = runner.invoke(app, ["experiment", "phase-schemes", "--shapes", "pair-along,L", "--cycles", "1",
+                            "--seeds", "1", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    assert trials[0].is_file()  # the missing trial ran again
+    assert all(t.stat().st_mtime_ns == stamp[t] for t in trials[1:])  # the others were reused
+    assert read_json(out / "results.json")["shapes"] == ps["shapes"]
+
+
+def _aggregation(out: Path) -> None:
+    agg = read_json(out / "results.json")
     assert set(agg["by_friction"]["0.6"]) >= {"1-one", "2-along", "4-across"}
-    rel = json.loads((tmp_path / "reliability" / "results.json").read_text())
+
+
+def _reliability(out: Path) -> None:
+    """Every scenario passes; R1 (kill after agreement), R2 and R3 are judged on their runs
+    as tests/test_reliability.py judges its own (which leaves these three to this run); the
+    same seed again keeps every verdict."""
+    from tests.test_reliability import HUNG_NOT_BEFORE_S, assert_noticed, sensed_expected, survivors_agree
+
+    rel = read_json(out / "results.json")
     assert rel["shape"] == "square-3" and rel["all_pass"] and rel["seed"] == 0
     assert {r["scenario"]["group"] for r in rel["scenarios"].values()} == {"R0", "F1", "R1", "R2", "R3", "R4", "R5"}
     kill = rel["scenarios"]["R1-kill-1-after"]
     assert kill["alive"] == [0, 1, 2, 3, 5, 6, 7, 8] and 0 <= kill["detect_max_s"] < DETECT_BOUND_S
     assert all(r["leftover_processes"] == 0 for r in rel["scenarios"].values())
-    pt = json.loads((tmp_path / "phototaxis" / "results.json").read_text())
+    light = rel["light"]
+    assert [r["scenario"]["faults"] for r in (rel["scenarios"][n] for n in ("R1-kill-1-after", "R2-stop", "R3-restart"))] \
+        == [["kill:4@3"], ["stop:4@1.5"], ["kill:4@1", "restart:4@3"]]  # module 4: the middle one
+    s = read_json(out / "runs" / "R1-kill-1-after" / "summary.json")
+    assert s["status"] == "converged" and s["modules"][4]["alive"] is False
+    assert_noticed(s, 4, {1, 3, 5, 7}, ["lost"])  # every neighbour, once
+    assert len(survivors_agree(s)) == 1 and survivors_agree(s) <= sensed_expected("square-3", light)
+    assert s["phase_error_ratio"] < 0.05
+    # agreed before the kill: the figure is the first agreement's, and the kill broke nothing
+    assert s["direction_iterations"] <= s["modules"][4]["final"]["updates"]
+    assert s["reagreement_iterations"] == [0.0]
+    s = read_json(out / "runs" / "R2-stop" / "summary.json")
+    assert s["status"] == "converged" and 4 not in s["alive"]
+    assert_noticed(s, 4, {1, 3, 5, 7}, ["lost"], earliest=HUNG_NOT_BEFORE_S)  # every neighbour, once
+    assert s["phase_error_ratio"] < 0.05
+    s = read_json(out / "runs" / "R3-restart" / "summary.json")
+    assert s["status"] == "converged" and 4 in s["alive"]
+    assert_noticed(s, 4, {1, 3, 5, 7}, ["lost", "back"])
+    assert len(survivors_agree(s)) == 1 and survivors_agree(s) <= sensed_expected("square-3", light)
+    assert s["phase_error_ratio"] < 0.05
+    # The same seed again: every verdict kept, none run again.
+    kept = {f: f.stat().st_mtime_ns for f in (out / "trials").glob("*.json")}
+    r = runner.invoke(app, ["experiment", "reliability", "--quick", "--seed", "0", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    assert len(kept) == 7 and all(f.stat().st_mtime_ns == t for f, t in kept.items())
+
+
+def _phototaxis(out: Path) -> None:
+    pt = read_json(out / "results.json")
     assert [(r["shape"], r["placement"], r["fault"]) for r in pt["rows"]] == [
         ("L", "near", "none"), ("L", "near", "stuck-front")]
     for row in pt["rows"]:  # both reach the light and rest there, the stuck one included
         assert row["arrived"] and row["reached"] and row["time_over_ideal"] > 1.0, row
     assert pt["rows"][1]["following_faulty"] == 0.0  # never a step the stuck sensor's way
     assert pt["summary"]["arrived_fraction"] == 1.0
-    ga = json.loads((tmp_path / "gathering" / "results.json").read_text())
+
+
+def _gathering(out: Path) -> None:
+    ga = read_json(out / "results.json")
     (row,) = ga["rows"]  # two 2×2 robots one behind the other: they latch, rest, and follow as one
     assert row["layout"] == "behind" and row["ok"] and row["latches"] >= 1 and row["parts_at_end"] == 1, row
     assert row["offset_error_rad_max"] < 0.3 and row["speed_vs_one_module"] >= 0.5
-    trials = sorted((tmp_path / "phase-schemes" / "trials").glob("*.json"))
-    assert len(trials) == 6
-    stamp = {t: t.stat().st_mtime_ns for t in trials}
-    trials[0].unlink()
-    r = runner.invoke(app, ["experiment", "phase-schemes", "--shapes", "pair-along,L", "--cycles", "1",
-                            "--seeds", "1", "--out", str(tmp_path / "phase-schemes")])
+
+
+#: What each experiment's quick run must show beyond its results.json and its figure.
+QUICK_CHECKS = {"phase-schemes": _phase_schemes, "aggregation": _aggregation, "reliability": _reliability,
+                "phototaxis": _phototaxis, "gathering": _gathering}
+STARTS_NOTHING = ("direction-scaling", "phase-scaling")  # the batch engine: the fast tier runs them
+
+
+@pytest.mark.parametrize("name", [pytest.param(n, marks=() if n in STARTS_NOTHING else pytest.mark.e2e)
+                                  for n in PRESETS])
+def test_all_quick_and_resume(tmp_path, monkeypatch, name):
+    """`amorph experiment all --quick`, one experiment at a time (the suite's two workers
+    share them): each small and seeded into its folder, with its results and figure; the
+    trial experiments, repeated with the same --out, reuse what finished. (That another
+    seed runs kept process trials again, and the same seed keeps them, is held by the
+    direction-scaling test above: the reliability scenarios are kept the same way, by
+    kept_or_made on their config.)"""
+    monkeypatch.setattr(experiment_cli, "PRESETS", {name: PRESETS[name]})
+    r = runner.invoke(app, ["experiment", "all", "--quick", "--out", str(tmp_path)])
     assert r.exit_code == 0, r.output
-    assert trials[0].is_file()  # the missing trial ran again
-    assert all(t.stat().st_mtime_ns == stamp[t] for t in trials[1:])  # the others were reused
-    again = json.loads((tmp_path / "phase-schemes" / "results.json").read_text())
-    assert again["shapes"] == ps["shapes"]
-    # The reliability scenarios with the same seed again: every verdict kept, none run again.
-    rel = tmp_path / "reliability"
-    kept = {f: f.stat().st_mtime_ns for f in (rel / "trials").glob("*.json")}
-    r = runner.invoke(app, ["experiment", "reliability", "--quick", "--seed", "0", "--out", str(rel)])
-    assert r.exit_code == 0, r.output
-    assert len(kept) == 7 and all(f.stat().st_mtime_ns == t for f, t in kept.items())
+    assert f"— {name}" in r.output and sorted(p.name for p in tmp_path.iterdir()) == [name]
+    out = tmp_path / name
+    assert (out / "results.json").is_file()
+    assert (out / PRESETS[name].quick.picture).stat().st_size > 5_000
+    if name in QUICK_CHECKS:
+        QUICK_CHECKS[name](out)
 
 
 def test_experiment_bad_input(tmp_path):

@@ -72,8 +72,11 @@ def survivors_agree(s):
     return dirs
 
 
-@pytest.mark.parametrize("mode", ["sync", "async"])
-@pytest.mark.parametrize("when", [0.0, 2.0])  # during direction consensus, and after agreement
+# A kill during direction consensus and after agreement. The sync kill after agreement is the
+# reliability experiment's R1 scenario on square-3: its quick run (tests/test_experiments.py)
+# is judged with the helpers above, as are its R2 (SIGSTOP) and R3 (kill, then restart), so
+# these three are not run again here.
+@pytest.mark.parametrize("mode, when", [("sync", 0.0), ("async", 0.0), ("async", 2.0)])
 def test_r1_killed_module_is_detected_and_the_rest_agree(tmp_path, mode, when):
     s, light = run_with(tmp_path, "square-3", mode, f"kill:4@{when}")
     assert s["status"] == "converged"
@@ -99,21 +102,6 @@ def test_r1_three_kills_split_the_robot_and_each_part_agrees(tmp_path):
     assert len(left) == 1 and len(right) == 1
     for victim, live_neighbours in ((1, {0, 2}), (4, {3, 5}), (7, {6, 8})):  # as the survivors saw it
         assert_noticed(s, victim, live_neighbours, ["lost"])
-    assert s["phase_error_ratio"] < 0.05
-
-
-def test_r2_hung_module_is_detected_and_the_rest_converge(tmp_path):
-    s, _ = run_with(tmp_path, "square-3", "sync", "stop:4@1.5")
-    assert s["status"] == "converged" and 4 not in s["alive"]
-    assert_noticed(s, 4, {1, 3, 5, 7}, ["lost"], earliest=HUNG_NOT_BEFORE_S)  # every neighbour, once
-    assert s["phase_error_ratio"] < 0.05
-
-
-def test_r3_restarted_module_rejoins_and_falls_into_phase(tmp_path):
-    s, light = run_with(tmp_path, "square-3", "async", "kill:4@1.5", "restart:4@3")
-    assert s["status"] == "converged" and 4 in s["alive"]
-    assert_noticed(s, 4, {1, 3, 5, 7}, ["lost", "back"])
-    assert len(survivors_agree(s)) == 1 and survivors_agree(s) <= sensed_expected("square-3", light)
     assert s["phase_error_ratio"] < 0.05
 
 
