@@ -30,8 +30,12 @@ def consensus(out, *args):
     return read_json(out / "summary.json")
 
 
-CASES = [(s, m) for s in ("single", "pair-along", "L", "fig4", "square-4", "random-30")
-         for m in ("sync", "async")]
+# Sync on every shape: the same rounds as the batch engine, round for round. Async, where
+# only the outcome can be compared, on the two hardest robots: fig4 with a stuck sensor and
+# the 30 modules of random-30 (async module processes on square-3 are also run by
+# tests/test_link.py and tests/test_reliability.py, on fig4 by the accelerated rule's test below).
+CASES = [(s, "sync") for s in ("single", "pair-along", "L", "fig4", "square-4", "random-30")] + \
+    [("fig4", "async"), ("random-30", "async")]
 
 
 @pytest.mark.parametrize("shape, mode", CASES)
