@@ -34,7 +34,7 @@ def test_the_documented_script_with_a_main_guard_runs(tmp_path):
     r = subprocess.run([sys.executable, str(script)], cwd=tmp_path, capture_output=True, text=True, timeout=600,
                        env={**os.environ, "PYTHONPATH": str(ROOT)})
     assert r.returncode == 0, r.stderr
-    assert (tmp_path / "out" / "aggregation" / "results.json").is_file()
+    assert (tmp_path / "out" / "schemes" / "results.json").is_file()
     assert "pybullet build time" not in r.stdout + r.stderr  # the workers import it quietly
 
 
