@@ -42,10 +42,6 @@ GAITS = ("paper", "heading")
 FIELD_DIRECTIONS = (EAST, NORTH)
 PHASE_KEYS = ("phase", "phase_y")
 STEP_KEYS = ("step", "step_y")
-#: The phase fields a state message carries beside the direction rule's, by phase rule
-#: (the paper's gait: one field; see :func:`phase_fields`).
-PHASE_FIELDS = {"paper": ("phase",), "accelerated": ("phase", "step") + ESTIMATE_FIELDS}
-
 
 def phase_fields(phase_rule: str, gait: str = "paper") -> tuple[str, ...]:
     """The phase fields a state message carries under ``phase_rule`` and ``gait``."""
@@ -197,7 +193,7 @@ def arrival_lags(updated_at, arrived_at, interval):
     return np.where(np.isfinite(lag) & (interval > 0), lag, 0.0)
 
 
-__all__ = ["SEED_LIMIT", "RESTART_SEED_STEP", "restart_seed", "PHASE_SCHEMES", "PHASE_FIELDS", "GAITS",
+__all__ = ["SEED_LIMIT", "RESTART_SEED_STEP", "restart_seed", "PHASE_SCHEMES", "GAITS",
            "FIELD_DIRECTIONS", "PHASE_KEYS", "STEP_KEYS", "phase_fields", "field_count", "field_offsets",
            "INTERVAL_SMOOTHING", "initial_phase", "initial_state",
            "faulty_reading", "round_update", "async_ready", "next_interval", "arrival_lags"]
