@@ -21,7 +21,7 @@ import math
 
 import numpy as np
 
-from module_node.core import ESTIMATE_FIELDS, DiameterEstimate, Reading, desired_offsets, estimate_update, field_step
+from module_node.core import ESTIMATE_FIELDS, DiameterEstimate, Reading, desired_offsets, estimate_update, field_step, quarter_lock
 from module_node.core.compass import EAST, NORTH
 from module_node.core.draws import STREAM_PHASE, STREAM_ROUND, STREAM_SENSOR, STREAM_START, Draws
 from module_node.core.rules import DirectionRule
@@ -154,6 +154,8 @@ def round_update(rule: DirectionRule, params, phase_rule: str, alpha, coordinate
                                phi_prev=prev[:, f], diameter=None if est is None else est.diameter,
                                neighbour_step=held.get(STEP_KEYS[f]), lag=lag)
                     for f in range(phi.shape[1])], axis=1).reshape(np.shape(phase))
+    if np.ndim(phase) == 2:
+        new = quarter_lock(new)  # φy a quarter cycle after φx: the diagonal gait's best (gait.py)
     if coordinated.all():
         return state, new, np.array(phase, float), est
     wide = coordinated.reshape((-1,) + (1,) * (np.ndim(phase) - 1))

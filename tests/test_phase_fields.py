@@ -5,7 +5,9 @@ import math
 import numpy as np
 import pytest
 
-from module_node.core import Reading
+from hypothesis import given, strategies as st
+
+from module_node.core import Reading, quarter_lock, quarter_offset
 from module_node.core.phase import TARGET_RATIO
 from module_node.faults import parse_fault
 from module_node.rounds import initial_phase, phase_fields
@@ -35,6 +37,33 @@ def test_both_fields_reach_their_offsets_whatever_the_direction(mode, phase_rule
     # The fields' offsets do not depend on the direction: the same seed gives the same phases.
     np.testing.assert_allclose(runs[0].phi, runs[1].phi, atol=1e-12)
     np.testing.assert_allclose(runs[0].phi_y, runs[1].phi_y, atol=1e-12)
+
+
+@given(st.lists(st.tuples(st.floats(-50, 50), st.floats(-50, 50)), min_size=1, max_size=20),
+       st.floats(0.001, 0.5))
+def test_the_quarter_lock_moves_each_module_toward_a_quarter_cycle_and_keeps_its_mean(pairs, gain):
+    phi = np.array(pairs, float)
+    out = quarter_lock(phi, gain)
+    np.testing.assert_allclose(out.sum(axis=1), phi.sum(axis=1), atol=1e-9)  # mean phase kept
+    before, after = np.abs(quarter_offset(*phi.T)), np.abs(quarter_offset(*out.T))
+    assert (after <= before + 1e-9).all()
+    near = np.abs(before - math.pi / 2) > 1e-6  # off the repeller: strictly nearer
+    assert (after[near & (before > 1e-6)] < before[near & (before > 1e-6)]).all()
+
+
+@pytest.mark.parametrize("phase_rule", ["paper", "accelerated"])
+@pytest.mark.parametrize("shape", ["comb", "random-30"])
+def test_the_fields_come_in_step_and_a_quarter_cycle_apart(shape, phase_rule):
+    """φy − φx starts anywhere; after the rounds the fields are in step and every module's
+    φy sits a quarter cycle after its φx (mod π), where the diagonal gait walks best.
+    Without the pull, this seed leaves every module 0.5–1.3 rad from it."""
+    run = _run(resolve_shape(shape), 1, "sync", phase_rule, seed=4)
+    assert np.abs(quarter_offset(run.phi, run.phi_y)).max() > 0.5
+    eps0 = [run.errors(field=f)[0] for f in (0, 1)]
+    for _ in range(300):
+        run.iterate()
+    assert max(run.errors(field=f)[0] / eps0[f] for f in (0, 1)) < TARGET_RATIO
+    assert np.abs(quarter_offset(run.phi, run.phi_y)).max() < 0.1
 
 
 def test_the_paper_gait_keeps_one_field_and_its_first_draw():

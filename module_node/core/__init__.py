@@ -15,7 +15,7 @@ from module_node.core.direction import (
 from module_node.core.phase import (
     AlphaError, check_alpha, default_alpha, desired_offsets, module_errors, phase_update,
     phase_error, t_min, PHASE_RULES, ESTIMATE_FIELDS, DiameterEstimate, accelerated_update,
-    estimate_update, field_step, phase_step,
+    estimate_update, field_step, phase_step, QUARTER_GAIN, quarter_offset, quarter_lock,
 )
 
 __all__ = [
@@ -27,4 +27,5 @@ __all__ = [
     "AlphaError", "check_alpha", "default_alpha", "desired_offsets", "module_errors", "phase_update",
     "phase_error", "t_min", "PHASE_RULES", "ESTIMATE_FIELDS", "DiameterEstimate",
     "accelerated_update", "estimate_update", "field_step", "phase_step",
+    "QUARTER_GAIN", "quarter_offset", "quarter_lock",
 ]

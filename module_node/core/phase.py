@@ -322,6 +322,37 @@ def estimate_update(state: DiameterEstimate, ids, present, lead, hop, beat, far,
     return out
 
 
+# ---- the heading gait's two fields, a quarter cycle apart ---------------------------------
+
+#: The rate at which the heading gait pulls each module's φy − φx toward a quarter cycle
+#: (mod half a cycle): near it, 2 % of what is left per round. Weak beside Alg. 1's α, so
+#: the fields come in step first (docs/phototaxis.md has the trials that chose it).
+QUARTER_GAIN = 0.02
+
+
+def quarter_offset(phi_x, phi_y) -> np.ndarray:
+    """How far φy − φx is from a quarter cycle, modulo half a cycle: in [−π/2, π/2).
+
+    Two coordinated fields have the same φy − φx modulo π in every module (each field's
+    offsets are 0 or ±π, and they differ by π on every face), so this is one number for a
+    robot whose fields are in step."""
+    d = np.asarray(phi_y, float) - np.asarray(phi_x, float) - math.pi / 2
+    return (d + math.pi / 2) % math.pi - math.pi / 2
+
+
+def quarter_lock(phi, gain: float = QUARTER_GAIN) -> np.ndarray:
+    """The fields ``phi`` (B, 2) — φx, φy — after a pull of δ = φy − φx toward π/2 (mod π),
+    half on each field: δ moves by (gain/2)·sin 2δ.
+
+    Smooth in δ, so modules whose fields are nearly in step are pulled nearly alike, and
+    a pull much weaker than the coordination cannot hold two parts of a robot on opposite
+    sides of δ ≡ 0 (a wrapped, proportional pull of 0.1 did: the comb's fields stayed 10–17 %
+    out of step). The pull moves each module's mean phase by nothing."""
+    phi = np.asarray(phi, float)
+    pull = 0.25 * gain * np.sin(2 * (phi[:, 1] - phi[:, 0]))
+    return phi + np.stack([-pull, pull], axis=1)
+
+
 # ---- one phase update, whichever rule ----------------------------------------------------
 
 #: ``paper``: Alg. 1 (:func:`phase_update`); ``accelerated``: :func:`accelerated_update`
