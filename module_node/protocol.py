@@ -267,6 +267,12 @@ class ModuleProtocol:
         self.cfg = config
         self.rule = RULES[config.direction]
         self.me = config.module
+        # The heading gait walks the module's centre toward the light, so the reading it
+        # rests on comes only as it passes: the adaptive rule offers it at once (``prompt``).
+        self.params = config.params
+        if (config.gait == "heading" and config.arrive_at is not None
+                and getattr(config.params, "prompt", 0) is None):
+            self.params = dataclasses.replace(config.params, prompt=config.arrive_at)
         # Timers only (async start and jitter): every value a round uses is keyed by module
         # and round (module_node.rounds), so the schedule never shifts a result's draws.
         self._schedule = np.random.default_rng([config.seed, config.module, STREAM_SCHEDULE])
@@ -487,7 +493,7 @@ class ModuleProtocol:
 
     def _start(self, now: float) -> None:
         cfg = self.cfg
-        self.state = initial_state(self.rule, self._perceive(0), [self.me], cfg.params, cfg.seed)
+        self.state = initial_state(self.rule, self._perceive(0), [self.me], self.params, cfg.seed)
         phi = initial_phase(cfg.seed, [self.me], cfg.phases, cfg.initial_phase, field_count(cfg.gait))
         self.phase, self.phase_y = (float(phi[0]), 0.0) if phi.ndim == 1 else map(float, phi[0])
         self.phase_prev, self.phase_y_prev = self.phase, self.phase_y  # no momentum at the start
@@ -548,7 +554,7 @@ class ModuleProtocol:
         phi = np.array([[self.phase, self.phase_y]] if two else [self.phase])
         was = np.array([[self.phase_prev, self.phase_y_prev]] if two else [self.phase_prev])
         self.state, phase, prev, self.estimate = round_update(
-            self.rule, cfg.params, cfg.phase_rule, cfg.alpha, cfg.phases == "coordinated", self.state,
+            self.rule, self.params, cfg.phase_rule, cfg.alpha, cfg.phases == "coordinated", self.state,
             self._perceive(r), offers, nb, phi, was, self.estimate, [self.me], [r], cfg.seed, lag)
         if two:
             (self.phase, self.phase_y), (self.phase_prev, self.phase_y_prev) = map(float, phase[0]), map(float, prev[0])

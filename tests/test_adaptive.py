@@ -346,6 +346,22 @@ def test_reading_hysteresis_small_changes_wait_big_ones_do_not():
     assert step(s, Reading.of(3, 0.55), quiet, off).direction[0] == 3
 
 
+def test_a_reading_that_rises_to_prompt_is_offered_at_once():
+    """The heading gait's robot rests on a reading it holds only while it passes the light."""
+    quiet = offers(nb(1, 1, 0.2, 2, sensed=0.9))  # a neighbour close behind: no outlier
+    for prompt, offered in ((None, [0.95, 0.95, 1.0]), (1.0, [1.0, 1.0, 1.0])):
+        p = AdaptiveParams(band=0.1, dwell=3, prompt=prompt)
+        r, s = module(1, 0.95, p)
+        got = []
+        for _ in range(3):
+            s = step(s, Reading.of(1, 1.0), quiet, p)
+            got.append(round(float(s.confidence[0]), 2))
+        assert got == offered, prompt
+        for _ in range(2):  # another face at the same reading still waits
+            s = step(s, Reading.of(3, 1.0), quiet, p)
+            assert s.direction[0] == 1
+
+
 def test_invalid_reading_is_no_candidate():
     r, s = module(1, math.nan)
     assert s.direction[0] == 0 and s.src[0] == -1
@@ -368,7 +384,7 @@ def test_rng_draws_do_not_depend_on_data():
 
 @pytest.mark.parametrize("bad", [dict(stale_limit=0), dict(max_age=0), dict(hold=0), dict(dwell=0),
                                  dict(band=-0.1), dict(band=math.nan), dict(stale_limit=2.5),
-                                 dict(outlier_margin=0)])
+                                 dict(outlier_margin=0), dict(prompt=0.0), dict(prompt=1.5)])
 def test_bad_params_are_refused(bad):
     with pytest.raises(ValueError):
         AdaptiveParams(**bad)

@@ -123,3 +123,37 @@ def test_arrival_is_in_the_summary(tmp_path):
     assert h[0]["resting"] == 0.0 and h[-1]["resting"] == 1.0
     dist = [x["light_distance_m"] for x in h]
     assert dist[-1] < dist[0]
+
+
+@pytest.mark.parametrize("shape", ["single", "fig4", "comb", "square-4"])
+def test_a_light_at_a_bearing_lies_on_its_ray_at_its_distance(shape):
+    """``bB-dD``: on the ray at B degrees from the robot's centre, D modules from the
+    nearest module centre; ``spread`` draws B in 0–90° and D in 3–10 from the trial's seed."""
+    from module_node.shapes import resolve_shape
+
+    s = resolve_shape(shape)
+    centre = s.positions.mean(axis=0)
+    for placement, b, d in (("b30-d6", 30.0, 6.0), ("b-45-d3.5", -45.0, 3.5), ("b90-d10", 90.0, 10.0)):
+        light = np.array(ph.light_at(s, placement))
+        assert np.linalg.norm(s.positions - light, axis=1).min() == pytest.approx(d, abs=1e-3)
+        v = light - centre
+        assert np.degrees(np.arctan2(v[1], v[0])) == pytest.approx(b, abs=1e-3)
+    drawn = [ph.aim(s, "spread", seed) for seed in range(20)]
+    assert drawn == [ph.aim(s, "spread", seed) for seed in range(20)]  # the seed's, every time
+    assert all(0 <= b <= 90 and 3 <= d <= 10 for b, d in drawn) and len(set(drawn)) == 20
+    assert ph.aim(s, "near") is None and ph.light_at(s, "near") == ph.light_at(s, "near", seed=5)
+
+
+def test_placements_are_checked_and_the_ideal_leaves_the_broken_sensor_out():
+    from module_node.shapes import resolve_shape
+
+    for good in ("near", "spread", "moving", "b22.5-d8", "b-10-d1"):
+        assert ph.check_placement(good) == good
+    for bad in ("b30", "b30-d0.5", "d6", "sideways", "b30-d6x"):
+        with pytest.raises(ValueError, match="bB-dD"):
+            ph.check_placement(bad)
+    s = resolve_shape("L")
+    light = ph.light_at(s, "near")
+    front = ph.faulty_module(s, light, "stuck-front")
+    assert ph.straight_line(s, light, front) > ph.straight_line(s, light) + 0.5  # the next face is farther
+    assert ph.straight_line(s, light, ph.faulty_module(s, light, "none")) == ph.straight_line(s, light)

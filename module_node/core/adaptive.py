@@ -102,7 +102,11 @@ Settling (no dithering near a light): three filters, none of which acts in a sta
   moved by at least ``band`` (two grid steps), otherwise once the new reading has lasted
   ``dwell`` updates, so a reading on a grid boundary that flips with every small move is
   not re-offered at every update. The offered reading stays within ``band`` of the sensed
-  one; rules 1 and 2 judge the sensed one. Walking in a kinematic model (no physics),
+  one; rules 1 and 2 judge the sensed one. A reading that rises to ``prompt`` or above is
+  offered at once (another face at that reading waits). A module of the heading gait walks
+  its centre toward the light, so on a diagonal its nearest face comes within 0.4 module of
+  it (reads 1.0, where the robot rests) only for a few rounds as it passes, fewer than
+  ``dwell``; its protocol sets ``prompt`` to ``arrive_at``. Walking in a kinematic model (no physics),
   heading changes at the light dropped from ~14 to ~2 per 100 rounds at 0.02 module/round
   and to ~3 at 0.005.
 * Hold: ``heading``, the direction to walk, follows ``direction`` once that has lasted H
@@ -140,13 +144,16 @@ DEFAULT_DWELL = 16
 class AdaptiveParams(DirectionParams):
     """The paper's ``outlier_margin`` and ``tie_noise``, plus (see the module docstring)
     ``stale_limit`` K, ``max_age``, ``hold`` H and the reading hysteresis ``band`` (in
-    confidence; 0: off) and ``dwell`` (updates)."""
+    confidence; 0: off), ``dwell`` (updates) and ``prompt`` (a reading that rises to at least
+    this is offered at once; None: none is, unless the module protocol of the heading gait
+    sets it to its ``arrive_at``)."""
 
     stale_limit: int = DEFAULT_STALE_LIMIT
     max_age: int = DEFAULT_MAX_AGE
     hold: int = DEFAULT_HOLD
     band: float = DEFAULT_BAND
     dwell: int = DEFAULT_DWELL
+    prompt: float | None = None
 
     def __post_init__(self):
         super().__post_init__()
@@ -156,6 +163,8 @@ class AdaptiveParams(DirectionParams):
                 raise ValueError(f"{name} must be an integer ≥ 1, got {v!r}")
         if not (np.isfinite(self.band) and self.band >= 0):
             raise ValueError(f"band must be a number ≥ 0, got {self.band!r}")
+        if self.prompt is not None and not (isinstance(self.prompt, (int, float)) and 0 < self.prompt <= 1):
+            raise ValueError(f"prompt must be in (0, 1] or None, got {self.prompt!r}")
 
     @property
     def fresh_limit(self) -> int:
@@ -326,8 +335,11 @@ def adaptive_update(state: AdaptiveState, reading: Reading, offers: AdaptiveOffe
         moved = r_ok & rep_ok & ((reading.direction != state.rep_direction) | (r_conf != state.rep_confidence))
         steady = (reading.direction == state.last_direction) & (r_conf == state.last_confidence)
         big = np.abs(r_conf - state.rep_confidence) >= params.band - GRID_EPS
+        # A rise to ``prompt`` or above (where the robot rests) is offered at once.
+        top = (r_conf >= (np.inf if params.prompt is None else params.prompt) - GRID_EPS) & (
+            state.rep_confidence < r_conf - GRID_EPS)
     dwelt = np.where(moved, np.where(steady, state.dwelt + 1, 1), 0)
-    take = r_ok & (~rep_ok | ~moved | big | (dwelt >= params.dwell) | suspect)
+    take = r_ok & (~rep_ok | ~moved | big | top | (dwelt >= params.dwell) | suspect)
     rep_dir = np.where(take, reading.direction, np.where(r_ok, state.rep_direction, NONE)).astype(np.int64)
     rep_conf = np.where(take, r_conf, np.where(r_ok, state.rep_confidence, np.nan))
     dwelt = np.where(take, 0, dwelt)

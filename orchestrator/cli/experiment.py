@@ -11,7 +11,7 @@ import typer
 from rich.markup import escape
 
 from orchestrator.cli.common import (
-    DIRECTION_HELP, PHASE_RULE_HELP, Direction, Engine, PhaseRule, MarginOpt, Mode, OutOpt, QuickOpt, SeedOpt, bad_input, check_out, config_errors, finite, on_command_line, out_dir, refuse_given,
+    DIRECTION_HELP, GAIT_HELP, PHASE_RULE_HELP, Direction, Engine, Gait, PhaseRule, MarginOpt, Mode, OutOpt, QuickOpt, SeedOpt, bad_input, check_out, config_errors, finite, on_command_line, out_dir, refuse_given,
     err, progress_bar, say, tracked,
 )
 from orchestrator.config import shape_of
@@ -207,9 +207,11 @@ def phototaxis(
     out: OutOpt,
     quick: Annotated[bool, typer.Option(help="L toward a near light, with and without a stuck front sensor, one seed (the test suite runs it).")] = False,
     shapes: Annotated[str, typer.Option(help="Comma-separated built-in names or shape files.")] = ",".join(P.shapes),
-    placements: Annotated[str, typer.Option(help="Where the light is: near (3 modules east of the robot), far (8), off-axis (4 east and 4 north of its north-east corner), behind (3 west), moving (from near, north at half a module's speed).")] = ",".join(P.placements),
+    placements: Annotated[str, typer.Option(help="Where the light is: near (3 modules east of the robot), far (8), off-axis (4 east and 4 north of its north-east corner), behind (3 west), moving (from near, north at half a module's speed); bB-dD (at bearing B degrees from east, seen from the robot's centre, D modules from its nearest module, e.g. b30-d6); spread (a bearing in 0–90° and a distance of 3–10 modules drawn from each trial's seed).")] = ",".join(P.placements),
     faults: Annotated[str, typer.Option(help="none; stuck-front, stuck-middle, stuck-back (a sensor stuck at 1.0 toward the wrong way on the module nearest the light, nearest the centre, farthest); nan (a NaN sensor on the front module).")] = ",".join(P.faults),
     seeds: SeedsOpt = P.seeds,
+    gait: Annotated[Gait, typer.Option(help=GAIT_HELP)] = Gait(P.gait),
+    phase_rule: Annotated[PhaseRule, typer.Option(help=PHASE_RULE_HELP)] = PhaseRule(P.phase_rule),
     cluster: ClusterOpt = None,
 ):
     """Walking to a light on the adaptive direction rule: arrival, time over the ideal,
@@ -217,14 +219,22 @@ def phototaxis(
 
     Finished trials in OUT/trials are reused when repeated."""
     if quick:
-        refuse_given(on_command_line(ctx, "shapes", "placements", "faults", "seeds"),
+        refuse_given(on_command_line(ctx, "shapes", "placements", "faults", "seeds", "gait", "phase_rule"),
                      "cannot be given with --quick (it runs its own small preset)")
         config = PRESETS["phototaxis"].quick
     else:
-        from orchestrator.experiments.phototaxis import FAULTS, PLACEMENTS
+        from orchestrator.experiments.phototaxis import FAULTS, check_placement
 
-        config = Phototaxis(_shape_list(shapes), _choices(placements, "--placements", PLACEMENTS + ("moving",)),
-                            _choices(faults, "--faults", FAULTS), seeds)
+        names = [p.strip() for p in placements.split(",") if p.strip()]
+        if not names:
+            raise bad_input("--placements: expected at least one placement")
+        for p in names:
+            try:
+                check_placement(p)
+            except ValueError as exc:
+                raise bad_input(f"--placements: {exc}") from None
+        config = Phototaxis(_shape_list(shapes), tuple(dict.fromkeys(names)), _choices(faults, "--faults", FAULTS),
+                            seeds, gait.value, phase_rule.value)
     _run(config, out, cluster)
 
 

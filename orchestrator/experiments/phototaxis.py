@@ -9,23 +9,32 @@ Each trial is an in-process physics run (the same module protocol and physics as
 * a light placed relative to the robot's bounding box: ``near`` (3 modules beyond its east
   edge), ``far`` (8 beyond), ``off-axis`` (4 east and 4 north of its north-east corner),
   ``behind`` (3 beyond its west edge), or ``moving`` (from near, north along the east side
-  at about half a module's speed: tracking);
+  at about half a module's speed: tracking); or at a bearing from the robot's centre:
+  ``bB-dD`` (bearing B degrees counter-clockwise from east, D modules from the nearest
+  module centre), or ``spread``, whose bearing (0–90°) and distance (3–10 modules) each
+  trial draws from its seed and shape;
 * a fault: none; a sensor stuck at 1.0 toward the direction away from the light on the
   module nearest the light (``stuck-front``), the one nearest the robot's centre
   (``stuck-middle``) or the one farthest from it (``stuck-back``); or a NaN sensor on the
   front module (``nan``). A lone module has no neighbour to judge its sensor by, so the
   single module runs without faults.
 
+A trial walks with ``gait`` (``paper``: four directions; ``heading``: toward the light's
+bearing, docs/phototaxis.md) and ``phase_rule``.
+
 Measured per trial: whether and when every module rested at the light (``arrived_s``), the
-ideal time (the straight line that brings the face nearest the light to where the robot
-rests — its reading rounds to ``--arrive-at``, a face within 0.4 module —, at one module's
-own speed, measured in the same experiment), the fraction of
+ideal time (the straight line that brings the face nearest the light, of a module with an
+honest sensor, to where the robot rests — its reading rounds to ``--arrive-at``, a face
+within 0.4 module —, at one module's own straight speed on the paper's gait, measured in
+the same experiment), the fraction of
 control steps the robot walked the stuck sensor's way, the distance to the light over time,
 and for the moving light the tracking error (median distance after the first arrival).
 """
 from __future__ import annotations
 
 import math
+import re
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -38,7 +47,10 @@ from orchestrator.config import DEFAULT_ARRIVE_AT
 from orchestrator.experiments import trials as trials_common
 
 SHAPES = ("single", "L", "fig4", "comb", "square-4")
-PLACEMENTS = ("near", "far", "off-axis", "behind")
+PLACEMENTS = ("near", "far", "off-axis", "behind", "spread")
+SPREAD_BEARINGS = (0.0, 90.0)  # degrees: where ``spread`` draws a light's bearing from
+SPREAD_DISTANCES = (3.0, 10.0)  # modules from the nearest module centre
+_AIMED = re.compile(r"b(-?\d+(?:\.\d+)?)-d(\d+(?:\.\d+)?)")
 FAULTS = ("none", "stuck-front", "stuck-middle", "stuck-back", "nan")
 REACHED = 1.0  # modules: a light is reached when the nearest module centre is this close
 MOVING_SPEED = 0.5  # of one module's own speed
@@ -53,10 +65,13 @@ class Trial:
     fault: str
     seed: int
     cycles: int
+    gait: str = "paper"
+    phase_rule: str = "paper"
 
     @property
     def key(self) -> str:
-        return (f"{self.shape}-{self.placement}-{self.fault}-s{self.seed}-c{self.cycles}"
+        walk = "" if (self.gait, self.phase_rule) == ("paper", "paper") else f"-{self.gait}-{self.phase_rule}"
+        return (f"{self.shape}-{self.placement}-{self.fault}-s{self.seed}-c{self.cycles}{walk}"
                 f"-{trials_common.body_fingerprint()}")
 
 
@@ -65,17 +80,52 @@ def _box(shape):
     return p[:, 0].min(), p[:, 0].max(), p[:, 1].min(), p[:, 1].max(), p.mean(axis=0)
 
 
-def light_at(shape, placement: str) -> tuple[float, float]:
-    """Where ``placement`` puts the light (module units) for ``shape`` (at the start)."""
+def check_placement(text: str) -> str:
+    """``text`` if it names a placement, else ValueError saying what is allowed."""
+    if text in PLACEMENTS + ("moving",):
+        return text
+    m = _AIMED.fullmatch(text)
+    if m and float(m.group(2)) >= 1.0:
+        return text
+    raise ValueError(f"placement {text!r}: expected one of {', '.join(PLACEMENTS + ('moving',))}, "
+                     f"or bB-dD (bearing B degrees from east, D ≥ 1 modules away, e.g. b30-d6)")
+
+
+def aim(shape, placement: str, seed: int = 0) -> tuple[float, float] | None:
+    """(bearing in degrees, distance in modules) of a placement at a bearing (``bB-dD``, or
+    ``spread`` drawn from ``seed`` and the shape's name), None for the others."""
+    m = _AIMED.fullmatch(placement)
+    if m:
+        return float(m.group(1)), float(m.group(2))
+    if placement != "spread":
+        return None
+    rng = np.random.default_rng([seed, zlib.crc32(shape.name.encode())])
+    return round(float(rng.uniform(*SPREAD_BEARINGS)), 1), round(float(rng.uniform(*SPREAD_DISTANCES)), 2)
+
+
+def light_at(shape, placement: str, seed: int = 0) -> tuple[float, float]:
+    """Where ``placement`` puts the light (module units) for ``shape`` (at the start): a
+    bearing's light lies on the ray from the robot's centre, where its nearest module
+    centre is the distance away."""
     x0, x1, y0, y1, (cx, cy) = _box(shape)
-    return {"near": (x1 + 3, cy), "far": (x1 + 8, cy), "off-axis": (x1 + 4, y1 + 4),
-            "behind": (x0 - 3, cy), "moving": (x1 + 3, cy)}[placement]
+    aimed = aim(shape, placement, seed)
+    if aimed is None:
+        return {"near": (x1 + 3, cy), "far": (x1 + 8, cy), "off-axis": (x1 + 4, y1 + 4),
+                "behind": (x0 - 3, cy), "moving": (x1 + 3, cy)}[placement]
+    b, d = math.radians(aimed[0]), aimed[1]
+    u = np.array([math.cos(b), math.sin(b)])
+    p = shape.positions - np.array([cx, cy])
+    lo, hi = 0.0, float(np.abs(p).sum(axis=1).max()) + d + 1  # nearest distance grows with r out here
+    for _ in range(60):
+        r = (lo + hi) / 2
+        lo, hi = (r, hi) if np.linalg.norm(p - r * u, axis=1).min() < d else (lo, r)
+    return round(cx + hi * u[0], 4), round(cy + hi * u[1], 4)
 
 
-def light_spec(shape, placement: str, v_module: float, seconds: float) -> str:
+def light_spec(shape, placement: str, v_module: float, seconds: float, seed: int = 0) -> str:
     """The light as ``amorph run`` takes it: ``X,Y`` or, moving, a path ``X,Y@T;X,Y@T``
     northward at MOVING_SPEED of one module's speed ``v_module`` (modules per second)."""
-    x, y = light_at(shape, placement)
+    x, y = light_at(shape, placement, seed)
     if placement != "moving":
         return f"{x:g},{y:g}"
     return f"{x:g},{y:g}@0;{x:g},{y + MOVING_SPEED * v_module * seconds:g}@{seconds:g}"
@@ -91,24 +141,31 @@ def away_from(shape, light) -> int:
     return SOUTH if dy > 0 else NORTH
 
 
-def fault_spec(shape, light, kind: str) -> str | None:
-    """The fault a trial injects, as ``--fault`` takes it (None for none)."""
+def faulty_module(shape, light, kind: str) -> int | None:
+    """The module whose sensor a trial's fault ``kind`` breaks (None for none)."""
     if kind == "none":
         return None
     p = shape.positions
     dist = np.linalg.norm(p - np.array(light), axis=1)
-    module = {"stuck-front": int(np.argmin(dist)), "nan": int(np.argmin(dist)),
-              "stuck-back": int(np.argmax(dist)),
-              "stuck-middle": int(np.argmin(np.linalg.norm(p - p.mean(axis=0), axis=1)))}[kind]
+    return {"stuck-front": int(np.argmin(dist)), "nan": int(np.argmin(dist)),
+            "stuck-back": int(np.argmax(dist)),
+            "stuck-middle": int(np.argmin(np.linalg.norm(p - p.mean(axis=0), axis=1)))}[kind]
+
+
+def fault_spec(shape, light, kind: str) -> str | None:
+    """The fault a trial injects, as ``--fault`` takes it (None for none)."""
+    module = faulty_module(shape, light, kind)
+    if module is None:
+        return None
     if kind == "nan":
         return f"sensor:{module}:nan"
     return f"sensor:{module}:stuck:1.0:{direction_name(away_from(shape, light))}"
 
 
 def trials(shapes=SHAPES, placements=PLACEMENTS + ("moving",), faults=FAULTS, seeds: int = 3,
-           cycles_for=None) -> list[Trial]:
+           cycles_for=None, gait: str = "paper", phase_rule: str = "paper") -> list[Trial]:
     """Every combination, the single module without faults; ``cycles_for(shape,
-    placement)`` the gait cycles each walks."""
+    placement, seed)`` the gait cycles each walks."""
     out = []
     for s in shapes:
         for pl in placements:
@@ -118,7 +175,7 @@ def trials(shapes=SHAPES, placements=PLACEMENTS + ("moving",), faults=FAULTS, se
                 if pl == "moving" and f != "none":
                     continue  # tracking is judged on honest sensors
                 for seed in range(seeds):
-                    out.append(Trial(s, pl, f, seed, cycles_for(s, pl)))
+                    out.append(Trial(s, pl, f, seed, cycles_for(s, pl, seed), gait, phase_rule))
     return out
 
 
@@ -129,20 +186,23 @@ def rest_radius(arrive_at: float = DEFAULT_ARRIVE_AT) -> float:
     return LIGHT_SCALE * math.sqrt(1.0 / raw - 1.0)
 
 
-def straight_line(shape, light) -> float:
+def straight_line(shape, light, faulty: int | None = None) -> float:
     """The ideal walk (modules): the straight line that brings the face nearest the light
-    to within :func:`rest_radius` of it."""
+    to within :func:`rest_radius` of it, leaving out the faces of module ``faulty`` (a
+    broken sensor never counts toward arriving)."""
     faces, _ = grid_faces(shape.positions)
+    if faulty is not None and shape.n > 1:
+        faces = np.delete(faces, faulty, axis=0)
     d = float(np.min(np.linalg.norm(faces.reshape(-1, 2) - np.array(light), axis=1)))
     return max(d - rest_radius(), 0.0)
 
 
-def cycles_needed(shape_name: str, placement: str, per_cycle: float) -> int:
+def cycles_needed(shape_name: str, placement: str, per_cycle: float, seed: int = 0) -> int:
     """Gait cycles a trial walks: twice what the straight line needs at ``per_cycle``
     modules per cycle, and four to agree and fall into step (the moving light: as long as
     the far one)."""
     shape = resolve_shape(shape_name)
-    light = light_at(shape, "far" if placement == "moving" else placement)
+    light = light_at(shape, "far" if placement == "moving" else placement, seed)
     return int(math.ceil(2 * straight_line(shape, light) / per_cycle + 4))
 
 
@@ -166,12 +226,12 @@ def _run_trial(job: Job) -> dict:
     from orchestrator.engines.inprocess import run_in_process
 
     shape = resolve_shape(trial.shape)
-    light = light_at(shape, trial.placement)
+    light = light_at(shape, trial.placement, trial.seed)
     fault = fault_spec(shape, light, trial.fault)
-    spec = light_spec(shape, trial.placement, v_module, trial.cycles * cycle_seconds())
+    spec = light_spec(shape, trial.placement, v_module, trial.cycles * cycle_seconds(), trial.seed)
     moving = "@" in spec
     cc = consensus_config(shape, light="east" if moving else spec, faults=[fault] if fault else [],
-                          seed=trial.seed, direction="adaptive")
+                          seed=trial.seed, direction="adaptive", gait=trial.gait, phase_rule=trial.phase_rule)
     s = run_in_process(run_config(cc, cycles=trial.cycles, warmup=0, light_path=spec if moving else None))
     c = s.crawl
     return {"key": trial.key, "trial": trial.__dict__, "light": spec, "fault_spec": fault,
@@ -180,7 +240,9 @@ def _run_trial(job: Job) -> dict:
             "history": [[h["t"], h["direction"], h["fraction"], h["resting"], h["light_distance_m"]]
                         for h in c.direction_history],
             "start_distance_modules": float(np.min(np.linalg.norm(shape.positions - np.array(light), axis=1))),
-            "straight_line_modules": straight_line(shape, light),
+            "bearing_deg": None if aim(shape, trial.placement, trial.seed) is None
+            else aim(shape, trial.placement, trial.seed)[0],
+            "straight_line_modules": straight_line(shape, light, faulty_module(shape, light, trial.fault)),
             "side": c.body["side"], "sim_seconds": c.sim_seconds, "real_time_factor": c.real_time_factor}
 
 
@@ -202,13 +264,16 @@ def single_module_speed() -> float:
 
 # ---- the experiment -----------------------------------------------------------------
 
-def run(shapes, placements, faults, seeds: int, out: Path, progress=None) -> dict:
+def run(shapes, placements, faults, seeds: int, out: Path, progress=None, gait: str = "paper",
+        phase_rule: str = "paper") -> dict:
     v = single_module_speed()
     per_cycle = v * cycle_seconds()
-    todo = trials(shapes, placements, faults, seeds, lambda s, pl: cycles_needed(s, pl, per_cycle))
+    todo = trials(shapes, placements, faults, seeds, lambda s, pl, seed: cycles_needed(s, pl, per_cycle, seed),
+                  gait, phase_rule)
     res = trials_common.run_trials([Job(t, v) for t in todo], out, _run_trial, progress, "phototaxis")
     rows = [judge(res[t.key], v) for t in todo]
-    return {"experiment": "phototaxis", "direction_rule": "adaptive", "single_module_speed_modules_per_s": v,
+    return {"experiment": "phototaxis", "direction_rule": "adaptive", "gait": gait, "phase_rule": phase_rule,
+            "single_module_speed_modules_per_s": v,
             "single_module_modules_per_cycle": per_cycle, "seeds": seeds, "rows": rows,
             "summary": summarise(rows)}
 
@@ -224,7 +289,11 @@ def judge(r: dict, v_module: float) -> dict:
     stuck = r["stuck_direction"]
     following = (float(np.mean([h[1] == stuck for h in hist])) if stuck is not None and hist else None)
     t = r["trial"]
-    return {**t, "light": r["light"], "fault_spec": r["fault_spec"], "arrived": arrived is not None,
+    bearing = r.get("bearing_deg")
+    off_axis = t["placement"] == "off-axis" or (bearing is not None and not math.isclose(
+        math.remainder(bearing, 90.0), 0.0, abs_tol=1e-9))
+    return {**t, "light": r["light"], "fault_spec": r["fault_spec"], "bearing_deg": bearing, "off_axis": off_axis,
+            "arrived": arrived is not None,
             "arrived_s": arrived, "ideal_s": ideal,
             "time_over_ideal": (arrived / ideal) if arrived is not None and ideal > 0 else None,
             "final_distance_modules": r["light_distance_m"] / side,
@@ -256,10 +325,15 @@ def summarise(rows: list[dict]) -> dict:
             by[key][v] = {"runs": len(g), "arrived": frac(g, "arrived"),
                           "median_time_over_ideal": _median(r["time_over_ideal"] for r in g)}
     following = [r["following_faulty"] for r in stuck]
+    off = [r for r in still if r.get("off_axis")]
+    times = [r["time_over_ideal"] for r in still if r["time_over_ideal"] is not None]
     return {"runs": len(still), "arrived_fraction": frac(still, "arrived"),
             "reached_fraction": frac(still, "reached"),
             "stuck_runs": len(stuck), "stuck_arrived_fraction": frac(stuck, "arrived"),
             "median_time_over_ideal": _median(r["time_over_ideal"] for r in still),
+            "max_time_over_ideal": max(times) if times else None,
+            "off_axis_runs": len(off), "off_axis_arrived_fraction": frac(off, "arrived"),
+            "off_axis_median_time_over_ideal": _median(r["time_over_ideal"] for r in off),
             "following_faulty_mean": float(np.mean(following)) if following else None,
             "following_faulty_max": float(np.max(following)) if following else None,
             "moving_runs": len(moving),

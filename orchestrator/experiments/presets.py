@@ -18,6 +18,7 @@ from module_node.core import PHASE_RULES, DirectionParams
 from module_node.core.direction import DEFAULT_OUTLIER_MARGIN
 from module_node.core.rules import DIRECTION_RULES
 from module_node.protocol import MODES, ProtocolConfig
+from module_node.rounds import GAITS
 from orchestrator.config import ConfigError
 from orchestrator.experiments.common import line_label, r2_text
 from orchestrator.experiments.direction_scaling import OUTLIER_SHARE
@@ -223,12 +224,15 @@ class Phototaxis(Experiment):
     picture: ClassVar[str] = "phototaxis.png"
     module: ClassVar[str] = "phototaxis"
     shapes: tuple[str, ...] = ("single", "L", "fig4", "comb", "square-4")
-    placements: tuple[str, ...] = ("near", "far", "off-axis", "behind", "moving")
+    placements: tuple[str, ...] = ("near", "far", "off-axis", "behind", "spread", "moving")
     faults: tuple[str, ...] = ("none", "stuck-front", "stuck-middle", "stuck-back", "nan")
     seeds: int = 3
+    gait: str = "paper"
+    phase_rule: str = "paper"
 
     def run(self, out: Path, progress: Progress | None = None) -> dict:
-        return self.impl().run(self.shapes, self.placements, self.faults, self.seeds, out, progress=progress)
+        return self.impl().run(self.shapes, self.placements, self.faults, self.seeds, out, progress=progress,
+                        gait=self.gait, phase_rule=self.phase_rule)
 
     def report(self, results: dict) -> list[str]:
         s = results["summary"]
@@ -239,7 +243,12 @@ class Phototaxis(Experiment):
         lines = [f"arrived: {pct(s['arrived_fraction'])} of {s['runs']} runs with a still light "
                  f"(with a stuck sensor: {pct(s['stuck_arrived_fraction'])} of {s['stuck_runs']})",
                  "median time to arrive: " + ("–" if s["median_time_over_ideal"] is None
-                                              else f"{s['median_time_over_ideal']:.2f} × the straight-line ideal")]
+                                              else f"{s['median_time_over_ideal']:.2f} × the straight-line ideal"
+                                              f" (at most {s['max_time_over_ideal']:.2f})")]
+        if s.get("off_axis_runs"):
+            med = s["off_axis_median_time_over_ideal"]
+            lines.append(f"off the axes: {pct(s['off_axis_arrived_fraction'])} of {s['off_axis_runs']} arrived, "
+                         f"median {'–' if med is None else f'{med:.2f}'} × the ideal")
         if s["following_faulty_max"] is not None:
             lines.append(f"control steps walking the stuck sensor's way: mean {s['following_faulty_mean']:.1%}, "
                          f"max {s['following_faulty_max']:.1%}")
@@ -307,7 +316,7 @@ PRESETS: dict[str, Preset] = {p.full.name: p for p in (
 
 #: The options that take one of a few words.
 CHOICES = {"engine": ("batch", "processes"), "mode": MODES, "direction": DIRECTION_RULES,
-           "phase_rule": PHASE_RULES}
+           "phase_rule": PHASE_RULES, "gait": GAITS}
 #: Number options with bounds other than "positive": (lowest, highest), None for none.
 BOUNDS = {"seed": (0, None), "loss": (0.0, 0.9), "outlier_share": (0.0, 1.0), "max_modules": (2, None)}
 
@@ -353,6 +362,12 @@ def checked(config):
     if isinstance(config, PhaseScaling) and config.loss and config.mode == "sync":
         raise ConfigError(f"experiment {config.name}: loss={config.loss!r} with mode='sync': a sync module "
                           "waits at its barrier for every neighbour's round, so loss applies to async rounds")
+    if isinstance(config, Phototaxis):
+        for p in config.placements:
+            try:
+                config.impl().check_placement(p)
+            except ValueError as exc:
+                raise ConfigError(f"experiment {config.name}: placements: {exc}") from None
     return replace(config, **changes)
 
 
