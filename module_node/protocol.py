@@ -661,7 +661,9 @@ class ModuleProtocol:
             sp = step_setpoints(tick.time, tick.dt, tick.ticks, self.phase, d, self.cfg.cycle_seconds,
                                 self.cfg.gait_L)
         self._out.append(Publish("act", ActMsg(self.me, tick.tick, tuple(float(x) for x in sp.ravel()),
-                                               d, float(self.phase), self.resting, heading=heading).to_wire()))
+                                               d, float(self.phase), self.resting, heading=heading,
+                                               phase_y=float(self.phase_y) if self.cfg.gait == "heading" else None
+                                               ).to_wire()))
         self._tick = None
 
     def _rest_or_walk(self) -> None:

@@ -59,8 +59,29 @@ def part_tracks(frames: dict, faces) -> list[dict]:
     return out
 
 
+def field_errors(frames: dict) -> dict | None:
+    """The heading gait's two phase fields over the run: at every recorded frame, ε of each
+    field (its own fixed offsets) over the joints of that frame, and each over its value at
+    the first frame; None unless every module sent φy throughout."""
+    from module_node.rounds import field_offsets
+
+    phy = frames.get("phase_y")
+    if phy is None or not len(phy) or not np.isfinite(phy).all():
+        return None
+    n = phy.shape[1]
+    offsets = [field_offsets("heading", f, np.zeros(n)) for f in (0, 1)]
+    eps = np.array([[phase_error(phi, nb, offsets[f]) for f, phi in enumerate((px, py))]
+                    for px, py, nb in zip(frames["phase"], phy, frames["faces"])])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ratio = np.where(eps[0] > 0, eps / eps[0], 0.0)
+    return {"t": [round(float(t), 6) for t in frames["t"]], "epsilon": eps.round(6).tolist(),
+            "ratio": ratio.round(6).tolist()}
+
+
 def measured(account: dict, frames: dict) -> dict:
-    """The physics' account (``sim.json``) with its latchings measured (``merges``) and the
-    robots at the end with their tracks (``parts``), as the summary takes them."""
+    """The physics' account (``sim.json``) with its latchings measured (``merges``), the
+    robots at the end with their tracks (``parts``) and, under the heading gait, the phase
+    fields' errors (``fields``), as the summary takes them."""
     n = len(account["faces"])
-    return {**account, "merges": merge_report(account["merges"], n), "parts": part_tracks(frames, account["faces"])}
+    return {**account, "merges": merge_report(account["merges"], n), "parts": part_tracks(frames, account["faces"]),
+            "fields": field_errors(frames)}

@@ -65,8 +65,27 @@ class _View:
 FACE_CORNERS = ((1, 2), (0, 3), (3, 2), (0, 1))
 
 
+def mean_heading(headings) -> float | None:
+    """The mean bearing (radians) of the modules that walk toward one (NaN: none), None if
+    none does."""
+    h = np.asarray(headings, float)
+    h = h[np.isfinite(h)]
+    return float(np.angle(np.exp(1j * h).mean())) if len(h) else None
+
+
+def _arrow(view: _View, d: ImageDraw.ImageDraw, at, heading: float, length: float) -> None:
+    """The heading gait's heading: an arrow from the robot's centroid ``at`` (metres)."""
+    u = np.array([math.cos(heading), math.sin(heading)])
+    (x0, y0), (x1, y1) = view.px(np.array([at, at + u * length]))
+    d.line([(x0, y0), (x1, y1)], fill=(200, 30, 30), width=3)
+    back = np.arctan2(y0 - y1, x0 - x1)
+    for side in (-0.5, 0.5):
+        d.line([(x1, y1), (x1 + 10 * math.cos(back + side), y1 + 10 * math.sin(back + side))],
+               fill=(200, 30, 30), width=3)
+
+
 def _frame(view: _View, outlines: np.ndarray, phases, dirs, trail, light_xy, label: str,
-           faces: np.ndarray | None = None) -> Image.Image:
+           faces: np.ndarray | None = None, heading: float | None = None) -> Image.Image:
     img = Image.new("RGB", (SIZE, SIZE), (250, 250, 246))
     d = ImageDraw.Draw(img)
     view.draw_light(d, light_xy)
@@ -81,13 +100,16 @@ def _frame(view: _View, outlines: np.ndarray, phases, dirs, trail, light_xy, lab
                     a, b = (outlines[m][c] for c in FACE_CORNERS[k])
                     mid, half = (a + b) / 2, (b - a) / 4
                     d.line(view.px(np.array([mid - half, mid + half])), fill=(20, 20, 20), width=4)
+    if heading is not None:
+        _arrow(view, d, np.asarray(trail)[-1], heading, 1.5 * view.side)
     d.text((12, 10), label, fill=(20, 20, 20))
     return img
 
 
 def render_run(frames_path: Path, light: Light | LightPath, gif_path: Path, png_path: Path,
                title: str = "", max_frames: int = 240) -> None:
-    """Write the GIF (every recorded frame, thinned to ``max_frames``) and the final PNG."""
+    """Write the GIF (every recorded frame, thinned to ``max_frames``; under the heading gait
+    a red arrow from the centroid along the modules' mean heading) and the final PNG."""
     import imageio.v2 as imageio
 
     f = np.load(frames_path)
@@ -100,9 +122,10 @@ def render_run(frames_path: Path, light: Light | LightPath, gif_path: Path, png_
     step = max(1, int(math.ceil(len(t) / max_frames)))
     images = []
     for k in list(range(0, len(t), step)) + ([len(t) - 1] if (len(t) - 1) % step else []):
+        heading = mean_heading(f["heading"][k]) if "heading" in f else None
         images.append(np.asarray(_frame(view, outlines[k], phase[k], direction[k], centroid[:k + 1],
                                         track[k], f"{title}  t = {t[k]:6.1f} s",
-                                        f["faces"][k] if "faces" in f else None)))
+                                        f["faces"][k] if "faces" in f else None, heading)))
     tmp = gif_path.with_name(f".{gif_path.name}.tmp")
     imageio.mimsave(tmp, images, format="GIF", duration=0.08, loop=0)
     tmp.replace(gif_path)

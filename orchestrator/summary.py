@@ -130,6 +130,9 @@ class CrawlReport:
     topology_events: list[dict] = field(default_factory=list)  # connectors opened or latched: t, kind, modules
     parts: list[dict] = field(default_factory=list)  # the robots at the end, see parts_report
     merges: list[dict] = field(default_factory=list)  # per latching, see orchestrator.measure.merge_report
+    fields: dict | None = None  # the heading gait's two phase fields, see fields_report
+    turns: list[dict] = field(default_factory=list)  # the heading gait's turns and their cost, see turns_report
+    stopped: str | None = None  # why the robot stood still at the end without resting (None: it did not)
 
 
 _PARTS = {"processes": ProcessReport, "crawl": CrawlReport}
@@ -282,19 +285,108 @@ def crawl_metrics(centroids, direction: int | None, cycles: int, warmup: int, bo
 def direction_history(steps) -> list[dict]:
     """Per control step (``steps`` as sim.json holds them): its sim time ``t``, the
     direction most modules walked (the lowest on a tie; 0 for none), the ``fraction`` that
-    walked it, the fraction ``resting`` at the light, and the light's distance from the
-    nearest module centre as the step began (``light_distance_m``; None for a far light)."""
+    walked it, the fraction ``resting`` at the light, the light's distance from the
+    nearest module centre as the step began (``light_distance_m``; None for a far light),
+    and under the heading gait the mean bearing the modules walked toward (``heading_deg``,
+    degrees from east; None where none had one) and the fraction that had none
+    (``no_heading``)."""
     out = []
     for t, acts, far in steps:
-        dirs = [d for d, _ in acts.values()]
-        if not dirs:
+        vals = list(acts.values())
+        if not vals:
             continue
+        dirs = [v[0] for v in vals]
+        headings = [v[2] for v in vals if len(v) > 2 and v[2] is not None]
         counts = np.bincount(dirs, minlength=5)
         d = int(np.argmax(counts))
-        out.append({"t": t, "direction": d, "fraction": round(counts[d] / len(dirs), 4),
-                    "resting": round(sum(r for _, r in acts.values()) / len(dirs), 4),
-                    "light_distance_m": far})
+        row = {"t": t, "direction": d, "fraction": round(counts[d] / len(dirs), 4),
+               "resting": round(sum(v[1] for v in vals) / len(dirs), 4), "light_distance_m": far}
+        if any(len(v) > 2 for v in vals):
+            mean = np.exp(1j * np.array(headings)).mean() if headings else 0
+            row["heading_deg"] = round(float(np.degrees(np.angle(mean))), 3) if headings else None
+            row["no_heading"] = round(1 - len(headings) / len(vals), 4)
+        out.append(row)
     return out
+
+
+#: A turn: the robot's heading moves by more than this (degrees) within one gait cycle.
+TURN_DEGREES = 30.0
+#: A turn's cost ends when a gait cycle walks this share of the steady speed along the new heading.
+TURN_RECOVERED = 0.9
+
+
+def turns_report(history: list[dict], centroids, cycle_seconds: float) -> list[dict]:
+    """The heading gait's turns: where the mean heading (``history``) moves by more than
+    :data:`TURN_DEGREES` within a gait cycle, from and to, and its cost: the seconds from the
+    turn until a whole cycle, starting then, walks along the new heading at
+    :data:`TURN_RECOVERED` of the steady speed (the speed along the old heading over the
+    cycle before the turn; None if no cycle does by the end, or none came before)."""
+    rows = [(h["t"], h["heading_deg"]) for h in history if h.get("heading_deg") is not None and h["resting"] < 1]
+    c = np.asarray(centroids, float)
+    if len(rows) < 2 or len(c) < 2:
+        return []
+    ts = np.array([r[0] for r in rows])
+    hs = np.unwrap(np.radians([r[1] for r in rows]))
+    T = cycle_seconds
+
+    def at(t):
+        return np.array([np.interp(t, c[:, 0], c[:, 1]), np.interp(t, c[:, 0], c[:, 2])])
+
+    def speed(t0, h):  # along heading h over the cycle from t0
+        return float((at(t0 + T) - at(t0)) @ np.array([np.cos(h), np.sin(h)])) / T
+
+    out, k = [], 0
+    while k < len(ts):
+        later = np.flatnonzero((ts > ts[k]) & (ts <= ts[k] + T) & (np.abs(hs - hs[k]) > np.radians(TURN_DEGREES)))
+        if not len(later):
+            k += 1
+            continue
+        j = int(later[0])
+        end = int(np.searchsorted(ts, ts[j] + T))  # where the new heading has held for a cycle
+        new = float(np.median(hs[j:max(end, j + 1)]))
+        t_turn = float(ts[j])
+        steady = speed(t_turn - T, hs[k]) if t_turn - T >= c[0, 0] else None
+        cost = None
+        if steady is not None and steady > 0:
+            for t0 in np.arange(t_turn, c[-1, 0] - T + 1e-9, T / 20):
+                if speed(t0, new) >= TURN_RECOVERED * steady:
+                    cost = round(float(t0 - t_turn), 3)
+                    break
+        out.append({"t": round(t_turn, 3), "from_deg": round(float(np.degrees(hs[k])) % 360, 2),
+                    "to_deg": round(float(np.degrees(new)) % 360, 2),
+                    "steady_m_per_s": None if steady is None else round(steady, 6), "cost_s": cost})
+        k = max(end, j + 1)
+    return out
+
+
+def fields_report(fields: dict | None, every: int = 10) -> dict | None:
+    """The heading gait's phase fields (``measure.field_errors``): ε/ε(0) of each at the
+    end, the first time both were below 5 %, the largest either reached after that (through
+    any turn), and the track of both ratios (every ``every``-th frame)."""
+    from module_node.core.phase import TARGET_RATIO
+
+    if fields is None:
+        return None
+    t, ratio = np.array(fields["t"]), np.array(fields["ratio"])
+    both = np.flatnonzero((ratio < TARGET_RATIO).all(axis=1))
+    first = int(both[0]) if len(both) else None
+    return {"ratio_end": [round(float(x), 6) for x in ratio[-1]],
+            "in_step_s": None if first is None else round(float(t[first]), 3),
+            "max_ratio_after_in_step": None if first is None else [round(float(x), 6) for x in ratio[first:].max(axis=0)],
+            "track": [[round(float(a), 3), *(round(float(x), 6) for x in r)] for a, r in zip(t[::every], ratio[::every])]}
+
+
+def stopped_reason(history: list[dict]) -> str | None:
+    """Why the robot stood still at the end without resting: under the heading gait, no
+    module could tell the light's bearing (it reads alike on every face: too far, or below
+    the sensors' floor). None if it walked or rested."""
+    if not history:
+        return None
+    last = history[-1]
+    if last.get("no_heading") == 1.0 and last["resting"] < 1:
+        return ("no bearing: every face reads the light alike, so it is too far to follow "
+                "(docs/phototaxis.md says how far a light can be)")
+    return None
 
 
 def arrived_at(history: list[dict]) -> float | None:
@@ -324,7 +416,9 @@ def with_crawl(summary: Summary, cfg, sim: dict) -> Summary:
         late_ticks=sim["late_ticks"], body=body.to_dict(), arrived_s=arrived_at(history),
         light_distance_m=sim["light_distance_m"], direction_history=history,
         topology_events=sim.get("topology_events", []),
-        parts=parts_report(sim.get("parts", []), modules, cfg, body), merges=sim.get("merges", []))
+        parts=parts_report(sim.get("parts", []), modules, cfg, body), merges=sim.get("merges", []),
+        fields=fields_report(sim.get("fields")), turns=turns_report(history, sim["centroids"], body.cycle_seconds),
+        stopped=stopped_reason(history))
     return Summary(**{f.name: getattr(summary, f.name) for f in fields(summary)} | {"crawl": crawl, "modules": modules})
 
 

@@ -93,13 +93,15 @@ class PhysicsTask:
         self.late = 0  # steps at which some live module's setpoints had not come in
         self.last_sp = np.zeros((self.n, 8))
         self.phase = np.zeros(self.n)
+        self.phase_y = np.full(self.n, np.nan)  # the heading gait's φy (NaN: none sent)
+        self.heading = np.full(self.n, np.nan)  # the bearing each walks toward (NaN: none)
         self.direction = np.zeros(self.n, dtype=np.int64)
         self._xy: np.ndarray | None = None
         self.centroids = [(0.0, *world.centroid(self.node_xy()))]  # after every tick
-        self._frames: dict[str, list] = {"t": [], "outlines": [], "faces": [], "phase": [], "direction": [],
-                                         "light_xy": []}
+        self._frames: dict[str, list] = {"t": [], "outlines": [], "faces": [], "phase": [], "phase_y": [],
+                                         "heading": [], "direction": [], "light_xy": []}
         self.rows: list[tuple] = []  # the trajectory: (t, module, x, y, yaw) per recorded frame
-        self.steps: list[tuple] = []  # per control step: (t, each module's (direction, resting), light distance)
+        self.steps: list[tuple] = []  # per control step: (t, each module's (direction, resting, heading), light distance)
 
     @property
     def time(self) -> float:
@@ -245,7 +247,9 @@ class PhysicsTask:
         for m, a in acts.items():
             if m in live:
                 self.phase[m], self.direction[m], active[m] = a.phase, a.direction, True
-        self.steps.append((round(self.time, 6), {m: (a.direction, a.resting) for m, a in fresh.items()},
+                self.phase_y[m] = np.nan if a.phase_y is None else a.phase_y
+                self.heading[m] = np.nan if a.heading is None else a.heading
+        self.steps.append((round(self.time, 6), {m: (a.direction, a.resting, a.heading) for m, a in fresh.items()},
                            self.light_distance()))
         for merge in self.merges:  # one more round since each latched
             self._held(merge)
@@ -271,6 +275,7 @@ class PhysicsTask:
         light_xy = (np.nan, np.nan) if light.direction else (light.x, light.y)  # a far light has no place
         for key, value in (("t", t), ("outlines", self.world.module_outlines(xy)),
                            ("faces", self.world.neighbours()), ("phase", self.phase.copy()),
+                           ("phase_y", self.phase_y.copy()), ("heading", self.heading.copy()),
                            ("direction", self.direction.copy()), ("light_xy", light_xy)):
             self._frames[key].append(value)
         for m, (x, y, yaw) in enumerate(self.world.module_poses(xy)):
@@ -288,17 +293,20 @@ class PhysicsTask:
 
     def frames(self) -> dict[str, np.ndarray]:
         """What ``frames.npz`` holds: per recorded frame its time, each module's corners
-        (``outlines``), ``faces``, ``phase`` and ``direction``, where the light was
-        (``light_xy``), and the module ``side``."""
+        (``outlines``), ``faces``, ``phase``, ``phase_y`` and ``heading`` (NaN unless the
+        heading gait) and ``direction``, where the light was (``light_xy``), and the module
+        ``side``."""
         f = self._frames
         return {"t": np.array(f["t"]), "outlines": np.array(f["outlines"]), "faces": np.array(f["faces"]),
-                "phase": np.array(f["phase"]), "direction": np.array(f["direction"]),
+                "phase": np.array(f["phase"]), "phase_y": np.array(f["phase_y"]), "heading": np.array(f["heading"]),
+                "direction": np.array(f["direction"]),
                 "light_xy": np.array(f["light_xy"], float), "side": np.float64(self.P.side)}
 
     def account(self, **extra) -> dict:
         """What ``sim.json`` holds: counts, timing (``extra``), the centroid after every tick,
         per control step when it began, for each module that answered it the direction it
-        walked (or rested on) and whether it rested, and how far the light was; the topology
+        walked (or rested on), whether it rested and the bearing it walked toward (None: none),
+        and how far the light was; the topology
         events, the faces at the end, and per latching its joints and its modules' phases
         and directions at every step from it on."""
         P = self.P
@@ -310,5 +318,6 @@ class PhysicsTask:
                 "faces": self.world.neighbours().tolist(),
                 "merges": self.merges,
                 "centroids": [[round(float(v), 7) for v in c] for c in self.centroids],
-                "steps": [[t, {str(m): [int(d), bool(r)] for m, (d, r) in acts.items()},
+                "steps": [[t, {str(m): [int(d), bool(r), None if h is None else round(float(h), 6)]
+                               for m, (d, r, h) in acts.items()},
                            None if far is None else round(far, 6)] for t, acts, far in self.steps]}

@@ -39,7 +39,7 @@ import msgpack
 
 # --------------------------------------------------------------------------- constants
 
-SCHEMA = 2
+SCHEMA = 3
 MAX_PAYLOAD = 4096
 MAX_STR = 2048
 MAX_MAP = 32
@@ -148,7 +148,7 @@ def decode(payload: bytes, expected_t: str) -> dict:
         if not isinstance(k, str):
             raise Invalid("non-str key")
     v = obj.get("v")
-    if type(v) is not int or v != SCHEMA:  # accept only the integer 2
+    if type(v) is not int or v != SCHEMA:  # accept only the integer 3
         raise Invalid("version")
     if obj.get("t") != expected_t or type(obj.get("t")) is not str:
         raise Invalid("type")

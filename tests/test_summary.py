@@ -1,6 +1,7 @@
 """The typed summary every engine writes, and the judge that the observing engines share."""
 import json
 
+import numpy as np
 import pytest
 
 from module_node.sensing import parse_light
@@ -143,3 +144,38 @@ def test_a_fault_in_the_hold_counts_from_the_modules_round_not_the_last_judged()
     assert (judge.reagreement, judge.rephase) == ([1.0], [2.0])
     s = observed_summary(cfg, obs, judge, "processes")
     assert (s.direction_iterations, s.phase_t_min) == (1, 2)
+
+
+def _history(headings, dt=0.5, resting=0.0):
+    return [{"t": k * dt, "direction": 1, "fraction": 1.0, "resting": resting, "light_distance_m": None,
+             "heading_deg": h, "no_heading": 0.0 if h is not None else 1.0} for k, h in enumerate(headings)]
+
+
+def test_a_turn_is_found_and_costs_the_time_until_a_cycle_walks_the_new_way_again():
+    """East for 20 s at 0.01 m/s, then north: at once (cost 0), or after a 3 s stand."""
+    from orchestrator.summary import turns_report
+
+    T, dt = 4.0, 0.5
+    hist = _history([0.0] * 40 + [90.0] * 40, dt)
+    for stand, cost in ((0.0, 0.0), (3.0, 3.0)):
+        ts = np.arange(0, 40.01, 0.1)
+        x = np.minimum(ts, 20.0) * 0.01
+        y = np.clip(ts - 20.0 - stand, 0, None) * 0.01
+        turns = turns_report(hist, np.stack([ts, x, y], axis=1), T)
+        assert len(turns) == 1 and turns[0]["t"] == 20.0 and turns[0]["to_deg"] == 90.0
+        assert turns[0]["steady_m_per_s"] == pytest.approx(0.01) and turns[0]["cost_s"] == pytest.approx(cost, abs=0.21)
+    assert turns_report(_history([0.0] * 40 + [20.0] * 40, dt), np.stack([ts, x, y], axis=1), T) == []  # no turn
+    assert turns_report(_history([None] * 80, dt), np.stack([ts, x, y], axis=1), T) == []  # the paper's gait
+
+
+def test_the_history_carries_the_heading_and_a_robot_with_none_says_why_it_stopped():
+    from orchestrator.summary import direction_history, stopped_reason
+
+    steps = [[0.0, {"0": [1, False, 0.5], "1": [1, False, 0.7]}, 1.0],
+             [0.5, {"0": [1, False, None], "1": [1, False, None]}, 1.0]]
+    h = direction_history(steps)
+    assert h[0]["heading_deg"] == pytest.approx(np.degrees(0.6), abs=1e-3) and h[0]["no_heading"] == 0.0
+    assert h[1]["heading_deg"] is None and h[1]["no_heading"] == 1.0
+    assert "no bearing" in stopped_reason(h) and stopped_reason(h[:1]) is None
+    old = direction_history([[0.0, {"0": [3, True]}, None]])  # a record from before the heading gait
+    assert old[0]["direction"] == 3 and "heading_deg" not in old[0] and stopped_reason(old) is None

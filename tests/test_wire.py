@@ -185,3 +185,11 @@ def test_bad_latches_in_a_status_raise_wire_error(latches, what):
     with pytest.raises(WireError, match=what):
         SimStatusMsg.from_wire(msgpack.packb({**wire, "latches": list(latches)}))
     assert SimStatusMsg.from_wire(good.to_wire()).latches == ()  # left out: none
+
+
+def test_a_message_of_the_older_schema_is_refused_by_name_and_act_carries_phase_y():
+    with pytest.raises(WireError, match="schema version 2, expected 3: a module of an older schema"):
+        StateMsg.from_wire(pack({**GOOD, "v": 2}))
+    a = ActMsg(1, 5, (0.0,) * 8, 1, 0.5, heading=0.7, phase_y=-2.25)
+    assert ActMsg.from_wire(a.to_wire()) == a
+    assert ActMsg.from_wire(ActMsg(1, 5, (0.0,) * 8, 1, 0.5).to_wire()).phase_y is None

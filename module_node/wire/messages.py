@@ -12,7 +12,7 @@ from typing import ClassVar
 
 import msgpack
 
-SCHEMA = 2
+SCHEMA = 3
 MAX_BYTES = 4096
 SETPOINTS_PER_TICK = 8
 MAX_CONTROL_TICKS = 20  # ticks per control step (20 × 8 setpoints fit in MAX_BYTES)
@@ -165,7 +165,10 @@ def _unpack(payload) -> dict:
     if not isinstance(d, dict):
         raise WireError(f"expected a map, got {type(d).__name__}")
     if type(d.get("v")) is not int or d["v"] != SCHEMA:  # 1.0 and True equal 1 in Python
-        raise WireError(f"schema version {d.get('v')!r}, expected {SCHEMA}")
+        older = type(d.get("v")) is int and 0 < d["v"] < SCHEMA
+        raise WireError(f"schema version {d.get('v')!r}, expected {SCHEMA}"
+                        + (": a module of an older schema; schema 3 carries the heading gait's second "
+                           "phase and its heading (docs/protocol.md §4.1)" if older else ""))
     return d
 
 
@@ -303,7 +306,8 @@ class ActMsg(Message):
     tick (order ``core.gait.ACTUATORS``), ticks one after the other (``ticks`` of them).
     ``direction`` is the one it walks (or would: ``resting`` says it has arrived at the
     light and holds its actuators retracted). Under the heading gait ``heading`` is the
-    bearing it walks toward (radians from east; None: none told, and it stands still)."""
+    bearing it walks toward (radians from east; None: none told, and it stands still) and
+    ``phase_y`` its second field, φy (``phase`` is φx)."""
 
     TYPE: ClassVar[str] = "act"
     module: int
@@ -313,6 +317,7 @@ class ActMsg(Message):
     phase: float
     resting: bool = False
     heading: float | None = None
+    phase_y: float | None = None
 
     @property
     def ticks(self) -> int:
@@ -329,7 +334,8 @@ class ActMsg(Message):
                     setpoints=_steps(d["setpoints"], "setpoints"),
                     direction=_num(d["direction"], "direction", lo=0, hi=4, integer=True),
                     phase=_num(d["phase"], "phase", **_PHASE), resting=_bool(d["resting"], "resting"),
-                    heading=None if d.get("heading") is None else _num(d["heading"], "heading", lo=-math.pi, hi=math.pi))
+                    heading=None if d.get("heading") is None else _num(d["heading"], "heading", lo=-math.pi, hi=math.pi),
+                    phase_y=None if d.get("phase_y") is None else _num(d["phase_y"], "phase_y", **_PHASE))
 
 
 @dataclass(frozen=True)
