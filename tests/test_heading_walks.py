@@ -102,3 +102,26 @@ def test_a_light_that_circles_the_robot_is_followed(tmp_path):
     assert np.median(errors) < 10 and np.percentile(errors, 95) < 25, (np.median(errors), np.percentile(errors, 95))
     turned = np.unwrap(np.radians([h["heading_deg"] for h in s.crawl.direction_history if h["heading_deg"] is not None]))
     assert turned[-1] - turned[0] > math.radians(300)  # it went round with the light
+
+
+@pytest.mark.e2e
+def test_the_phototaxis_experiment_walks_the_heading_gait_to_a_light_off_the_axes(tmp_path):
+    """`amorph experiment phototaxis --gait heading`: one module, a light 3 modules off at
+    45°, arrives within 1.15 of the straight line; the trial is kept under its own key."""
+    from typer.testing import CliRunner
+
+    from orchestrator.cli import app
+    from tests.helpers import read_json
+
+    r = CliRunner().invoke(app, ["experiment", "phototaxis", "--shapes", "single", "--placements", "b45-d3",
+                                 "--faults", "none", "--seeds", "1", "--gait", "heading", "--phase-rule",
+                                 "accelerated", "--out", str(tmp_path)])
+    assert r.exit_code == 0, r.output
+    assert "off the axes: 100% of 1 arrived" in r.output
+    res = read_json(tmp_path / "results.json")
+    assert (res["gait"], res["phase_rule"]) == ("heading", "accelerated")
+    (row,) = res["rows"]
+    assert row["off_axis"] and row["bearing_deg"] == 45.0 and row["arrived"]
+    assert row["time_over_ideal"] <= 1.15, row["time_over_ideal"]
+    (kept,) = (tmp_path / "trials").glob("*.json")
+    assert "-heading-accelerated-" in kept.name
