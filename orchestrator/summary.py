@@ -130,6 +130,7 @@ class CrawlReport:
     topology_events: list[dict] = field(default_factory=list)  # connectors opened or latched: t, kind, modules
     parts: list[dict] = field(default_factory=list)  # the robots at the end, see parts_report
     merges: list[dict] = field(default_factory=list)  # per latching, see orchestrator.measure.merge_report
+    travel_heading_deg: float | None = None  # the heading gait: the mean heading walked, which the speed is along
     fields: dict | None = None  # the heading gait's two phase fields, see fields_report
     turns: list[dict] = field(default_factory=list)  # the heading gait's turns and their cost, see turns_report
     stopped: str | None = None  # why the robot stood still at the end without resting (None: it did not)
@@ -256,14 +257,18 @@ def observed_summary(config, obs, judge, engine: str, processes: ProcessReport |
         processes=processes)
 
 
-def crawl_metrics(centroids, direction: int | None, cycles: int, warmup: int, body) -> dict:
-    """Speed along ``direction`` over the ``cycles`` cycles after ``warmup`` ones, from the
-    centroid track (t, x, y) per tick (interpolated at cycle boundaries)."""
+def crawl_metrics(centroids, direction: int | None, cycles: int, warmup: int, body,
+                  heading: float | None = None) -> dict:
+    """Speed along ``direction`` (or along ``heading``, radians from east, the heading
+    gait's) over the ``cycles`` cycles after ``warmup`` ones, from the centroid track
+    (t, x, y) per tick (interpolated at cycle boundaries)."""
     c = np.asarray(centroids, float)
     T = body.cycle_seconds
     bounds = [(warmup + k) * T for k in range(cycles + 1)]
     pts = np.column_stack([np.interp(bounds, c[:, 0], c[:, 1]), np.interp(bounds, c[:, 0], c[:, 2])])
-    if direction in (1, 2, 3, 4):
+    if heading is not None:
+        u = np.array([np.cos(heading), np.sin(heading)])
+    elif direction in (1, 2, 3, 4):
         u = FACE_VECTORS[direction]
     else:  # no agreement: judge progress along the net motion
         net = pts[-1] - pts[0]
@@ -403,6 +408,10 @@ def with_crawl(summary: Summary, cfg, sim: dict) -> Summary:
         direction = max(set(held), key=held.count) if held else None
     body = cfg.body
     history = direction_history(sim["steps"])
+    T = body.cycle_seconds
+    walked = [h["heading_deg"] for h in history if h.get("heading_deg") is not None
+              and cfg.warmup * T <= h["t"] < (cfg.warmup + cfg.cycles) * T]
+    heading = float(np.angle(np.exp(1j * np.radians(walked)).mean())) if walked else None
     final_faces = sim.get("faces")
     modules = summary.modules
     if final_faces is not None:  # whom each module touches at the end
@@ -410,7 +419,8 @@ def with_crawl(summary: Summary, cfg, sim: dict) -> Summary:
     crawl = CrawlReport(
         cycles=cfg.cycles, warmup_cycles=cfg.warmup, phases=cfg.phases,
         friction=body.ground_friction, travel_direction=direction,
-        **crawl_metrics(sim["centroids"], direction, cfg.cycles, cfg.warmup, body),
+        travel_heading_deg=None if heading is None else round(float(np.degrees(heading)), 3),
+        **crawl_metrics(sim["centroids"], direction, cfg.cycles, cfg.warmup, body, heading),
         sim_seconds=sim["sim_seconds"],
         real_time_factor=sim["sim_seconds"] / sim["wall_seconds"] if sim["wall_seconds"] > 0 else None,
         late_ticks=sim["late_ticks"], body=body.to_dict(), arrived_s=arrived_at(history),

@@ -128,7 +128,9 @@ def run(
 
         summary = api.run(rc, out, engine.value, opts, on_progress, pictures=pictures)
     c = summary.crawl
-    say.print(f"{cc.shape.name}: {modules(cc.shape.n)}, direction {c.travel_direction}, "
+    way = (f"direction {c.travel_direction}" if c.travel_heading_deg is None
+           else f"heading {c.travel_heading_deg:.1f}°")
+    say.print(f"{cc.shape.name}: {modules(cc.shape.n)}, {way}, "
               f"{c.speed_pct_body_per_cycle:.1f} % body length per cycle "
               f"(efficiency {c.efficiency:.2f}, drift {c.lateral_drift_m * 100:.1f} cm), "
               f"real-time factor {c.real_time_factor:.2f}; wrote {out}/summary.json"
