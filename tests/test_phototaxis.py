@@ -157,3 +157,16 @@ def test_placements_are_checked_and_the_ideal_leaves_the_broken_sensor_out():
     front = ph.faulty_module(s, light, "stuck-front")
     assert ph.straight_line(s, light, front) > ph.straight_line(s, light) + 0.5  # the next face is farther
     assert ph.straight_line(s, light, ph.faulty_module(s, light, "none")) == ph.straight_line(s, light)
+
+
+def test_two_gaits_are_compared_on_the_trials_both_ran(tmp_path):
+    def row(shape, seed, t):
+        return {"shape": shape, "placement": "spread", "fault": "none", "seed": seed, "bearing_deg": 10.0 * seed,
+                "time_over_ideal": t}
+
+    runs = {"heading": {"rows": [row("L", 0, 1.0), row("L", 1, None), row("fig4", 0, 1.1)]},
+            "paper": {"rows": [row("L", 0, 1.6), row("L", 1, 1.4)]}}
+    rows = ph.compare_gaits(runs)
+    assert [(r["shape"], r["seed"], r["heading"], r["paper"]) for r in rows] == [("L", 0, 1.0, 1.6), ("L", 1, None, 1.4)]
+    ph.plot_gaits(runs, tmp_path / "gaits.png")
+    assert (tmp_path / "gaits.png").stat().st_size > 1000

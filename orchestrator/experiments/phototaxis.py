@@ -386,3 +386,60 @@ def plot(results: dict, path: Path) -> None:
     fig.tight_layout()
     save_figure(fig, path)
     plt.close(fig)
+
+
+# ---- two gaits on the same trials -------------------------------------------------------
+
+def compare_gaits(runs: dict[str, dict]) -> list[dict]:
+    """Per trial run under every gait in ``runs`` ({label: results.json}): its shape,
+    placement, fault, seed, bearing and, per label, the time to arrive over the ideal (None:
+    it did not arrive). Trials are matched on (shape, placement, fault, seed)."""
+    def key(r):
+        return r["shape"], r["placement"], r["fault"], r["seed"]
+
+    by = {label: {key(r): r for r in res["rows"] if r["placement"] != "moving"} for label, res in runs.items()}
+    common = [k for k in next(iter(by.values())) if all(k in b for b in by.values())]
+    return [{"shape": k[0], "placement": k[1], "fault": k[2], "seed": k[3],
+             "bearing_deg": next(iter(by.values()))[k]["bearing_deg"],
+             **{label: b[k]["time_over_ideal"] for label, b in by.items()}} for k in common]
+
+
+def plot_gaits(runs: dict[str, dict], path: Path) -> None:
+    """Time to arrive over the ideal against the light's bearing, one series per gait
+    (crosses: did not arrive, drawn at the top), on the trials every gait ran."""
+    from orchestrator.output import pyplot, save_figure
+
+    rows = compare_gaits(runs)
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(7, 4.4))
+    top = max([1.6] + [r[lb] for r in rows for lb in runs if r[lb] is not None]) * 1.05
+    for (label, colour) in zip(runs, ("tab:blue", "tab:red", "tab:green")):
+        xs = [r["bearing_deg"] for r in rows if r[label] is not None]
+        ys = [r[label] for r in rows if r[label] is not None]
+        ax.scatter(xs, ys, s=18, color=colour, label=f"{label}: median {np.median(ys):.2f}" if ys else label)
+        missed = [r["bearing_deg"] for r in rows if r[label] is None]
+        if missed:
+            ax.scatter(missed, [top] * len(missed), marker="x", color=colour, label=f"{label}: did not arrive")
+    ax.axhline(1.15, color="k", lw=0.8, ls="--", label="1.15 × ideal")
+    ax.axhline(1.5, color="k", lw=0.8, ls=":", label="1.5 × ideal")
+    ax.set_xlabel("light's bearing from the robot's centre (degrees from east)")
+    ax.set_ylabel("time to arrive ÷ ideal")
+    ax.set_title(f"The same {len(rows)} trials on each gait")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    save_figure(fig, path)
+    plt.close(fig)
+
+
+if __name__ == "__main__":  # python -m orchestrator.experiments.phototaxis OUT.png LABEL=DIR …
+    import json
+    import sys
+
+    target, *pairs = sys.argv[1:]
+    if not pairs or any("=" not in p for p in pairs):
+        sys.exit("usage: python -m orchestrator.experiments.phototaxis OUT.png LABEL=RESULTS_DIR …")
+    loaded = {lb: json.loads((Path(d) / "results.json").read_text()) for lb, d in (p.split("=", 1) for p in pairs)}
+    plot_gaits(loaded, Path(target))
+    for r in compare_gaits(loaded):
+        print(r)
