@@ -344,7 +344,7 @@ def summarise(rows: list[dict]) -> dict:
 def plot(results: dict, path: Path) -> None:
     """Distance to the light against time for every run (coloured by fault), and the time
     to arrive over the ideal per shape."""
-    from orchestrator.output import pyplot, save_figure
+    from orchestrator.output import pyplot
 
     plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(13, 4.6))
@@ -364,8 +364,6 @@ def plot(results: dict, path: Path) -> None:
     ax.set_xlabel("sim time (s)")
     ax.set_ylabel("light to the nearest module centre (modules)")
     ax.set_title("Distance to the light (dashed: a moving light)")
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
     ax = axes[1]
     rows = [r for r in results["rows"] if r["placement"] != "moving"]
     shapes = list(dict.fromkeys(r["shape"] for r in rows))
@@ -381,11 +379,19 @@ def plot(results: dict, path: Path) -> None:
     ax.set_xticks(range(len(shapes)), shapes)
     ax.set_ylabel("time to arrive ÷ ideal (straight line at one module's speed)")
     ax.set_title(f"Arrived: {results['summary']['arrived_fraction']:.0%} of {results['summary']['runs']} runs")
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
+    _finish(fig, axes, path)
+
+
+def _finish(fig, axes, path: Path) -> None:
+    """Legends and grids on ``axes``, then ``fig`` saved to ``path`` and closed."""
+    from orchestrator.output import pyplot, save_figure
+
+    for ax in axes:
+        ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
     fig.tight_layout()
     save_figure(fig, path)
-    plt.close(fig)
+    pyplot().close(fig)
 
 
 # ---- two gaits on the same trials -------------------------------------------------------
@@ -407,7 +413,7 @@ def compare_gaits(runs: dict[str, dict]) -> list[dict]:
 def plot_gaits(runs: dict[str, dict], path: Path) -> None:
     """Time to arrive over the ideal against the light's bearing, one series per gait
     (crosses: did not arrive, drawn at the top), on the trials every gait ran."""
-    from orchestrator.output import pyplot, save_figure
+    from orchestrator.output import pyplot
 
     rows = compare_gaits(runs)
     plt = pyplot()
@@ -425,11 +431,7 @@ def plot_gaits(runs: dict[str, dict], path: Path) -> None:
     ax.set_xlabel("light's bearing from the robot's centre (degrees from east)")
     ax.set_ylabel("time to arrive ÷ ideal")
     ax.set_title(f"The same {len(rows)} trials on each gait")
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    save_figure(fig, path)
-    plt.close(fig)
+    _finish(fig, [ax], path)
 
 
 if __name__ == "__main__":  # python -m orchestrator.experiments.phototaxis OUT.png LABEL=DIR …
