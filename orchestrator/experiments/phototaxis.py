@@ -50,6 +50,7 @@ SHAPES = ("single", "L", "fig4", "comb", "square-4")
 PLACEMENTS = ("near", "far", "off-axis", "behind", "spread")
 SPREAD_BEARINGS = (0.0, 90.0)  # degrees: where ``spread`` draws a light's bearing from
 SPREAD_DISTANCES = (3.0, 10.0)  # modules from the nearest module centre
+OFF_AXIS_DEGREES = 10.0  # a light's bearing at least this far from every axis is off the axes
 _AIMED = re.compile(r"b(-?\d+(?:\.\d+)?)-d(\d+(?:\.\d+)?)")
 FAULTS = ("none", "stuck-front", "stuck-middle", "stuck-back", "nan")
 REACHED = 1.0  # modules: a light is reached when the nearest module centre is this close
@@ -290,8 +291,8 @@ def judge(r: dict, v_module: float) -> dict:
     following = (float(np.mean([h[1] == stuck for h in hist])) if stuck is not None and hist else None)
     t = r["trial"]
     bearing = r.get("bearing_deg")
-    off_axis = t["placement"] == "off-axis" or (bearing is not None and not math.isclose(
-        math.remainder(bearing, 90.0), 0.0, abs_tol=1e-9))
+    off_axis = t["placement"] == "off-axis" or (bearing is not None
+                                                 and abs(math.remainder(bearing, 90.0)) >= OFF_AXIS_DEGREES)
     return {**t, "light": r["light"], "fault_spec": r["fault_spec"], "bearing_deg": bearing, "off_axis": off_axis,
             "arrived": arrived is not None,
             "arrived_s": arrived, "ideal_s": ideal,
