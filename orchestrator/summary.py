@@ -383,14 +383,14 @@ def fields_report(fields: dict | None, every: int = 10) -> dict | None:
 
 def stopped_reason(history: list[dict]) -> str | None:
     """Why the robot stood still at the end without resting: under the heading gait, no
-    module could tell the light's bearing (it reads alike on every face: too far, or below
-    the sensors' floor). None if it walked or rested."""
+    module could tell the light's bearing (it reads alike on every face: too far, below the
+    sensors' floor, or right over a module). None if it walked or rested."""
     if not history:
         return None
     last = history[-1]
     if last.get("no_heading") == 1.0 and last["resting"] < 1:
-        return ("no bearing: every face reads the light alike, so it is too far to follow "
-                "(docs/phototaxis.md says how far a light can be)")
+        return ("no bearing: every face reads the light alike, so it is too far to follow, or right "
+                "over a module (docs/phototaxis.md says how far a light can be)")
     return None
 
 
