@@ -5,9 +5,12 @@ It imports nothing from amorph: only zenoh (eclipse-zenoh), msgpack and the
 standard library.  It takes a module's place in an `amorph consensus --engine
 processes` robot (unclocked) or, clocked (§8), in a robot that walks in `amorph run
 --external`; keeps the wire contract of docs/protocol.md and runs the paper's
-direction consensus (§7.2) or the adaptive rule (§7.5), then Alg. 1 (§7.3), in sync
-(§6.1) or async (§6.2) rounds; clocked, it sends setpoints (§8) and rests by the
-arrival rule (§8.1, `near`).
+direction consensus (§7.2) or the adaptive rule (§7.5), then Alg. 1 or the accelerated
+phase rule (§7.3, docs/phase_accelerated.md), in sync (§6.1) or async (§6.2) rounds;
+clocked, it sends setpoints (§8) and rests by the arrival rule (§8.1, `near`). It walks
+the paper's gait (one phase field) or the heading gait (`--gait heading`: two phase
+fields with fixed offsets and a quarter lock, §7.3, toward the bearing held, §7.1 step 5
+and §8).
 
     python tests/foreign_module.py --robot R --id I --connect tcp/127.0.0.1:PORT \
         [--mode sync|async] [--period S] [--seed N] [--alpha A] [--outlier-margin M]
@@ -15,8 +18,8 @@ arrival rule (§8.1, `near`).
 
 It takes the options of §5.1. Parameters not given on the command line are taken from
 the run's `RunMsg` (a get on `amorph/<robot>/run`, §3/§13; not when clocked), else from
-the defaults of §5.1. It refuses (exit 2) what it does not implement: the accelerated
-phase rule, `--arrival under`, `--secure`, link faults.
+the defaults of §5.1. It refuses (exit 2) what it does not implement: `--arrival under`,
+`--secure`, link faults.
 
 Exit codes (§5.1): 0 after SIGTERM/SIGINT (or when the orchestrator / parent is gone),
 2 on bad arguments, 3 when the zenoh session cannot be opened.
@@ -76,8 +79,14 @@ def encode(t: str, fields: list[tuple[str, object]]) -> bytes:
 ADAPTIVE_FIELDS = ("src", "stamp", "stale", "age", "gone_src", "gone_stamp")
 
 
+def _wire(v):
+    """An optional field's value as sent: nil, a float64, or an int."""
+    return v if v is None or isinstance(v, float) else int(v)
+
+
 def state_bytes(module, seq, direction, confidence, tie, sensed, phase, extra=()) -> bytes:
-    """A StateMsg; ``extra``: optional fields (name, value) after the seven of the paper."""
+    """A StateMsg; ``extra``: optional fields (name, value) after the seven of the paper
+    (an int stays an int, a float is a float64, None is nil)."""
     return encode(
         "state",
         [
@@ -88,16 +97,21 @@ def state_bytes(module, seq, direction, confidence, tie, sensed, phase, extra=()
             ("tie", float(tie)),
             ("sensed", None if sensed is None else float(sensed)),
             ("phase", float(phase)),
-            *[(k, int(v)) for k, v in extra],
+            *[(k, _wire(v)) for k, v in extra],
         ],
     )
 
 
-def act_bytes(module, tick, setpoints, direction, phase, resting) -> bytes:
-    """An ActMsg (§4.3)."""
-    return encode("act", [("module", int(module)), ("tick", int(tick)),
-                          ("setpoints", [float(x) for x in setpoints]), ("direction", int(direction)),
-                          ("phase", float(phase)), ("resting", bool(resting))])
+def act_bytes(module, tick, setpoints, direction, phase, resting, heading=(), phase_y=()) -> bytes:
+    """An ActMsg (§4.3); ``heading`` and ``phase_y`` (the heading gait's, a float or None)
+    are left out when not given (the paper's gait)."""
+    fields = [("module", int(module)), ("tick", int(tick)), ("setpoints", [float(x) for x in setpoints]),
+              ("direction", int(direction)), ("phase", float(phase)), ("resting", bool(resting))]
+    if heading != ():
+        fields.append(("heading", None if heading is None else float(heading)))
+    if phase_y != ():
+        fields.append(("phase_y", None if phase_y is None else float(phase_y)))
+    return encode("act", fields)
 
 
 # --------------------------------------------------------------------------- validation (§4.2)
@@ -197,6 +211,10 @@ def opt_int(m, name, lo, hi, default):
     return f_int(m, name, lo, hi) if name in m else default
 
 
+def opt_float(m, name, lo, hi, default, nil=False):
+    return f_float(m, name, lo, hi, nil) if name in m else default
+
+
 def parse_state(payload):
     m = decode(payload, "state")
     out = {
@@ -217,13 +235,16 @@ def parse_state(payload):
     out["gone_src"] = opt_int(m, "gone_src", -1, MAX_ID, -1)
     out["gone_stamp"] = opt_int(m, "gone_stamp", -1, MAX_SEQ, -1)
     out["under"] = opt_int(m, "under", -1, 65535, -1)
-    if "step" in m:
-        f_float(m, "step", -PHASE_LIMIT, PHASE_LIMIT)
-    for name in ("lead",):
-        opt_int(m, name, -1, MAX_ID, -1)
+    # the accelerated phase rule's (§7.3)
+    out["step"] = opt_float(m, "step", -PHASE_LIMIT, PHASE_LIMIT, 0.0)
+    out["lead"] = opt_int(m, "lead", -1, MAX_ID, -1)
     for name in ("hop", "far", "dhat"):
-        opt_int(m, name, 0, 65535, 0)
-    opt_int(m, "beat", 0, MAX_SEQ, 0)
+        out[name] = opt_int(m, name, 0, 65535, 0)
+    out["beat"] = opt_int(m, "beat", 0, MAX_SEQ, 0)
+    # the heading gait's (§4.3, §7.1 step 5, §7.3)
+    out["bearing"] = opt_float(m, "bearing", -math.pi, math.pi, None, nil=True)
+    out["phase_y"] = opt_float(m, "phase_y", -PHASE_LIMIT, PHASE_LIMIT, 0.0)
+    out["step_y"] = opt_float(m, "step_y", -PHASE_LIMIT, PHASE_LIMIT, 0.0)
     return out
 
 
@@ -311,7 +332,7 @@ SETTINGS = {
     "mode": (str, "sync"), "period": (float, 0.05), "jitter": (float, 0.2), "seed": (int, 0),
     "alpha": (float, 0.2), "outlier_margin": (float, 0.4), "direction": (str, "paper"),
     "phase_rule": (str, "paper"), "tie_noise": (float, 0.001), "stale_limit": (int, 12),
-    "max_age": (int, 255), "hold": (int, 2), "band": (float, 0.1), "dwell": (int, 16),
+    "max_age": (int, 255), "hold": (int, 2), "band": (float, 0.1), "dwell": (int, 16), "prompt": (float, None),
     "phases": (str, "coordinated"), "gait": (str, "paper"), "initial_phase": (float, None),
     "sensor_step": (float, 0.05),
     "neighbour_grace": (float, GRACE_S), "republish": (float, REPUBLISH_S), "clocked": (bool, False),
@@ -337,9 +358,10 @@ def settings_refused(p) -> str | None:
     checks = [
         (p["mode"] in ("sync", "async"), f"mode {p['mode']!r}: sync or async"),
         (p["direction"] in ("paper", "adaptive"), f"direction {p['direction']!r}: paper or adaptive"),
-        (p["phase_rule"] == "paper", f"phase rule {p['phase_rule']!r}: only Alg. 1 (paper) is implemented"),
+        (p["phase_rule"] in ("paper", "accelerated"), f"phase rule {p['phase_rule']!r}: paper or accelerated"),
         (p["arrival"] == "near", f"arrival {p['arrival']!r}: only near is implemented"),
-        (p["gait"] == "paper", f"gait {p['gait']!r}: only the paper's gait is implemented"),
+        (p["gait"] in ("paper", "heading"), f"gait {p['gait']!r}: paper or heading"),
+        (p["prompt"] is None or 0 < p["prompt"] <= 1, "prompt must be in (0, 1] or none"),
         (p["phases"] in ("coordinated", "synchronized", "random"), f"phases {p['phases']!r}"),
         (p["alpha"] is not None and 0 < p["alpha"] <= 1, "alpha must be in (0, 1]"),
         (p["period"] is not None and p["period"] > 0, "period must be > 0"),
@@ -433,6 +455,34 @@ def perceive(readings, fault=None, rng=None, step=0.05, keep=0):
     return d, c, valid
 
 
+#: §7.1 step 5: a face's angle, radians counter-clockwise from east.
+FACE_ANGLE = {1: 0.0, 2: math.pi, 3: math.pi / 2, 4: -math.pi / 2}
+BEARING_SCALE = 4096  # the sensor's full resolution
+BEARING_MIN = 8  # max(|Δx|, |Δy|) below this: no bearing
+
+
+def bearing(readings):
+    """§7.1 step 5: the light's bearing from the four raw readings (slot order E, W, N, S),
+    or None where the faces cannot tell. q_f = round(r_f · 4096), half to even."""
+    q = [round(float(x) * BEARING_SCALE) for x in readings]  # Python's round is half to even
+    dx, dy = q[0] - q[1], q[2] - q[3]
+    if max(abs(dx), abs(dy)) < BEARING_MIN:
+        return None
+    return math.atan2(dy, dx)
+
+
+def fault_bearing(b, fault):
+    """§7.1 step 5, the sensor fault on the bearing: `stuck` toward a face gives that
+    face's angle, `stuck` with no face and `noise` leave it, `nan` makes it none."""
+    if fault is None:
+        return b
+    if fault[0] == "stuck":
+        return b if fault[2] is None else FACE_ANGLE[fault[2]]
+    if fault[0] == "nan":
+        return None
+    return b
+
+
 NO_PENDING = (-1, 0, 0, 0.0, 0.0)  # (id, seq, dir, conf, tie)
 
 
@@ -446,6 +496,24 @@ def direction_update(held, pending, reading, slots, margin, rng):
               confidence, tie, sensed, seq
     -> (new_held, new_pending)
     """
+    held, pending, _ = direction_round(held, pending, reading, slots, margin, rng)
+    return held, pending
+
+
+def picked_bearing(pick, held_bearing, reading_bearing, slots):
+    """§7.2 step 4 / §7.5 step 9: the bearing that goes with the candidate picked (0 the
+    held value, 1 the own reading, 2 + k slot k's message; None: nothing picked)."""
+    if pick is None:
+        return None
+    if pick == 0:
+        return held_bearing
+    if pick == 1:
+        return reading_bearing
+    return slots[pick - 2].get("bearing")
+
+
+def direction_round(held, pending, reading, slots, margin, rng):
+    """§7.2 -> (new_held, new_pending, the candidate picked or None)."""
     dH, cH, tH, fsH = held
     dR, cR, valid = reading
     # 1. draws (every round)
@@ -498,7 +566,7 @@ def direction_update(held, pending, reading, slots, margin, rng):
             m = slots[k]
             cand[2 + k] = [m["direction"], m["confidence"], m["tie"]]
     if not cand:
-        return (0, 0.0, tH, False), new_pending
+        return (0, 0.0, tH, False), new_pending, None
 
     def best_set():
         top = max((v[1], v[2]) for v in cand.values())
@@ -515,7 +583,7 @@ def direction_update(held, pending, reading, slots, margin, rng):
     pick = max(T, key=lambda i: u[i])
     d, c, t = cand[pick]
     fs = pick == 1 or (pick == 0 and fsH)
-    return (d, c, t, fs), new_pending
+    return (d, c, t, fs), new_pending, pick
 
 
 def desired_offset(d: int, face: int) -> float:
@@ -539,27 +607,202 @@ def phase_update(phi, d, slot_phases, alpha):
     return phi + alpha * acc
 
 
+# --------------------------------------------------------------------------- the accelerated rule (§7.3)
+
+LAG_CAP = 2.0  # a neighbour's value is moved by at most 2 of its steps
+SMOOTH = 1 / 8  # the weight of the neighbours' steps in the smoothed step
+DHAT_MAX = 255
+
+
+def _clip(x, lo, hi):
+    return max(lo, min(x, hi))
+
+
+def accelerated_update(phi, phi_prev, d, nbrs, alpha, dhat):
+    """docs/phase_accelerated.md "The rule", for one phase field with the offsets of
+    direction d. ``nbrs``: 4 × None (absent) or (φ_j, v_j, lag_j), lag in update periods.
+
+        a_j = φ_j + clip(lag_j, −2, 2)·v_j − φ*_j;  g = α Σ (a_j − φ)
+        u   = v + (1/8) Σ (v_j − v);  β = (D̂/(D̂+1))²;  φ ← clip(φ + g + β·u, lo, hi)
+
+    lo, hi: the least and greatest of φ and the held targets φ_j − φ*_j (no lag shift)."""
+    v = phi - phi_prev
+    g = smooth = 0.0
+    lo = hi = phi
+    for k, n in enumerate(nbrs):
+        if n is None:
+            continue
+        pj, vj, lag = n
+        if not (math.isfinite(pj) and math.isfinite(vj)):
+            continue  # treated as absent
+        target = pj - desired_offset(d, k + 1)
+        g += target + _clip(lag, -LAG_CAP, LAG_CAP) * vj - phi
+        smooth += vj - v
+        lo, hi = min(lo, target), max(hi, target)
+    D = _clip(dhat, 0, DHAT_MAX)
+    beta = (D / (D + 1)) ** 2
+    return _clip(phi + alpha * g + beta * (v + SMOOTH * smooth), lo, hi)
+
+
+#: The diameter estimate (docs/phase_accelerated.md, "The learned parameter"): a follower
+#: drops a leader it has heard no newer beat of for more than QUIET_BASE + hop updates; a
+#: record of a leader given up is forgotten once the beat offered for it has risen
+#: RECORD_RISES times. Hop counts (hop, far, dhat) at or above HOP_LIMIT are not believed.
+QUIET_BASE = 12
+RECORD_RISES = 3
+HOP_LIMIT = 1 << 16
+NO_RECORD = (-1, 0, 0, 0)  # (leader given up, the beat held of it then, the beat last offered, rises)
+
+
+def estimate_start(me):
+    """A fresh estimate (a start or a restart): its own leader, hop 0, beat 0, D̂ = 0."""
+    return {"lead": me, "hop": 0, "beat": 0, "quiet": 0, "far": 0, "dhat": 0,
+            "dead": NO_RECORD, "gone": NO_RECORD}
+
+
+def estimate_dhat(est):
+    """D̂ = max(dhat, far)."""
+    return max(est["dhat"], est["far"])
+
+
+def estimate_fields(est):
+    return [("lead", est["lead"]), ("hop", est["hop"]), ("far", est["far"]), ("dhat", est["dhat"]),
+            ("beat", est["beat"])]
+
+
+def estimate_update(est, me, offers):
+    """One update of the diameter estimate. ``offers``: each present neighbour's (lead, hop,
+    beat, far, dhat) as its message carries them (lead −1: it sends none, not heard).
+
+    * Offers count unless their lead is −1, or they offer a leader of one of the two
+      records (``dead``: the leader it last timed out; ``gone``: the last one whose id rose
+      away) with a beat no newer than the one held when it was recorded.
+    * Leader: the smallest of its own id and the leaders of the offers that count. Itself:
+      hop 0, beat + 1 (from 0 when it has just become its own leader again).
+    * Otherwise, when the leader is new or an offer of it brings a newer beat: beat = the
+      newest offered, hop = 1 + the fewest offered for it, quiet 0; else hop and beat stay,
+      quiet + 1.
+    * far = max(hop, the far of the offers of its leader one hop further); dhat = far when
+      it leads, else the largest dhat of the offers one hop nearer, else kept (0 on a new
+      leader).
+    * Records: the beat offered (by any present neighbour) for a recorded leader that rises
+      counts a rise; after 3 the record is forgotten. More than 12 + hop quiet updates: the
+      leader is recorded as ``dead`` and the module is its own leader with everything 0. A
+      leader id that rises: the old one is recorded as ``gone``.
+    """
+    ok = [o for o in offers
+          if o[0] >= 0 and o[2] >= 0 and all(0 <= o[i] < HOP_LIMIT for i in (1, 3, 4))
+          and not any(o[0] == who and o[2] <= when for who, when, _, _ in (est["dead"], est["gone"]))]
+    lead = min([me] + [o[0] for o in ok])
+    mine = [o for o in ok if o[0] == lead]
+    leader, same = lead == me, lead == est["lead"]
+    heard = max([o[2] for o in mine], default=-1)
+    news = not leader and (not same or heard > est["beat"])
+    if leader:
+        hop, beat = 0, (est["beat"] if same else 0) + 1
+    elif news:
+        hop, beat = 1 + min(o[1] for o in mine), heard
+    else:
+        hop, beat = est["hop"], est["beat"]
+    quiet = 0 if leader or news else est["quiet"] + 1
+    far = max([hop] + [o[3] for o in mine if o[1] == hop + 1])
+    parents = [o[4] for o in mine if o[1] == hop - 1]
+    dhat = far if leader else max(parents) if parents else (est["dhat"] if same else 0)
+    drop = quiet > QUIET_BASE + hop
+    lost = lead > est["lead"]
+
+    def record(rec, event, now):
+        who, when, seen, rises = rec
+        offered = max([o[2] for o in offers if who >= 0 and o[0] == who], default=-1)
+        rises += seen >= 0 and offered > seen
+        seen = offered if offered >= 0 else seen
+        if event:
+            return (now[0], now[1], now[1], 0)
+        if rises >= RECORD_RISES:
+            return NO_RECORD
+        return (who, when, seen, rises)
+
+    dead = record(est["dead"], drop, (lead, beat))
+    gone = record(est["gone"], lost, (est["lead"], est["beat"]))
+    if drop:
+        lead, hop, beat, quiet, far, dhat = me, 0, 0, 0, 0, 0
+    return {"lead": lead, "hop": hop, "beat": beat, "quiet": quiet, "far": far, "dhat": dhat,
+            "dead": dead, "gone": gone}
+
+
+#: Async lags: the mean time between own updates follows each new gap by this share.
+INTERVAL_SMOOTHING = 0.25
+
+
+def next_interval(interval, gap):
+    """The mean update period after one more ``gap`` (None: none known yet)."""
+    return gap if interval is None else (1 - INTERVAL_SMOOTHING) * interval + INTERVAL_SMOOTHING * gap
+
+
+# --------------------------------------------------------------------------- the heading gait (§7.3)
+
+#: φx has the offsets of d = east, φy those of d = north, whatever the module walks.
+FIELD_DIRECTIONS = (1, 3)
+QUARTER_GAIN = 0.02
+
+
+def quarter_lock(phi_x, phi_y, g=QUARTER_GAIN):
+    """§7.3: pull δ = φy − φx toward π/2 (mod π): p = (g/4)·sin 2δ, φx − p, φy + p."""
+    pull = 0.25 * g * math.sin(2 * (phi_y - phi_x))
+    return phi_x - pull, phi_y + pull
+
+
+def field_update(rule, phi, phi_prev, d, slots, alpha, dhat, field="phase", step="step"):
+    """One phase field by Alg. 1 or the accelerated rule. ``slots``: 4 × None or a dict
+    with the field's phase and step under ``field`` and ``step`` and the message's ``lag``."""
+    if rule == "accelerated":
+        return accelerated_update(phi, phi_prev, d, [None if m is None else (m[field], m[step], m["lag"])
+                                                     for m in slots], alpha, dhat)
+    return phase_update(phi, d, [None if m is None else m[field] for m in slots], alpha)
+
+
+def heading_fields_update(rule, phis, prevs, slots, alpha, dhat):
+    """§7.3, the heading gait: φx (`phase`, offsets of east) and φy (`phase_y`, offsets of
+    north) each updated, then the quarter lock on the new values. ``phis``, ``prevs``:
+    (φx, φy) now and before the last update -> the new (φx, φy)."""
+    x = field_update(rule, phis[0], prevs[0], FIELD_DIRECTIONS[0], slots, alpha, dhat, "phase", "step")
+    y = field_update(rule, phis[1], prevs[1], FIELD_DIRECTIONS[1], slots, alpha, dhat, "phase_y", "step_y")
+    return quarter_lock(x, y)
+
+
 # --------------------------------------------------------------------------- the adaptive rule (§7.5)
 
 RECORDS = 4
 NO_PENDING_A = (-1, 0, -1, 0, 0.0, 0.0)  # (id, seq, src, dir, conf, tie)
 
 
-def adaptive_params(margin=0.4, stale_limit=12, max_age=255, hold=2, band=0.1, dwell=16, tie_noise=0.001):
+def adaptive_params(margin=0.4, stale_limit=12, max_age=255, hold=2, band=0.1, dwell=16, tie_noise=0.001,
+                    prompt=None):
+    """§7.5's parameters; ``prompt`` the one the module runs (§5.1: `--prompt`, or under
+    `--gait heading` with `--arrive-at C` and no `--prompt`, C; see effective_prompt)."""
     return {"margin": margin, "K": stale_limit, "max_age": max_age, "hold": hold, "band": band,
-            "dwell": dwell, "tie_noise": tie_noise, "F": (stale_limit + 1) // 2}
+            "dwell": dwell, "tie_noise": tie_noise, "F": (stale_limit + 1) // 2, "prompt": prompt}
 
 
-def adaptive_start(me, reading, seq, key):
-    """§7.5's state at the start, from the reading (d_R, c_R, valid), the start's seq and
-    the tie key (one draw of N(0, tie_noise²))."""
+def effective_prompt(prompt, gait, arrive_at):
+    """§5.1 `--prompt`: none means never, except that a module of `--gait heading` with
+    `--arrive-at C` takes P = C."""
+    if prompt is None and gait == "heading" and arrive_at is not None:
+        return arrive_at
+    return prompt
+
+
+def adaptive_start(me, reading, seq, key, bearing=None):
+    """§7.5's state at the start, from the reading (d_R, c_R, valid), the start's seq,
+    the tie key (one draw of N(0, tie_noise²)) and the reading's bearing b_R (§7.1 step
+    5), which goes with the held value when it is the reading."""
     dR, cR, valid = reading
     held = (dR, cR, key, me, 0, 0, 0) if valid else (0, 0.0, 0.0, -1, 0, 0, 0)
     rep = (dR, cR) if valid else (0, None)
     return {"me": me, "key": key, "held": held, "count": seq, "suspect": False, "suspect_c": None,
             "rep": rep, "last": rep, "dwelt": 0, "records": [(-1, -1)] * RECORDS, "next": 0,
             "tomb": (-1, -1), "heard": [(-1, -1)] * 4, "silent": 0, "pending": NO_PENDING_A,
-            "heading": held[0], "run": 1}
+            "heading": held[0], "run": 1, "bearing": bearing if valid else None}
 
 
 def _eq(a, b):
@@ -567,9 +810,9 @@ def _eq(a, b):
     return a is not None and b is not None and a == b
 
 
-def adaptive_update(st, reading, slots, p, rng):
+def adaptive_update(st, reading, slots, p, rng, bearing=None):
     """One round of §7.5 -> the new state (``st`` is not changed). ``slots``: 4 × None (not
-    present) or a parsed StateMsg with ``id``."""
+    present) or a parsed StateMsg with ``id``; ``bearing``: this round's b_R (§7.1 step 5)."""
     me = st["me"]
     dH, cH, tH, srcH, stampH, qH, ageH = st["held"]
     dR, cR, valid = reading
@@ -587,8 +830,11 @@ def adaptive_update(st, reading, slots, p, rng):
     moved = valid and rep_c is not None and (dR != rep_d or cR != rep_c)
     steady = st["last"][0] == dR and _eq(st["last"][1], cR)
     big = rep_c is not None and abs(cR - rep_c) >= p["band"] - 1e-9
+    prompt = p.get("prompt")
+    top = (prompt is not None and rep_c is not None and cR >= prompt - 1e-9
+           and rep_c < cR - 1e-9)  # a rise to where the robot rests
     dwelt = (st["dwelt"] + 1 if steady else 1) if moved else 0
-    take = valid and (rep_c is None or not moved or big or dwelt >= p["dwell"] or suspect)
+    take = valid and (rep_c is None or not moved or big or top or dwelt >= p["dwell"] or suspect)
     if take:
         rep, dwelt = (dR, cR), 0
     else:
@@ -690,8 +936,10 @@ def adaptive_update(st, reading, slots, p, rng):
         pick = max(best, key=lambda i: u[i])
         src, stamp, q, age, d, c, t = cand[pick]
         held = (d, c, t, src, stamp, q, age)
+        held_bearing = picked_bearing(pick, st.get("bearing"), bearing, slots)
     else:
         held = (0, 0.0, 0.0, -1, 0, 0, 0)
+        held_bearing = None
     # 10. giving a source up
     records, nxt, tomb_sent = list(st["records"]), st["next"], st["tomb"]
     if has and held[3] != srcH:
@@ -712,7 +960,7 @@ def adaptive_update(st, reading, slots, p, rng):
     return {"me": me, "key": st["key"], "held": held, "count": count, "suspect": suspect,
             "suspect_c": suspect_c, "rep": rep, "last": last, "dwelt": dwelt, "records": records,
             "next": nxt, "tomb": tomb_sent, "heard": heard, "silent": silent, "pending": pend,
-            "heading": heading, "run": run}
+            "heading": heading, "run": run, "bearing": held_bearing}
 
 
 def adaptive_fields(st):
@@ -746,6 +994,34 @@ def setpoints(time_s, dt, ticks, phi, d, cycle_seconds, L):
         if d in FRONT_BACK:
             theta = 2 * math.pi * (time_s + i * dt) / cycle_seconds
             front, back = gait_f(theta + phi, L), gait_f(theta + phi - math.pi / 2, L)
+            for j in FRONT_BACK[d][0]:
+                sp[j] = front
+            for j in FRONT_BACK[d][1]:
+                sp[j] = back
+        out += sp
+    return out
+
+
+def heading_setpoints(time_s, dt, ticks, phi_x, phi_y, h, cycle_seconds, L):
+    """§8, the heading gait toward bearing h: the north and south links walk the east gait
+    (west if cos h < 0) with φx, the east and west links the north gait (south if sin h < 0)
+    with φy, each stroke scaled by |component| / max(|cos h|, |sin h|); components within
+    1e-9 of 0 are 0. No bearing (None): zeros."""
+    if h is None:
+        return [0.0] * (8 * ticks)
+    cx, sy = math.cos(h), math.sin(h)
+    cx = 0.0 if abs(cx) <= 1e-9 else cx
+    sy = 0.0 if abs(sy) <= 1e-9 else sy
+    top = max(abs(cx), abs(sy))
+    legs = [(1 if cx > 0 else 2, phi_x, abs(cx) / top), (3 if sy > 0 else 4, phi_y, abs(sy) / top)]
+    out = []
+    for i in range(ticks):
+        sp = [0.0] * 8
+        theta = 2 * math.pi * (time_s + i * dt) / cycle_seconds
+        for d, phi, a in legs:
+            if a == 0.0:
+                continue
+            front, back = a * gait_f(theta + phi, L), a * gait_f(theta + phi - math.pi / 2, L)
             for j in FRONT_BACK[d][0]:
                 sp[j] = front
             for j in FRONT_BACK[d][1]:
@@ -788,6 +1064,7 @@ class Neighbour:
         self.since = since  # t_open(n): the origin of its grace (§5.4)
         self.alive = "unknown"
         self.latest = None  # dict
+        self.latest_arrival = None  # when `latest` first arrived (§5.4; the accelerated rule's async lag)
         self.by_round: dict[int, dict] = {}
         self.max_seq_seen = None  # for `missed`
         self.state_sub = None
@@ -810,6 +1087,8 @@ class Module:
         self.phases = params["phases"]
         self.initial_phase = params["initial_phase"]
         self.direction_rule = params["direction"]
+        self.phase_rule = params["phase_rule"]  # §7.3: paper (Alg. 1) or accelerated
+        self.gait = params["gait"]  # paper: one phase field; heading: φx and φy (§7.3)
         self.ap = params["adaptive"]  # the adaptive rule's parameters (§7.5)
         self.clocked = params["clocked"]
         self.round_steps = params["round_steps"]
@@ -836,8 +1115,15 @@ class Module:
         self.pending = NO_PENDING
         self.ad = None  # the adaptive rule's state (§7.5)
         self.face = 0  # the face of the last perception, before any fault (§7.1)
-        self.phi = 0.0
+        self.phi = 0.0  # φ, or under the heading gait φx
+        self.phi_y = 0.0  # the heading gait's φy (§7.3)
+        self.phi_prev = self.phi_y_prev = 0.0  # the accelerated rule: before the last update
+        self.est = None  # the accelerated rule's diameter estimate
+        self.updated_at = None  # when φ was last set (the accelerated rule's async lag)
+        self.interval = None  # the mean time between own updates (async lags; None: not known yet)
         self.reading = (0, 0.0, False)
+        self.bearing_R = None  # §7.1 step 5: this perception's bearing, after the fault
+        self.bearing_H = None  # the bearing that came with the held value (§7.2)
         self.t_open = None
         self.raw_tick = -1  # the control step the readings are for (§4.3 sense)
         self.clock = None  # the ClockMsg waiting for our setpoints (§8)
@@ -944,8 +1230,8 @@ class Module:
                 pass
 
     # ---- zenoh callbacks: only enqueue (queries are answered directly)
-    def _on_sample(self, sample):
-        self.events.put(("sample", str(sample.key_expr), sample.payload.to_bytes()))
+    def _on_sample(self, sample):  # stamped on arrival, not when the loop takes it (§5.4)
+        self.events.put(("sample", str(sample.key_expr), sample.payload.to_bytes(), time.monotonic()))
 
     def _on_alive(self, sample):
         self.events.put(("alive", str(sample.key_expr), sample.kind == self.z.SampleKind.PUT))
@@ -972,7 +1258,7 @@ class Module:
 
         def on_reply(reply):
             if reply.ok is not None:
-                self.events.put(("sample", key, reply.ok.payload.to_bytes()))
+                self.events.put(("sample", key, reply.ok.payload.to_bytes(), time.monotonic()))
 
         self.session.get(f"{key}?recent", on_reply, consolidation=self.z.ConsolidationMode.NONE, timeout=2.0)
 
@@ -1059,7 +1345,7 @@ class Module:
                 n.alive = "up"
             else:
                 n.alive = "gone"
-                n.latest = None
+                n.latest = n.latest_arrival = None
                 n.by_round.clear()
             if before in ("up", "gone") and before != n.alive:
                 with self.lock:
@@ -1071,7 +1357,7 @@ class Module:
         with self.lock:
             self.received[key] = self.received.get(key, 0) + 1
         try:
-            self._handle_payload(key, payload, now)
+            self._handle_payload(key, payload, ev[3] if len(ev) > 3 else now)
         except Invalid:
             with self.lock:
                 self.dropped += 1
@@ -1120,6 +1406,8 @@ class Module:
             if n.max_seq_seen is None or q > n.max_seq_seen:
                 n.max_seq_seen = q
             if n.latest is None or q >= n.latest["seq"]:
+                if n.latest is None or q > n.latest["seq"]:  # a repeat keeps the first arrival
+                    n.latest_arrival = now
                 n.latest = msg
             if self.mode == "sync":
                 n.by_round[q] = msg
@@ -1134,6 +1422,7 @@ class Module:
         keep = self.face if self.direction_rule == "adaptive" else 0
         self.face = brightest(self.readings, self.step, keep)[0]
         self.reading = perceive(self.readings, self.fault, self.rng, self.step, keep)
+        self.bearing_R = fault_bearing(bearing(self.readings), self.fault)  # §7.1 step 5
         return self.reading
 
     @property
@@ -1143,6 +1432,11 @@ class Module:
     @property
     def confidence(self) -> float:
         return self.ad["held"][1] if self.ad is not None else self.held[1]
+
+    @property
+    def held_bearing(self):
+        """The bearing that came with the held value (§7.2, §7.5 step 9): the heading gait's h."""
+        return self.ad["bearing"] if self.ad is not None else self.bearing_H
 
     @property
     def walking(self) -> int:
@@ -1155,17 +1449,25 @@ class Module:
         self.perceive()
         dR, cR, valid = self.reading
         self.held = (dR, cR, 0.0, True) if valid else (0, 0.0, 0.0, False)
+        self.bearing_H = self.bearing_R if valid else None
         self.pending = NO_PENDING
         if self.initial_phase is not None:
-            self.phi = float(self.initial_phase)
+            self.phi = self.phi_y = float(self.initial_phase)
         elif self.phases == "synchronized":
-            self.phi = 0.0
-        else:
+            self.phi = self.phi_y = 0.0
+        else:  # the heading gait: φy is the start's second uniform (§7.3)
             self.phi = self.rng.uniform(0.0, 2 * math.pi)
+            if self.gait == "heading":
+                self.phi_y = self.rng.uniform(0.0, 2 * math.pi)
+        self.phi_prev, self.phi_y_prev = self.phi, self.phi_y  # no momentum at the start
         seqs = [n.latest["seq"] for n in self.neigh.values() if n.latest is not None]
         self.seq = max(seqs) if seqs else 0
+        if self.phase_rule == "accelerated":
+            self.est = estimate_start(self.id)
+        self.updated_at = now
         if self.direction_rule == "adaptive":
-            self.ad = adaptive_start(self.id, self.reading, self.seq, self.rng.gauss(0.0, self.ap["tie_noise"]))
+            self.ad = adaptive_start(self.id, self.reading, self.seq, self.rng.gauss(0.0, self.ap["tie_noise"]),
+                                     self.bearing_R)
         self.last_round = now
         if self.mode == "async":
             self.next_async = now + self.rng.uniform(0.0, self.period)
@@ -1177,7 +1479,13 @@ class Module:
             d, c, t = self.ad["held"][:3]
             extra = adaptive_fields(self.ad)
         else:
-            (d, c, t, _), extra = self.held, ()
+            (d, c, t, _), extra = self.held, []
+        if self.est is not None:  # the accelerated rule's step and estimate (§4.3, §7.3)
+            extra = [*extra, ("step", self.phi - self.phi_prev), *estimate_fields(self.est)]
+        if self.gait == "heading":  # the bearing held, φy and its step (§4.3)
+            extra = [*extra, ("bearing", self.held_bearing), ("phase_y", self.phi_y)]
+            if self.est is not None:
+                extra.append(("step_y", self.phi_y - self.phi_y_prev))
         data = state_bytes(self.id, self.seq, d, c, t, cR if valid else None, self.phi, extra)
         self.state_pub.put(data)
         with self.lock:
@@ -1195,20 +1503,42 @@ class Module:
                 slots[k] = chosen[nid]
         return slots
 
-    def do_round(self, chosen: dict[int, dict], now):
+    def do_round(self, chosen: dict[int, dict], now, lags: dict[int, float]):
+        """§6: one direction update, one phase update, seq + 1, a put. ``lags``: each
+        message's lag in update periods (the accelerated rule)."""
         if self.readings is not None:
             self.perceive()
         slots = self._slots(chosen)
         if self.ad is not None:
-            self.ad = adaptive_update(self.ad, self.reading, slots, self.ap, self.rng)
+            self.ad = adaptive_update(self.ad, self.reading, slots, self.ap, self.rng, self.bearing_R)
         else:
-            self.held, self.pending = direction_update(
+            self.held, self.pending, pick = direction_round(
                 self.held, self.pending, self.reading, slots, self.margin, self.rng)
+            self.bearing_H = picked_bearing(pick, self.bearing_H, self.bearing_R, slots)
         if self.phases == "coordinated":
-            self.phi = phase_update(
-                self.phi, self.walking, [None if s is None else s["phase"] for s in slots], self.alpha)
+            self.phase_round(slots, lags)
+        if self.updated_at is not None:
+            self.interval = next_interval(self.interval, now - self.updated_at)
+        self.updated_at = now
         self.seq += 1
         self.put_state(now)
+
+    def phase_round(self, slots, lags):
+        """§7.3: the estimate once (accelerated), then each phase field, then (heading gait)
+        the quarter lock; φ before the round is kept as φ_prev."""
+        dhat = 0
+        if self.phase_rule == "accelerated":
+            offers = [(m["lead"], m["hop"], m["beat"], m["far"], m["dhat"]) for m in slots if m is not None]
+            self.est = estimate_update(self.est, self.id, offers)
+            dhat = estimate_dhat(self.est)
+        slots = [None if m is None else {**m, "lag": lags.get(m["id"], 0.0)} for m in slots]
+        before = (self.phi, self.phi_y)
+        if self.gait == "heading":
+            self.phi, self.phi_y = heading_fields_update(
+                self.phase_rule, before, (self.phi_prev, self.phi_y_prev), slots, self.alpha, dhat)
+        else:
+            self.phi = field_update(self.phase_rule, self.phi, self.phi_prev, self.walking, slots, self.alpha, dhat)
+        self.phi_prev, self.phi_y_prev = before
 
     def try_sync_round(self, now) -> bool:
         P = [n for n in self.neigh.values() if self.present(n, now)]
@@ -1217,6 +1547,7 @@ class Module:
         newest = max(have) if have else r
         if newest > r + 1:
             self.seq = newest
+            self.phi_prev, self.phi_y_prev = self.phi, self.phi_y  # no momentum after a catch-up
             self.put_state(now)
             return True
         use, waiting = {}, []
@@ -1232,7 +1563,8 @@ class Module:
         if waiting:
             self.waiting = waiting
             return False
-        self.do_round(use, now)
+        # sync lag: my round − the message's (0 at the barrier, negative for a later one)
+        self.do_round(use, now, {nid: float(r - m["seq"]) for nid, m in use.items()})
         for n in self.neigh.values():
             n.by_round = {s: m for s, m in n.by_round.items() if s >= self.seq - 1}
         return True
@@ -1241,7 +1573,11 @@ class Module:
         P = [n for n in self.neigh.values() if self.present(n, now)]
         if any(n.latest is None for n in P):
             return False
-        self.do_round({n.id: n.latest for n in P}, now)
+        # async lag: (when my φ was set − the value's arrival) ÷ my mean update period (0
+        # until one is known)
+        mean = self.interval
+        lags = {n.id: (self.updated_at - n.latest_arrival) / mean if mean else 0.0 for n in P}
+        self.do_round({n.id: n.latest for n in P}, now, lags)
         for n in self.neigh.values():
             n.by_round.clear()
         return True
@@ -1268,9 +1604,16 @@ class Module:
                 self.next_round_tick = c["tick"] + max(1, round(spread)) * c["ticks"]  # half to even
         d = self.walking
         self.resting = rests(self.resting, self.confidence, self.arrive_at, 2 * self.step)  # §8.1
-        sp = [0.0] * (8 * c["ticks"]) if self.resting else setpoints(
-            c["time"], c["dt"], c["ticks"], self.phi, d, self.cycle_seconds, self.gait_l)
-        self.act_pub.put(act_bytes(self.id, c["tick"], sp, d, self.phi, self.resting))
+        if self.gait == "heading":  # toward the bearing held; none: stand still (§8)
+            h = self.held_bearing
+            sp = [0.0] * (8 * c["ticks"]) if self.resting else heading_setpoints(
+                c["time"], c["dt"], c["ticks"], self.phi, self.phi_y, h, self.cycle_seconds, self.gait_l)
+            act = act_bytes(self.id, c["tick"], sp, d, self.phi, self.resting, heading=h, phase_y=self.phi_y)
+        else:
+            sp = [0.0] * (8 * c["ticks"]) if self.resting else setpoints(
+                c["time"], c["dt"], c["ticks"], self.phi, d, self.cycle_seconds, self.gait_l)
+            act = act_bytes(self.id, c["tick"], sp, d, self.phi, self.resting)
+        self.act_pub.put(act)
         self.clock = None
 
     def clocked_tick(self, now):
@@ -1482,7 +1825,8 @@ def main(argv=None) -> int:
     params = {name: pick(name) for name in SETTINGS}
     params["faults"] = (list(run["faults"]) if run else []) + list(args.fault)
     params["adaptive"] = adaptive_params(params["outlier_margin"], params["stale_limit"], params["max_age"],
-                                         params["hold"], params["band"], params["dwell"], params["tie_noise"])
+                                         params["hold"], params["band"], params["dwell"], params["tie_noise"],
+                                         effective_prompt(params["prompt"], params["gait"], params["arrive_at"]))
     params["gait_l"] = params["gait_L"]
     # the wire does not depend on the seed; mix in the id so that modules differ
     params["seed"] = f"{params['seed']}:{args.id}"
@@ -1495,7 +1839,8 @@ def main(argv=None) -> int:
     print(f"module {args.id}: RunMsg {'received' if run else 'missing'}; mode {params['mode']}, "
           f"period {params['period']}, alpha {params['alpha']}, margin {params['outlier_margin']}, "
           f"phases {params['phases']}, faults {params['faults']}, direction {params['direction']}, "
-          f"clocked {params['clocked']}, arrive at {params['arrive_at']}", file=sys.stderr, flush=True)
+          f"clocked {params['clocked']}, arrive at {params['arrive_at']}, phase rule {params['phase_rule']}, "
+          f"gait {params['gait']}, prompt {params['adaptive']['prompt']}", file=sys.stderr, flush=True)
     mod = Module(args, params)
     faces = args.faces
     if faces is None and run is not None:

@@ -7,10 +7,15 @@ one>`, wait for OUT/run.json, start tests/foreign_module.py for the missing id w
 run's endpoint, and judge OUT/summary.json.  The batch engine, run with the same shape,
 light and seed, gives the expected direction.  The `--external` tests start `amorph run`
 (or `amorph consensus`) with `--external ID` and the foreign module with the arguments
-OUT/run.json gives it; in physics it runs clocked, on the adaptive rule.
+OUT/run.json gives it; in physics it runs clocked, on the adaptive rule, with the paper's
+gait or the heading gait (and the accelerated phase rule).
 
 The unit tests at the top hold the foreign module's maths to the worked examples of
-docs/protocol.md §4.3 and §7.4, and its adaptive rule (§7.5) to the code's.
+docs/protocol.md §4.3 and §7.4, and its adaptive rule (§7.5, with the prompt and the
+bearing that goes with the held value) to the code's; then the heading gait's pieces to
+the code's: the bearing (§7.1 step 5), the two phase fields with the quarter lock and the
+accelerated rule's estimate (§7.3, against module_node.rounds.round_update) and the
+heading setpoints (§8).
 """
 from __future__ import annotations
 
@@ -74,10 +79,14 @@ def test_state_encoding_matches_the_documented_bytes():
         "a9 64 69 72 65 63 74 69 6f 6e 01 aa 63 6f 6e 66 69 64 65 6e 63 65 cb 3f e9"
         "99 99 99 99 99 9a a3 74 69 65 cb 00 00 00 00 00 00 00 00 a6 73 65 6e 73 65"
         "64 cb 3f e3 33 33 33 33 33 33 a5 70 68 61 73 65 cb 3f f1 99 99 99 99 99 9a")
+    # §4.3's examples still show `v` 02, schema 2; the schema is 3 (§4.1), which a receiver
+    # must insist on: the version byte (`a1 76 0v`, the first field) is the schema's
+    version = b"\xa1\x76" + bytes([fm.SCHEMA])
+    doc = doc.replace(b"\xa1\x76\x02", version, 1)
     assert fm.state_bytes(5, 13, 1, 0.8, 0.0, 0.6, 1.1) == doc
     assert fm.parse_state(doc)["phase"] == 1.1
     faces = bytes.fromhex("84 a1 76 02 a1 74 a5 66 61 63 65 73 a6 6d 6f 64 75 6c 65 05"
-                          " a5 66 61 63 65 73 94 06 04 ff 09")
+                          " a5 66 61 63 65 73 94 06 04 ff 09").replace(b"\xa1\x76\x02", version, 1)
     assert fm.parse_faces(faces) == (5, [6, 4, -1, 9])
 
 
@@ -169,6 +178,25 @@ def test_example_d_rule_2():
     assert pend2c == pend1 and held2c[:2] == (2, 0.35)
 
 
+def test_bearing_goes_with_the_value_of_section_7_2():
+    """§7.2 step 4's bearing column on example A: the value adopted from neighbour 6 brings
+    6's bearing; a module that keeps its own reading keeps its reading's; rule 1 drops
+    the held value and its bearing."""
+    slots = [slot(6, 1, 0.80, 0.0, 0.80, 12, 4.0), slot(4, 1, 0.60, 0.0, 0.50, 12, -2.0),
+             None, slot(9, 3, 0.55, 0.0, 0.55, 12, 1.5)]
+    for m, b in zip(slots, (0.5, -1.0, None, 2.0)):
+        if m is not None:
+            m["bearing"] = b
+    held, _, pick = fm.direction_round((1, 0.60, 0.0, True), fm.NO_PENDING, (1, 0.60, True), slots, 0.4, FakeRng())
+    assert held[:2] == (1, 0.80) and fm.picked_bearing(pick, 0.1, 0.2, slots) == 0.5
+    alone = [None] * 4
+    held, _, pick = fm.direction_round((0, 0.0, 0.0, False), fm.NO_PENDING, (3, 0.60, True), alone, 0.4, FakeRng())
+    assert pick == 1 and fm.picked_bearing(pick, None, 0.2, alone) == 0.2
+    low = [slot(1, 0, 0.0, 0.0, 0.40, 0), None, None, None]  # rule 1, and nothing offered
+    held, _, pick = fm.direction_round((4, 0.95, 0.0, True), fm.NO_PENDING, (4, 0.95, True), low, 0.4, FakeRng())
+    assert held[0] == 0 and pick is None and fm.picked_bearing(pick, 0.1, 0.2, low) is None
+
+
 def test_example_e_rule_1():
     nb = [slot(1, 1, 0.40, 0.0, 0.40, 0), slot(2, 2, 0.50, 0.0, 0.50, 0), None, None]
     held, _ = fm.direction_update((4, 0.95, 0.0, True), fm.NO_PENDING, (4, 0.95, True), nb, 0.4,
@@ -244,7 +272,7 @@ class Feed:
         return np.array(out).reshape(shape)
 
 
-def _amorph_round(core, st, reading, msgs, params, u):
+def _amorph_round(core, st, reading, msgs, params, u, bearing=None):
     import numpy as np
 
     from module_node.core.direction import Reading
@@ -258,16 +286,24 @@ def _amorph_round(core, st, reading, msgs, params, u):
                   "gone_stamp", "seq"):
             getattr(offers, f)[0, k] = m[f]
         offers.sensed[0, k] = np.nan if m["sensed"] is None else m["sensed"]
-    r = Reading.of(reading[0], reading[1] if reading[2] else np.nan)
+        offers.bearing[0, k] = np.nan if m.get("bearing") is None else m["bearing"]
+    r = Reading.of(reading[0], reading[1] if reading[2] else np.nan, np.nan if bearing is None else bearing)
     return core.adaptive_update(st, r, offers, params, Feed(u))
 
 
-@pytest.mark.parametrize("seed", range(3))
-def test_adaptive_rule_of_section_7_5_is_the_code(seed):
+def _bearing_of(x):
+    """amorph's NaN for no bearing as the foreign module's None."""
+    return None if math.isnan(float(x)) else float(x)
+
+
+@pytest.mark.parametrize("seed, prompt", [(0, None), (1, None), (2, None), (0, 0.85), (1, 0.85)])
+def test_adaptive_rule_of_section_7_5_is_the_code(seed, prompt):
     """§7.5 as the foreign module runs it, against module_node/core/adaptive.py: a 3×3
     robot whose readings wander, with lost and repeated messages, a module cut off for a
     while and a sensor stuck high, the same draws fed to both; every field a neighbour
-    reads, every round."""
+    reads, every round, and the bearing that goes with the held value (§7.1 step 5, the
+    heading gait's). With a ``prompt`` (step 3), a reading that rises to it is offered at
+    once."""
     import random as rnd
 
     import numpy as np
@@ -279,10 +315,14 @@ def test_adaptive_rule_of_section_7_5_is_the_code(seed):
     n, side = 9, 3
     faces = [[(i + 1) if i % side < side - 1 else -1, (i - 1) if i % side else -1,
               (i - side) if i >= side else -1, (i + side) if i < n - side else -1] for i in range(n)]
-    params = core.AdaptiveParams(stale_limit=5, dwell=3, hold=2)
+    params = core.AdaptiveParams(stale_limit=5, dwell=3, hold=2, prompt=prompt)
     p = fm.adaptive_params(params.outlier_margin, params.stale_limit, params.max_age, params.hold,
-                           params.band, params.dwell, params.tie_noise)
+                           params.band, params.dwell, params.tie_noise, prompt)
     stuck, deaf = rng.sample(range(n), 2)
+    brng = rnd.Random(100 + seed)  # the readings' bearings (none now and then)
+
+    def bearing_of_reading():
+        return None if brng.random() < 0.1 else brng.uniform(-math.pi, math.pi)
 
     def reading(i, r):
         if i == stuck and r % 7 < 4:
@@ -295,42 +335,48 @@ def test_adaptive_rule_of_section_7_5_is_the_code(seed):
     ours, theirs = [], []
     for i in range(n):
         rd = reading(i, 0)
+        b0 = bearing_of_reading()
         key = float(rng.choice([-1e-3, 0.0, 1e-3]) + rng.random() * 1e-4)
-        ours.append(fm.adaptive_start(i, rd, 0, key))
+        ours.append(fm.adaptive_start(i, rd, 0, key, b0))
 
         class Key:
             def normal(self, loc, scale, size):
                 return np.array([key])
 
-        st = core.initial_adaptive_state(Reading.of(rd[0], rd[1] if rd[2] else np.nan), [i], params, Key())
+        st = core.initial_adaptive_state(Reading.of(rd[0], rd[1] if rd[2] else np.nan,
+                                                    np.nan if b0 is None else b0), [i], params, Key())
         theirs.append(st)
+        assert ours[i]["bearing"] == _bearing_of(st.bearing[0])
 
     def message(i, st, sensed):
         d, c, t, src, stamp, q, age = st["held"]
         return {"id": i, "seq": st["count"], "direction": d, "confidence": c, "tie": t, "src": src,
                 "stamp": stamp, "stale": q, "age": age, "gone_src": st["tomb"][0],
-                "gone_stamp": st["tomb"][1], "sensed": sensed}
+                "gone_stamp": st["tomb"][1], "sensed": sensed, "bearing": st["bearing"]}
 
     sensed = [None] * n
-    changed = tombs = suspects = 0
+    changed = tombs = suspects = carried = 0
     msgs = [message(i, ours[i], sensed[i]) for i in range(n)]
     for r in range(1, 45):
         # this round's messages, or now and then the last round's again (async: nothing new)
         msgs = [message(i, ours[i], sensed[i]) if rng.random() > 0.15 else msgs[i] for i in range(n)]
         readings = [reading(i, r) for i in range(n)]
+        bearings = [bearing_of_reading() for _ in range(n)]
         for i in range(n):
             heard = not (i == deaf and 15 <= r < 25)  # a module cut off for a while
             slots = [msgs[f] if f >= 0 and heard and rng.random() > 0.2 else None for f in faces[i]]
             u = [rng.random() for _ in range(6)]
             before = ours[i]["held"]
-            ours[i] = fm.adaptive_update(ours[i], readings[i], slots, p, Feed(u))
-            theirs[i] = _amorph_round(core, theirs[i], readings[i], slots, params, u)
+            ours[i] = fm.adaptive_update(ours[i], readings[i], slots, p, Feed(u), bearings[i])
+            theirs[i] = _amorph_round(core, theirs[i], readings[i], slots, params, u, bearings[i])
             t = theirs[i]
             want = (int(t.direction[0]), float(t.confidence[0]), float(t.tie[0]), int(t.src[0]),
                     int(t.stamp[0]), int(t.stale[0]), int(t.age[0]))
             assert ours[i]["held"] == want, (r, i)
             assert ours[i]["tomb"] == (int(t.gone_src[0]), int(t.gone_stamp[0])), (r, i)
             assert ours[i]["heading"] == int(t.heading[0]) and ours[i]["count"] == int(t.seq[0]), (r, i)
+            assert ours[i]["bearing"] == _bearing_of(t.bearing[0]), (r, i)
+            carried += ours[i]["bearing"] is not None and ours[i]["bearing"] != bearings[i]
             changed += ours[i]["held"] != before
             tombs += ours[i]["tomb"][0] >= 0
             suspects += ours[i]["suspect"]
@@ -338,12 +384,169 @@ def test_adaptive_rule_of_section_7_5_is_the_code(seed):
     # the values moved, sources were given up and a sensor distrusted: the comparison saw
     # the rule at work
     assert changed > 50 and tombs > 20 and suspects > 0, (changed, tombs, suspects)
+    assert carried > 50, carried  # bearings that came with a neighbour's value or the held one
+
+
+# ----------------------------------------------------------------------------- unit: the heading gait against the code
+
+
+def test_bearing_of_section_7_1_is_the_code():
+    """§7.1 step 5, the bearing at the sensor's full resolution, against
+    module_node.sensing.bearing: random readings, and readings a few steps of 1/4096 apart
+    (the threshold of 8 steps, and exact halves, which round to even); then the sensor
+    faults on it against module_node.faults.fault_bearing."""
+    import random as rnd
+
+    import numpy as np
+
+    from module_node.faults import fault_bearing, parse_fault
+    from module_node.sensing import bearing
+
+    rng = rnd.Random(4)
+    told = untold = 0
+    for i in range(6000):
+        if i % 2:
+            raw = [rng.random() for _ in range(4)]
+        else:  # near the threshold, on and between the steps of the resolution
+            base = rng.randint(20, 4000)
+            raw = [(base + rng.randint(-9, 9) + rng.choice([0.0, 0.5, 0.49, 0.51])) / 4096 for _ in range(4)]
+        ours, theirs = fm.bearing(raw), float(bearing(np.array(raw)))
+        if math.isnan(theirs):
+            assert ours is None, raw
+            untold += 1
+        else:
+            assert ours == pytest.approx(theirs, abs=1e-15), raw  # math.atan2 and np.arctan2: ≤ 1 ulp
+            told += 1
+    assert told > 3000 and untold > 1000, (told, untold)
+    for spec in ("sensor:1:stuck:0.9:north", "sensor:1:stuck:0.9:w", "sensor:1:stuck:0.9", "sensor:1:stuck:inf",
+                 "sensor:1:nan", "sensor:1:noise:0.2"):
+        fault = fm.parse_fault_spec(spec)[1]
+        for b in (0.3, -2.9, None):
+            want = fault_bearing(np.nan if b is None else b, parse_fault(spec))
+            assert fm.fault_bearing(b, fault) == _bearing_of(want), (spec, b)
+
+
+def test_heading_setpoints_of_section_8_are_the_code():
+    """§8's heading gait against module_node.core.gait.step_heading_setpoints: random steps
+    toward random bearings, the axes and the diagonals; no bearing stands still, and a
+    bearing on an axis is the paper's gait (with φx east–west, φy north–south)."""
+    import random as rnd
+
+    from module_node.core.gait import step_heading_setpoints
+
+    T, L = 4 * 0.06 / 0.023, 0.06
+    rng = rnd.Random(6)
+    special = [0.0, math.pi / 2, math.pi, -math.pi / 2, -math.pi, math.pi / 4, 3 * math.pi / 4, -math.pi / 4,
+               math.atan2(1, 2), 1e-10, math.pi / 2 + 1e-10]
+    for i in range(600):
+        h = rng.choice(special) if i % 3 == 0 else rng.uniform(-math.pi, math.pi)
+        args = (rng.uniform(0, 100), 0.05, rng.randint(1, 5), rng.uniform(-20, 20), rng.uniform(-20, 20))
+        want = step_heading_setpoints(*args, h, T, L).ravel()
+        assert fm.heading_setpoints(*args, h, T, L) == pytest.approx(list(want), abs=1e-12), (args, h)
+    assert fm.heading_setpoints(3.0, 0.05, 4, 1.0, 2.0, None, T, L) == [0.0] * 32
+    for h, d, phi in ((0.0, 1, 1.1), (math.pi, 2, 1.1), (math.pi / 2, 3, 2.2), (-math.pi / 2, 4, 2.2)):
+        assert fm.heading_setpoints(1.5, 0.05, 4, 1.1, 2.2, h, T, L) == pytest.approx(
+            fm.setpoints(1.5, 0.05, 4, phi, d, T, L), abs=1e-15), h
+
+
+def _estimate_row(est, i):
+    """Row i of amorph's DiameterEstimate in the foreign module's terms."""
+    f = {name: int(getattr(est, name)[i]) for name in ("lead", "hop", "beat", "quiet", "far", "dhat")}
+    for rec in ("dead", "gone"):
+        f[rec] = tuple(int(getattr(est, rec + suffix)[i]) for suffix in ("", "_beat", "_seen", "_rises"))
+    return f
+
+
+@pytest.mark.parametrize("rule, gait", [("paper", "heading"), ("accelerated", "heading"), ("accelerated", "paper")])
+def test_phase_fields_of_section_7_3_are_the_code(rule, gait):
+    """§7.3's phase update as the foreign module runs it, against
+    module_node.rounds.round_update (the round every amorph module makes): a 3×3 robot,
+    the heading gait's two fields with fixed offsets and the quarter lock after both, or
+    the paper's one field toward the direction walked; under the accelerated rule the
+    diameter estimate once a round first, and each field's momentum from its own step.
+    Messages are lost now and then, their lags vary (the clip of ±2 included), and the
+    leader, module 0, is cut off for a while (its neighbours time it out, a new leader
+    floods, then 0 comes back). Every phase field, step and estimate field, every round."""
+    import random as rnd
+    import types
+
+    import numpy as np
+
+    from module_node.core import DiameterEstimate
+    from module_node.rounds import round_update
+
+    rng = rnd.Random(7)
+    n, side, alpha = 9, 3, 0.2
+    faces = [[(i + 1) if i % side < side - 1 else -1, (i - 1) if i % side else -1,
+              (i - side) if i >= side else -1, (i + side) if i < n - side else -1] for i in range(n)]
+    two, accel = gait == "heading", rule == "accelerated"
+    walking = [rng.randint(1, 4) for _ in range(n)]  # the paper's gait: each module's direction walked
+    start = [(rng.uniform(0, 2 * math.pi), rng.uniform(0, 2 * math.pi) if two else 0.0) for _ in range(n)]
+    ours = [{"phi": start[i], "prev": start[i], "est": fm.estimate_start(i) if accel else None} for i in range(n)]
+    their_phi = np.array(start) if two else np.array([s[0] for s in start])
+    their_prev, their_est = their_phi.copy(), DiameterEstimate.fresh(np.arange(n)) if accel else None
+    locked = drops = phantoms = 0
+    for r in range(1, 90):
+        msgs = []
+        for i, o in enumerate(ours):  # each module's state after r − 1 rounds (§4.3)
+            m = {"id": i, "seq": r - 1, "phase": o["phi"][0], "phase_y": o["phi"][1],
+                 "step": o["phi"][0] - o["prev"][0], "step_y": o["phi"][1] - o["prev"][1]}
+            if accel:
+                m.update(fm.estimate_fields(o["est"]))
+            msgs.append(m)
+        cut = 0 if 20 <= r < 50 else None  # module 0 hears nobody, and nobody hears it
+        present = np.zeros((n, 4), bool)
+        lag = np.zeros((n, 4))
+        held = {f: np.zeros((n, 4), np.int64 if f in ("lead", "hop", "beat", "far", "dhat") else float)
+                for f in ("phase", "phase_y", "step", "step_y", "lead", "hop", "beat", "far", "dhat")}
+        for i in range(n):
+            slots = []
+            for k, nid in enumerate(faces[i]):
+                if nid < 0 or cut in (i, nid) or rng.random() < 0.1:
+                    slots.append(None)
+                    continue
+                m = {**msgs[nid], "lag": rng.choice([0.0, 0.0, 0.0, -1.0, 0.6, 3.5])}
+                slots.append(m)
+                present[i, k], lag[i, k] = True, m["lag"]
+                for f, values in held.items():
+                    values[i, k] = m.get(f, 0)
+            o, dhat = ours[i], 0
+            if accel:
+                offers = [(m["lead"], m["hop"], m["beat"], m["far"], m["dhat"]) for m in slots if m is not None]
+                o["est"] = fm.estimate_update(o["est"], i, offers)
+                dhat = fm.estimate_dhat(o["est"])
+            if two:
+                new = fm.heading_fields_update(rule, o["phi"], o["prev"], slots, alpha, dhat)
+                locked += abs(math.sin(2 * (new[1] - new[0]))) > 0.1
+            else:
+                new = (fm.field_update(rule, o["phi"][0], o["prev"][0], walking[i], slots, alpha, dhat), 0.0)
+            o["phi"], o["prev"] = new, o["phi"]
+        _, their_phi, their_prev, their_est = round_update(
+            None, None, rule, alpha, True, None, None, types.SimpleNamespace(present=present), held, their_phi,
+            their_prev, their_est, np.arange(n), np.full(n, r), 0, lag=lag if accel else None, still=True,
+            walking=np.array(walking))
+        for i, o in enumerate(ours):
+            want = their_phi[i] if two else [their_phi[i], 0.0]
+            was = their_prev[i] if two else [their_prev[i], 0.0]
+            assert list(o["phi"]) == pytest.approx(list(want), abs=1e-9), (r, i)
+            assert list(o["prev"]) == pytest.approx(list(was), abs=1e-9), (r, i)
+            if accel:
+                assert o["est"] == _estimate_row(their_est, i), (r, i)
+                drops += o["est"]["dead"][0] >= 0
+                phantoms += o["est"]["gone"][0] >= 0
+    if accel:  # 0 led again at the end, D̂ = ecc(0) = 4 everywhere; leaders were timed out and given up
+        assert [o["est"]["lead"] for o in ours] == [0] * n
+        assert [fm.estimate_dhat(o["est"]) for o in ours] == [4] * n
+        assert drops > 20 and phantoms > 20, (drops, phantoms)
+    if two:
+        assert locked > 100, locked  # δ was away from π/2 (mod π): the lock pulled
 
 
 @pytest.mark.e2e
 @pytest.mark.parametrize("option, what", [
-    ("--phase-rule=accelerated", "only Alg. 1"), ("--arrival=under", "only near"),
-    ("--arrive-at=1.5", "arrive-at"), ("--loss=0.3", "not implemented"), ("--zenoh-mode=peer", "only client"),
+    ("--phase-rule=nesterov", "paper or accelerated"), ("--gait=crab", "paper or heading"),
+    ("--prompt=1.5", "prompt"), ("--arrival=under", "only near"), ("--arrive-at=1.5", "arrive-at"),
+    ("--loss=0.3", "not implemented"), ("--zenoh-mode=peer", "only client"),
 ])
 def test_foreign_module_refuses_what_it_does_not_run(option, what):
     """Exit 2 before any session for a setting of §5.1 it does not implement (a robot it
@@ -351,6 +554,7 @@ def test_foreign_module_refuses_what_it_does_not_run(option, what):
     p = subprocess.run([sys.executable, str(FOREIGN), "--robot", "r", "--id", "1", "--connect",
                         "tcp/127.0.0.1:9", option], capture_output=True, text=True, timeout=30)
     assert p.returncode == 2 and what in p.stderr, p.stderr
+
 
 # ----------------------------------------------------------------------------- e2e helpers
 
@@ -727,6 +931,47 @@ def test_foreign_module_walks_in_physics_with_the_adaptive_rule(tmp_path):
     assert all(abs(e) < TOL for e in errors.values()), errors
     speed, base_speed = summary["speed_pct_body_per_cycle"], baseline["speed_pct_body_per_cycle"]
     assert base_speed > 20 and speed >= 0.9 * base_speed, (speed, base_speed)
+
+
+@pytest.mark.e2e
+def test_foreign_module_walks_the_heading_gait_toward_a_light_off_the_axes(tmp_path):
+    """`amorph run --gait heading --phase-rule accelerated` toward a point light at −3.5,2,
+    about 148° from the robot's centre (neither an axis nor a diagonal, so the two strokes
+    differ, §8). Module 0 of square-2 is foreign: the module nearest the light, whose
+    reading and the bearing it computes (§7.1 step 5) the robot walks toward, and the
+    leader of the diameter estimate (§7.3). It keeps both phase fields with the others (its
+    east and south neighbours tell its φy offsets from φx's) and walks the heading gait:
+    the robot walks the heading of an all-amorph robot of the same seed, as fast and as far."""
+    heading = ["--gait", "heading", "--phase-rule", "accelerated"]
+    walk = walk_args("square-2", "-3.5,2", 2, 1)
+    summary, run, logs = run_external(tmp_path, [*walk, *heading], 0)
+    base = tmp_path / "all-amorph"
+    p = subprocess.run([*amorph_cmd(), *walk_args("square-2", "-3.5,2", 2, 1), *heading, "--out", str(base)],
+                       cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    baseline = json.loads((base / "summary.json").read_text())
+    given = run["external"]["0"]
+    assert {"--gait=heading", "--phase-rule=accelerated", "--arrive-at=1.0", "--clocked"} <= set(given), given
+    assert summary["phase_rule"] == "accelerated" and summary["late_ticks"] == 0, logs
+    assert summary["stopped"] is None and summary["arrived_s"] is None, logs  # it walked all along
+    me = summary["modules"][0]
+    assert me["alive"] and me["final"]["updates"] > 0
+    assert me["initial"]["confidence"] > max(m["initial"]["confidence"] for m in summary["modules"][1:])
+    # both fields in step at the end (ε/ε(0) of each), φx's offsets to its neighbours
+    assert max(summary["fields"]["ratio_end"]) < 0.05, summary["fields"]
+    for face, nid in me["faces"].items():
+        if nid is not None:
+            off = summary["modules"][nid]["final"]["phase"] - me["final"]["phase"]
+            assert abs(off - desired(1, int(face))) < TOL, (nid, off)
+    # toward the light, on the all-amorph robot's heading, as fast and as far. The physics
+    # runs in lockstep, so both runs are repeatable; they differ only by the foreign
+    # module's own draws (its start phases and tie key): 0.06° and 0.12 % at seed 0. A
+    # foreign module that walks one field's stroke unscaled costs the robot 1.7 %.
+    walked, base_walked = summary["travel_heading_deg"], baseline["travel_heading_deg"]
+    assert abs(walked - base_walked) < 2 and abs(walked - 148) < 10, (walked, base_walked)
+    speed, base_speed = summary["speed_pct_body_per_cycle"], baseline["speed_pct_body_per_cycle"]
+    assert base_speed > 20 and abs(speed - base_speed) < 0.01 * base_speed, (speed, base_speed)
+    assert summary["displacement_m"] == pytest.approx(baseline["displacement_m"], rel=0.01)
 
 
 @pytest.mark.e2e
