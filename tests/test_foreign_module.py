@@ -75,18 +75,14 @@ def slot(nid, d, c, tie, sensed, seq, phase=0.0):
 
 def test_state_encoding_matches_the_documented_bytes():
     doc = bytes.fromhex(
-        "89 a1 76 02 a1 74 a5 73 74 61 74 65 a6 6d 6f 64 75 6c 65 05 a3 73 65 71 0d"
+        "89 a1 76 03 a1 74 a5 73 74 61 74 65 a6 6d 6f 64 75 6c 65 05 a3 73 65 71 0d"
         "a9 64 69 72 65 63 74 69 6f 6e 01 aa 63 6f 6e 66 69 64 65 6e 63 65 cb 3f e9"
         "99 99 99 99 99 9a a3 74 69 65 cb 00 00 00 00 00 00 00 00 a6 73 65 6e 73 65"
         "64 cb 3f e3 33 33 33 33 33 33 a5 70 68 61 73 65 cb 3f f1 99 99 99 99 99 9a")
-    # §4.3's examples still show `v` 02, schema 2; the schema is 3 (§4.1), which a receiver
-    # must insist on: the version byte (`a1 76 0v`, the first field) is the schema's
-    version = b"\xa1\x76" + bytes([fm.SCHEMA])
-    doc = doc.replace(b"\xa1\x76\x02", version, 1)
     assert fm.state_bytes(5, 13, 1, 0.8, 0.0, 0.6, 1.1) == doc
     assert fm.parse_state(doc)["phase"] == 1.1
-    faces = bytes.fromhex("84 a1 76 02 a1 74 a5 66 61 63 65 73 a6 6d 6f 64 75 6c 65 05"
-                          " a5 66 61 63 65 73 94 06 04 ff 09").replace(b"\xa1\x76\x02", version, 1)
+    faces = bytes.fromhex("84 a1 76 03 a1 74 a5 66 61 63 65 73 a6 6d 6f 64 75 6c 65 05"
+                          " a5 66 61 63 65 73 94 06 04 ff 09")
     assert fm.parse_faces(faces) == (5, [6, 4, -1, 9])
 
 
