@@ -992,14 +992,18 @@ def setpoints(time_s, dt, ticks, phi, d, cycle_seconds, L):
     for i in range(ticks):
         sp = [0.0] * 8
         if d in FRONT_BACK:
-            theta = 2 * math.pi * (time_s + i * dt) / cycle_seconds
-            front, back = gait_f(theta + phi, L), gait_f(theta + phi - math.pi / 2, L)
-            for j in FRONT_BACK[d][0]:
-                sp[j] = front
-            for j in FRONT_BACK[d][1]:
-                sp[j] = back
+            stroke(sp, d, 2 * math.pi * (time_s + i * dt) / cycle_seconds, phi, L)
         out += sp
     return out
+
+
+def stroke(sp, d, theta, phi, L, a=1.0):
+    """Set the front and back links of direction d in ``sp`` to a·f at θ + φ and θ + φ − π/2."""
+    front, back = a * gait_f(theta + phi, L), a * gait_f(theta + phi - math.pi / 2, L)
+    for j in FRONT_BACK[d][0]:
+        sp[j] = front
+    for j in FRONT_BACK[d][1]:
+        sp[j] = back
 
 
 def heading_setpoints(time_s, dt, ticks, phi_x, phi_y, h, cycle_seconds, L):
@@ -1019,13 +1023,8 @@ def heading_setpoints(time_s, dt, ticks, phi_x, phi_y, h, cycle_seconds, L):
         sp = [0.0] * 8
         theta = 2 * math.pi * (time_s + i * dt) / cycle_seconds
         for d, phi, a in legs:
-            if a == 0.0:
-                continue
-            front, back = a * gait_f(theta + phi, L), a * gait_f(theta + phi - math.pi / 2, L)
-            for j in FRONT_BACK[d][0]:
-                sp[j] = front
-            for j in FRONT_BACK[d][1]:
-                sp[j] = back
+            if a != 0.0:
+                stroke(sp, d, theta, phi, L, a)
         out += sp
     return out
 
