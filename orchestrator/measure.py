@@ -59,6 +59,14 @@ def part_tracks(frames: dict, faces) -> list[dict]:
     return out
 
 
+def mean_angle(angles) -> float | None:
+    """The circular mean (radians) of ``angles`` (radians; NaN or None: left out), None if
+    none is left: the heading gait's mean heading, in the summary and the pictures."""
+    a = np.array([np.nan if x is None else x for x in np.ravel(angles)], float)
+    a = a[np.isfinite(a)]
+    return float(np.angle(np.exp(1j * a).mean())) if len(a) else None
+
+
 def field_errors(frames: dict) -> dict | None:
     """The heading gait's two phase fields over the run: at every recorded frame, ε of each
     field (its own fixed offsets) over the joints of that frame, and each over its value at

@@ -12,6 +12,7 @@ from PIL import Image, ImageDraw
 
 from module_node.core.compass import FACE_VECTORS
 from module_node.sensing import Light, LightPath
+from orchestrator.measure import mean_angle
 
 SIZE = 480
 MARGIN = 0.12  # metres of floor shown around the robot's whole path
@@ -65,14 +66,6 @@ class _View:
 FACE_CORNERS = ((1, 2), (0, 3), (3, 2), (0, 1))
 
 
-def mean_heading(headings) -> float | None:
-    """The mean bearing (radians) of the modules that walk toward one (NaN: none), None if
-    none does."""
-    h = np.asarray(headings, float)
-    h = h[np.isfinite(h)]
-    return float(np.angle(np.exp(1j * h).mean())) if len(h) else None
-
-
 def _arrow(view: _View, d: ImageDraw.ImageDraw, at, heading: float, length: float) -> None:
     """The heading gait's heading: an arrow from the robot's centroid ``at`` (metres)."""
     u = np.array([math.cos(heading), math.sin(heading)])
@@ -122,7 +115,7 @@ def render_run(frames_path: Path, light: Light | LightPath, gif_path: Path, png_
     step = max(1, int(math.ceil(len(t) / max_frames)))
     images = []
     for k in list(range(0, len(t), step)) + ([len(t) - 1] if (len(t) - 1) % step else []):
-        heading = mean_heading(f["heading"][k]) if "heading" in f else None
+        heading = mean_angle(f["heading"][k]) if "heading" in f else None
         images.append(np.asarray(_frame(view, outlines[k], phase[k], direction[k], centroid[:k + 1],
                                         track[k], f"{title}  t = {t[k]:6.1f} s",
                                         f["faces"][k] if "faces" in f else None, heading)))

@@ -22,6 +22,7 @@ import numpy as np
 
 from module_node.core.compass import FACE_VECTORS
 from module_node.shapes import Shape, face_map
+from orchestrator.measure import mean_angle
 from orchestrator.output import write_json
 
 
@@ -301,14 +302,14 @@ def direction_history(steps) -> list[dict]:
         if not vals:
             continue
         dirs = [v[0] for v in vals]
-        headings = [v[2] for v in vals if len(v) > 2 and v[2] is not None]
         counts = np.bincount(dirs, minlength=5)
         d = int(np.argmax(counts))
         row = {"t": t, "direction": d, "fraction": round(counts[d] / len(dirs), 4),
                "resting": round(sum(v[1] for v in vals) / len(dirs), 4), "light_distance_m": far}
         if any(len(v) > 2 for v in vals):
-            mean = np.exp(1j * np.array(headings)).mean() if headings else 0
-            row["heading_deg"] = round(float(np.degrees(np.angle(mean))), 3) if headings else None
+            headings = [v[2] for v in vals if len(v) > 2 and v[2] is not None]
+            mean = mean_angle(headings)
+            row["heading_deg"] = None if mean is None else round(math.degrees(mean), 3)
             row["no_heading"] = round(1 - len(headings) / len(vals), 4)
         out.append(row)
     return out
@@ -411,7 +412,7 @@ def with_crawl(summary: Summary, cfg, sim: dict) -> Summary:
     T = body.cycle_seconds
     walked = [h["heading_deg"] for h in history if h.get("heading_deg") is not None
               and cfg.warmup * T <= h["t"] < (cfg.warmup + cfg.cycles) * T]
-    heading = float(np.angle(np.exp(1j * np.radians(walked)).mean())) if walked else None
+    heading = mean_angle(np.radians(walked))
     final_faces = sim.get("faces")
     modules = summary.modules
     if final_faces is not None:  # whom each module touches at the end

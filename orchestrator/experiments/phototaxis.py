@@ -228,6 +228,7 @@ def _run_trial(job: Job) -> dict:
 
     shape = resolve_shape(trial.shape)
     light = light_at(shape, trial.placement, trial.seed)
+    aimed = aim(shape, trial.placement, trial.seed)
     fault = fault_spec(shape, light, trial.fault)
     spec = light_spec(shape, trial.placement, v_module, trial.cycles * cycle_seconds(), trial.seed)
     moving = "@" in spec
@@ -241,8 +242,7 @@ def _run_trial(job: Job) -> dict:
             "history": [[h["t"], h["direction"], h["fraction"], h["resting"], h["light_distance_m"]]
                         for h in c.direction_history],
             "start_distance_modules": float(np.min(np.linalg.norm(shape.positions - np.array(light), axis=1))),
-            "bearing_deg": None if aim(shape, trial.placement, trial.seed) is None
-            else aim(shape, trial.placement, trial.seed)[0],
+            "bearing_deg": None if aimed is None else aimed[0],
             "straight_line_modules": straight_line(shape, light, faulty_module(shape, light, trial.fault)),
             "side": c.body["side"], "sim_seconds": c.sim_seconds, "real_time_factor": c.real_time_factor}
 
@@ -439,10 +439,18 @@ if __name__ == "__main__":  # python -m orchestrator.experiments.phototaxis OUT.
     import json
     import sys
 
-    target, *pairs = sys.argv[1:]
-    if not pairs or any("=" not in p for p in pairs):
-        sys.exit("usage: python -m orchestrator.experiments.phototaxis OUT.png LABEL=RESULTS_DIR …")
-    loaded = {lb: json.loads((Path(d) / "results.json").read_text()) for lb, d in (p.split("=", 1) for p in pairs)}
+    usage = "usage: python -m orchestrator.experiments.phototaxis OUT.png LABEL=RESULTS_DIR …"
+    target, *pairs = sys.argv[1:] or [""]
+    if not target or not pairs or any("=" not in p for p in pairs):
+        print(usage, file=sys.stderr)
+        sys.exit(2)
+    loaded = {}
+    for label, folder in (p.split("=", 1) for p in pairs):
+        try:
+            loaded[label] = json.loads((Path(folder) / "results.json").read_text())
+        except (OSError, ValueError) as exc:
+            print(f"error: {label}={folder}: cannot read results.json ({exc})", file=sys.stderr)
+            sys.exit(2)
     plot_gaits(loaded, Path(target))
     for r in compare_gaits(loaded):
         print(r)
