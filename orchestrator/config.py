@@ -32,6 +32,11 @@ class ConfigError(ValueError):
 #: Arrived at a light when the robot's best reading is this: 1.0 on the sensor grid is a
 #: face within 0.4 module of the light, so the nearest module centre within about 0.9.
 DEFAULT_ARRIVE_AT = 1.0
+#: The main job's rules (`amorph run`'s defaults): the adaptive direction rule, the
+#: accelerated phase rule and the heading gait, which walks toward the light's bearing with
+#: both phase fields always in step (docs/results.md, "Toward a light off the axes"). The
+#: paper's figures and `amorph consensus` keep the paper's rules.
+MAIN_JOB = {"direction": "adaptive", "phase_rule": "accelerated", "gait": "heading"}
 #: How long a physics run over processes may take (wall seconds) before it is given up: long
 #: enough for any run a user starts on a loaded machine; `amorph run --timeout` changes it.
 RUN_TIMEOUT_S = 3600.0

@@ -10,37 +10,62 @@ from module_node.core.phase import TARGET_RATIO
 from module_node.shapes import components, topology
 
 
-def joint_errors(merge: dict, n: int) -> list[float]:
-    """A latching's ε over its new joints at each control step from the one it latched in
-    (the core's ε, each module's offsets from its own direction), from the phases its
-    modules held."""
+def _fields(held: dict, k: int, n: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """A latching's modules' phase fields at its ``k``-th step, each as (φ over the robot
+    of ``n`` modules, offsets (n, 4)): the paper's gait, φ with each module's offsets from
+    its own direction; the heading gait (every module sent φy), φx and φy, each with its
+    field's own offsets."""
+    from module_node.rounds import FIELD_DIRECTIONS, field_offsets
+
+    mods = held["modules"]
+    phi, d = np.zeros(n), np.zeros(n, dtype=np.int64)
+    phi[mods], d[mods] = held["phase"][k], held["direction"][k]
+    phy = held.get("phase_y")
+    if phy is None or any(v is None for v in phy[k]):
+        return [(phi, desired_offsets(d))]
+    phi_y = np.zeros(n)
+    phi_y[mods] = phy[k]
+    return [(f, field_offsets("heading", i, d)) for i, f in enumerate((phi, phi_y)[:len(FIELD_DIRECTIONS)])]
+
+
+def joint_errors(merge: dict, n: int) -> list[list[float]]:
+    """A latching's ε over its new joints at each control step from the one it latched in,
+    one value per phase field (the paper's gait: one, each module's offsets from its own
+    direction; the heading gait: φx and φy, each its own), from the phases its modules held."""
     joints = topology(np.full((n, 4), -1), (), merge["joints"])
-    mods = merge["modules"]
-    out = []
-    for held, dirs in zip(merge["phase"], merge["direction"]):
-        phi, d = np.zeros(n), np.zeros(n, dtype=np.int64)
-        phi[mods], d[mods] = held, dirs
-        out.append(round(float(phase_error(phi, joints, desired_offsets(d))), 6))
-    return out
+    return [[round(float(phase_error(phi, joints, off)), 6) for phi, off in _fields(merge, k, n)]
+            for k in range(len(merge["phase"]))]
 
 
 def merge_report(merges: list[dict], n: int) -> list[dict]:
     """Per latching (as the record holds it, of a robot of ``n`` modules): when, its
     modules and joints, the control steps (one consensus round each) until ε over the new
-    joints fell below 5 % of its value when they latched (None: never), the offset error
-    across each joint at the end (wrapped to ±π, radians), and ε at every step."""
+    joints fell below 5 % of its value when they latched, in every phase field (None:
+    never), the offset error across each joint at the end (wrapped to ±π, radians; the
+    worse field's under the heading gait), and ε at every step (``joint_error``, summed
+    over the fields; ``joint_error_fields``, each field's)."""
     out = []
     for m in merges:
-        e = joint_errors(m, n)
-        hit = next((k for k, x in enumerate(e) if e[0] <= 0 or x / e[0] < TARGET_RATIO), None)
+        e = np.array(joint_errors(m, n)).reshape(len(m["phase"]), -1)
+        e0 = e[0]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            low = np.where(e0 > 0, e / np.where(e0 > 0, e0, 1.0) < TARGET_RATIO, True).all(axis=1)
+        hit = next((k for k in range(len(e)) if low[k]), None)
         at = {mod: k for k, mod in enumerate(m["modules"])}
-        phase, direction = m["phase"][-1], m["direction"][-1]  # at the end
+        fields = _fields(m, len(m["phase"]) - 1, n)  # at the end
         wrapped = []
         for a, sa, b, sb in m["joints"]:
-            d = phase[at[b]] - phase[at[a]] - desired_offsets(int(direction[at[a]]))[0, sa]
-            wrapped.append(round(float(abs((d + np.pi) % (2 * np.pi) - np.pi)), 6))
-        out.append({"t": m["t"], "modules": m["modules"], "joints": [[a, b] for a, _, b, _ in m["joints"]],
-                    "rounds_to_coordinate": hit, "offset_error_rad": wrapped, "joint_error": e})
+            worst = 0.0
+            for phi, off in fields:
+                d = phi[b] - phi[a] - off[a, sa]
+                worst = max(worst, float(abs((d + np.pi) % (2 * np.pi) - np.pi)))
+            wrapped.append(round(worst, 6))
+        report = {"t": m["t"], "modules": m["modules"], "joints": [[a, b] for a, _, b, _ in m["joints"]],
+                  "rounds_to_coordinate": hit, "offset_error_rad": wrapped,
+                  "joint_error": [round(float(x), 6) for x in e.sum(axis=1)]}
+        if e.shape[1] > 1:
+            report["joint_error_fields"] = e.tolist()
+        out.append(report)
     return out
 
 

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from module_node.core.compass import FACE_VECTORS
+from module_node.rounds import field_count, field_offsets
 from module_node.shapes import Shape, face_map
 from orchestrator.measure import mean_angle
 from orchestrator.output import write_json
@@ -30,12 +31,14 @@ from orchestrator.output import write_json
 class Snapshot:
     """A module's direction (None: none; at the start its own reading's, at the end the
     one it walks), confidence, unwrapped phase and, for observed runs, the updates it had
-    made."""
+    made; under the heading gait ``phase`` is φx and ``phase_y`` φy (None: the paper's gait,
+    left out of the summary)."""
 
     direction: int | None
     confidence: float | None
     phase: float | None
     updates: int | None = None
+    phase_y: float | None = None
 
 
 @dataclass(frozen=True)
@@ -56,6 +59,9 @@ class ModuleRecord:
     def to_dict(self) -> dict:
         d = asdict(self)
         d["faces"] = {str(k): v for k, v in self.faces.items()}
+        for when in ("initial", "final"):
+            if d[when]["phase_y"] is None:
+                del d[when]["phase_y"]
         return d
 
     @classmethod
@@ -232,16 +238,18 @@ def observed_summary(config, obs, judge, engine: str, processes: ProcessReport |
     :class:`~orchestrator.supervision.judge.Observation`) and judged (``judge``);
     ``process_faults``: those carried out, in order."""
     shape = config.shape
+    two = field_count(config.gait) > 1
     initial, final = [], []
     for i in range(shape.n):
         first, last = obs.first.get(i), obs.latest.get(i)
         sensed = first is not None and first.sensed is not None
         initial.append(Snapshot((first.direction or None) if sensed else None,
                                 finite_or_none(first.sensed) if first else None,
-                                first.phase if first else None))
+                                first.phase if first else None,
+                                phase_y=first.phase_y if first and two else None))
         final.append(Snapshot((last.heading or None) if last else None,
                               last.confidence if last else None, last.phase if last else None,
-                              last.seq if last else 0))
+                              last.seq if last else 0, phase_y=last.phase_y if last and two else None))
     alive = processes.alive if processes is not None else None
     modules = module_records(shape, config.faulty_modules, initial, final, alive)
     dirs = {m.final.direction for m in modules}
@@ -427,39 +435,59 @@ def with_crawl(summary: Summary, cfg, sim: dict) -> Summary:
         late_ticks=sim["late_ticks"], body=body.to_dict(), arrived_s=arrived_at(history),
         light_distance_m=sim["light_distance_m"], direction_history=history,
         topology_events=sim.get("topology_events", []),
-        parts=parts_report(sim.get("parts", []), modules, cfg, body), merges=sim.get("merges", []),
+        parts=parts_report(sim.get("parts", []), modules, cfg, body, sim["steps"]), merges=sim.get("merges", []),
         fields=fields_report(sim.get("fields")), turns=turns_report(history, sim["centroids"], body.cycle_seconds),
         stopped=stopped_reason(history))
     return Summary(**{f.name: getattr(summary, f.name) for f in fields(summary)} | {"crawl": crawl, "modules": modules})
 
 
-def parts_report(parts: list[dict], modules: list[ModuleRecord], cfg, body) -> list[dict]:
+def parts_report(parts: list[dict], modules: list[ModuleRecord], cfg, body, steps=()) -> list[dict]:
     """Each robot at the end: its modules, the direction they all walk (None unless they
     agree), its speed over the measured cycles along it (% of a body length per cycle, from
-    its centroid) and its phase error ε/ε(0) over its own joints (each module's offsets from
-    the direction it walks at the end)."""
-    from module_node.core import desired_offsets, phase_error
+    its centroid; under the heading gait along its modules' mean heading over those cycles,
+    from ``steps`` as the record holds them) and its phase error ε/ε(0) over its own joints:
+    the paper's gait, each module's offsets from the direction it walks at the end; the
+    heading gait, the larger of its two fields' (each its own offsets; both in
+    ``phase_error_ratio_fields``)."""
+    from module_node.core import phase_error
 
     nb = np.array([[-1 if j is None else j for _, j in sorted(m.faces.items())] for m in modules])
-    offsets = desired_offsets([m.final.direction or 0 for m in modules])
+    gait = getattr(cfg, "gait", "paper")
+    walking = [m.final.direction or 0 for m in modules]
+    offsets = [field_offsets(gait, f, walking) for f in range(field_count(gait))]
+    keys = ("phase", "phase_y")
+    T = body.cycle_seconds
 
-    def error(which: str, part: list[int]) -> float:
-        """ε over the part's joints whose two ends both have a ``which`` phase."""
-        phi = np.array([getattr(m, which).phase for m in modules], dtype=float)  # None: NaN
+    def error(which: str, part: list[int], f: int) -> float:
+        """ε of field ``f`` over the part's joints whose two ends both have a ``which`` phase."""
+        phi = np.array([getattr(getattr(m, which), keys[f]) for m in modules], dtype=float)  # None: NaN
         known = ~np.isnan(phi)
         inside = np.isin(np.arange(len(modules)), part)
         on = (nb >= 0) & (known & inside)[:, None] & known[np.where(nb >= 0, nb, 0)]
-        return float(phase_error(np.nan_to_num(phi), np.where(on, nb, -1), offsets))
+        return float(phase_error(np.nan_to_num(phi), np.where(on, nb, -1), offsets[f]))
+
+    def ratio(part: list[int], f: int, d) -> float | None:
+        e0, e = error("initial", part, f), error("final", part, f)
+        return (e / e0) if e0 > 0 else (0.0 if d is not None else None)
 
     out = []
     for p in parts:
         mine = p["modules"]
         dirs = {modules[i].final.direction for i in mine}
         d = next(iter(dirs)) if len(dirs) == 1 and None not in dirs else None
+        heading = None
+        if gait == "heading":
+            walked = [v[2] for t, acts, _ in steps if cfg.warmup * T <= t < (cfg.warmup + cfg.cycles) * T
+                      for m, v in acts.items() if int(m) in mine and len(v) > 2]  # JSON keys are text
+            heading = mean_angle(walked)
         speed = None
-        if d is not None and len(p["centroids"]) > 1:
-            speed = crawl_metrics(p["centroids"], d, cfg.cycles, cfg.warmup, body)["speed_pct_body_per_cycle"]
-        e0, e = error("initial", mine), error("final", mine)
-        out.append({"modules": mine, "direction": d, "speed_pct_body_per_cycle": speed,
-                    "phase_error_ratio": (e / e0) if e0 > 0 else (0.0 if d is not None else None)})
+        if (d is not None or heading is not None) and len(p["centroids"]) > 1:
+            speed = crawl_metrics(p["centroids"], d, cfg.cycles, cfg.warmup, body, heading)["speed_pct_body_per_cycle"]
+        ratios = [ratio(mine, f, d) for f in range(len(offsets))]
+        report = {"modules": mine, "direction": d, "speed_pct_body_per_cycle": speed,
+                  "phase_error_ratio": None if None in ratios else max(ratios)}
+        if len(ratios) > 1:
+            report["heading_deg"] = None if heading is None else round(float(np.degrees(heading)) % 360, 3)
+            report["phase_error_ratio_fields"] = ratios
+        out.append(report)
     return out

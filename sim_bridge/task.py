@@ -177,13 +177,17 @@ class PhysicsTask:
                                          "faces": [direction_name(sa + 1), direction_name(sb + 1)]})
             self._changed.update((a, b))
         merge = {"t": t, "joints": [list(j) for j in found],
-                 "modules": sorted({x for a, _, b, _ in found for x in (a, b)}), "phase": [], "direction": []}
+                 "modules": sorted({x for a, _, b, _ in found for x in (a, b)}), "phase": [], "direction": [],
+                 "phase_y": []}
         self.merges.append(merge)
         self._held(merge)  # as they latch: the phases of the step before anyone knew
 
     def _held(self, merge: dict) -> None:
-        """A merge's modules' phases and directions now, as they last sent them."""
+        """A merge's modules' phases and directions now, as they last sent them (φy: None
+        unless the module walks the heading gait)."""
         merge["phase"].append([float(self.phase[m]) for m in merge["modules"]])
+        merge["phase_y"].append([float(self.phase_y[m]) if np.isfinite(self.phase_y[m]) else None
+                                 for m in merge["modules"]])
         merge["direction"].append([int(self.direction[m]) for m in merge["modules"]])
 
     def sense(self, clock: bytes | None = None) -> list[bytes]:

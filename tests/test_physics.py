@@ -18,7 +18,7 @@ from module_node.core import DIRECTIONS, FACE_VECTORS, setpoints
 from module_node.sensing import parse_light
 from module_node.shapes import resolve_shape
 from orchestrator.cli import app
-from orchestrator.config import RunConfig
+from orchestrator.config import MAIN_JOB, RunConfig
 from sim_bridge.params import BodyParams, load_params
 from sim_bridge.world import World, connect, disconnect
 from orchestrator.supervision.launch import module_processes, pid_alive, processes_of
@@ -243,7 +243,7 @@ def test_in_process_engine_matches_the_processes(tmp_path):
     mine = run_in_process(RunConfig(consensus=cc, cycles=1, warmup=0), tmp_path / "mine").to_dict()
     theirs = amorph_run(tmp_path / "theirs", "--shape", "L", "--light", "9,-1", "--seed", 3, "--cycles", 1,
                         "--warmup", 0, "--fault", "sensor:4:stuck:1.0:south", "--no-pictures",
-                        "--direction", direction, "--phase-rule", phase_rule)
+                        "--direction", direction, "--phase-rule", phase_rule, "--gait", "paper")
     assert mine["phase_rule"] == theirs["phase_rule"] == phase_rule
     assert mine["agreed_direction"] == theirs["agreed_direction"] == 1
     for key in ("displacement_m", "lateral_drift_m", "phase_error_ratio"):
@@ -494,6 +494,23 @@ def test_a_latching_is_measured_from_the_phases_its_modules_held():
     assert m["offset_error_rad"] == [0.05] and m["joints"] == [[0, 1]] and m["modules"] == [0, 1]
 
 
+def test_a_latching_under_the_heading_gait_is_measured_in_both_fields():
+    """The same joint under the heading gait: φx wants π across it (east–west neighbours
+    front and back), φy wants 0 (side by side). φx goes 2π → 0.1 and φy 2 → 0.04: both
+    below 5 % of their start a step later, ε summed and per field, and the joint's worse
+    field's offset left at the end (0.05). With φy still 1 apart it never counts."""
+    from orchestrator.measure import merge_report
+
+    merge = {"t": 4.0, "joints": [[0, 0, 1, 1]], "modules": [0, 1], "phase": [[0.0, 0.0], [0.0, math.pi - 0.05]],
+             "phase_y": [[0.0, 1.0], [0.0, 0.02]], "direction": [[1, 1], [1, 1]]}
+    (m,) = merge_report([merge], 2)
+    assert m["joint_error_fields"] == [[round(2 * math.pi, 6), 2.0], [0.1, 0.04]]
+    assert m["joint_error"] == [round(2 * math.pi + 2.0, 6), 0.14] and m["rounds_to_coordinate"] == 1
+    assert m["offset_error_rad"] == [0.05]
+    (m,) = merge_report([{**merge, "phase_y": [[0.0, 1.0], [0.0, 1.0]]}], 2)
+    assert m["rounds_to_coordinate"] is None and m["offset_error_rad"] == [1.0]
+
+
 @pytest.mark.e2e
 def test_pipelined_in_process_engine_matches_the_processes(tmp_path):
     """Pipelined control steps, a light that jumps behind the robot at 2 s: the one-process
@@ -510,8 +527,7 @@ def test_pipelined_in_process_engine_matches_the_processes(tmp_path):
     path = "6,-1@0;6,-1@2;-6,-1@2.1"
     params = tmp_path / "pipe.json"
     params.write_text('{"pipelined": true}')
-    cc = ConsensusConfig(shape=resolve_shape("L"), mode="sync", light=parse_light_path(path), seed=3,
-                         direction="adaptive")
+    cc = ConsensusConfig(shape=resolve_shape("L"), mode="sync", light=parse_light_path(path), seed=3, **MAIN_JOB)
     for who, body in (("mine", replace(BodyParams(), pipelined=True)), ("lockstep", BodyParams())):
         run_in_process(RunConfig(consensus=cc, cycles=1, warmup=0, body=body), tmp_path / who)
     allowed = sorted(os.sched_getaffinity(0))
@@ -594,7 +610,7 @@ def test_a_line_cut_in_two_walks_on_as_two_coordinated_robots(tmp_path):
     for p in s["parts"]:
         assert p["direction"] == 1 and p["phase_error_ratio"] < 0.05
         assert p["speed_pct_body_per_cycle"] > 30  # coordinated robots walk ~37 % a cycle, random ~5
-    rc = run_config(consensus_config("line-6", light="east", direction="adaptive"), cycles=3,
+    rc = run_config(consensus_config("line-6", light="east", **MAIN_JOB), cycles=3,
                     events=["detach:2-3@15"])
     mine = run_in_process(rc, tmp_path / "mine").to_dict()
     assert mine["parts"] == s["parts"] and mine["topology_events"] == s["topology_events"]
@@ -686,7 +702,7 @@ def test_a_robot_behind_catches_up_latches_and_they_walk_on_as_one(tmp_path):
     assert [p["modules"] for p in s["parts"]] == [[0, 1]] and s["parts"][0]["direction"] == 1
     (merge,) = s["merges"]
     assert merge["rounds_to_coordinate"] is not None and max(merge["offset_error_rad"]) < 0.3
-    rc = run_config(consensus_config(parse_shape("#.#", "two", parts=True), light="east", direction="adaptive"),
+    rc = run_config(consensus_config(parse_shape("#.#", "two", parts=True), light="east", **MAIN_JOB),
                     cycles=7, warmup=0, light_path=path)
     mine = run_in_process(rc, tmp_path / "mine").to_dict()
     assert mine["topology_events"] == s["topology_events"] and mine["merges"] == s["merges"]

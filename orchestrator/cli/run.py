@@ -10,7 +10,7 @@ import typer
 
 from orchestrator.output import modules
 from module_node.protocol import ARRIVALS, PHASE_SCHEMES
-from orchestrator.config import DEFAULT_ARRIVE_AT, RUN_TIMEOUT_S
+from orchestrator.config import DEFAULT_ARRIVE_AT, MAIN_JOB, RUN_TIMEOUT_S
 from orchestrator.cli.common import (
     DEFAULT_MARGIN, DIRECTION_HELP, GAIT_HELP, LIGHT_HELP, PHASE_RULE_HELP, Gait, AlphaOpt, Direction, EndpointsOpt, FaultOpt, MarginOpt, Mode, OutOpt, PhaseRule, RobotOpt,
     SecureOpt, SeedOpt, ShapeOpt, bad_input, check_robot_id, check_secure, choice_enum, config_errors, endpoints,
@@ -66,11 +66,11 @@ def run(
     alpha: AlphaOpt = None,
     seed: SeedOpt = 0,
     outlier_margin: MarginOpt = DEFAULT_MARGIN,
-    direction: Annotated[Direction, typer.Option(help=DIRECTION_HELP)] = Direction.adaptive,
-    phase_rule: Annotated[PhaseRule, typer.Option(help=PHASE_RULE_HELP)] = PhaseRule.paper,
+    direction: Annotated[Direction, typer.Option(help=DIRECTION_HELP)] = Direction(MAIN_JOB["direction"]),
+    phase_rule: Annotated[PhaseRule, typer.Option(help=PHASE_RULE_HELP)] = PhaseRule(MAIN_JOB["phase_rule"]),
     gait: Annotated[Gait, typer.Option(help=GAIT_HELP + " The heading gait walks toward the light's bearing "
                                        "that came with the value the robot agrees on, and stands still "
-                                       "where no bearing was told.")] = Gait.paper,
+                                       "where no bearing was told.")] = Gait(MAIN_JOB["gait"]),
     params: Annotated[Optional[Path], typer.Option(help="JSON file overriding body parameters (see sim_bridge/params.py).")] = None,
     engine: Annotated[RunEngine, typer.Option(help="processes: the physics process and one process per module over zenoh; inprocess: the same module protocols and physics in this process (sync, no process faults; the same path with the same seed).")] = RunEngine.processes,
     gui: Annotated[bool, typer.Option(help="Open PyBullet's window (needs a display).")] = False,

@@ -667,10 +667,13 @@ def run_batch(config) -> Summary:
             break
     agreed = agreed_at is not None
     valid = start.valid()
+    two = len(starts) > 1
     initial = [Snapshot(int(start.direction[i]) if valid[i] else None,
-                        finite_or_none(start.confidence[i]) if valid[i] else None, float(phi0[i]))
+                        finite_or_none(start.confidence[i]) if valid[i] else None, float(phi0[i]),
+                        phase_y=float(starts[1][i]) if two else None)
                for i in range(shape.n)]
-    final = [Snapshot(int(run.state.direction[i]) or None, float(run.state.confidence[i]), float(run.phi[i]))
+    final = [Snapshot(int(run.state.direction[i]) or None, float(run.state.confidence[i]), float(run.phi[i]),
+                      phase_y=float(run.phi_y[i]) if two else None)
              for i in range(shape.n)]
     return Summary(
         engine="batch", mode=config.mode, shape=shape.name, seed=config.seed,
