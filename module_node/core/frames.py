@@ -1,0 +1,83 @@
+"""Module frames: a module may be attached at any quarter turn.
+
+A module's *turn* r ∈ {0, 1, 2, 3} is how many quarter turns clockwise its own north is
+from the world's north (r = 1: its north faces east). It names its faces in its own frame
+(1 east, 2 west, 3 north, 4 south of :mod:`module_node.core.compass`), and so its
+directions, its light bearing (radians counter-clockwise from its own east) and its links.
+Nothing in a module knows r: it knows, per face, which face of the neighbour touches it
+(the connector tells it on hardware, the bridge from the geometry in the physics), and
+from that pair of faces the *relative turn* q = r_neighbour − r_own (mod 4) that carries
+any direction or bearing the neighbour sends into its own frame.
+
+Pure functions on ints and integer arrays; the world is used only by the shape and the
+physics, which place the modules.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from module_node.core.compass import EAST, NONE, NORTH, SOUTH, WEST, opposite
+
+#: A quarter turn clockwise of face (or direction) k, indexed by k: north → east → south →
+#: west → north; 0 (no direction) stays 0.
+_CW = np.array([NONE, SOUTH, NORTH, EAST, WEST])
+#: TURNED[r, k]: face k after r quarter turns clockwise.
+TURNED = np.stack([np.arange(5), _CW, _CW[_CW], _CW[_CW[_CW]]])
+#: TURNS[a, b]: the relative turn q of a neighbour whose face b touches one's own face a
+#: (−1 where a or b is 0: no face).
+TURNS = np.full((5, 5), -1, dtype=np.int64)
+for _a in range(1, 5):
+    for _q in range(4):
+        TURNS[_a, TURNED[(-_q) % 4, opposite(_a)]] = _q
+
+
+def turn_face(face, turns):
+    """Face (or direction) ``face`` turned ``turns`` quarter turns clockwise (arrays
+    broadcast; 0, no direction, stays 0). A module of turn r has its own face f on the
+    world's face ``turn_face(f, r)``, and the world's face w on its own ``turn_face(w, -r)``."""
+    out = TURNED[np.mod(turns, 4), face]
+    return int(out) if np.ndim(out) == 0 else out
+
+
+def relative_turn(own_face, their_face):
+    """q = r_neighbour − r_own (mod 4) of a neighbour whose face ``their_face`` touches
+    one's own face ``own_face`` (arrays broadcast; −1 where either is 0 or −1: no face).
+    Unturned neighbours touch east to west: q = 0."""
+    a, b = np.asarray(own_face), np.asarray(their_face)
+    ok = (a > 0) & (b > 0)
+    out = np.where(ok, TURNS[np.where(ok, a, 0), np.where(ok, b, 0)], -1)
+    return int(out) if out.ndim == 0 else out
+
+
+def direction_from(direction, q):
+    """A direction a neighbour of relative turn ``q`` sends (its own frame) in one's own
+    frame (arrays broadcast; 0 stays 0)."""
+    return turn_face(direction, q)
+
+
+def bearing_from(bearing, q):
+    """A bearing (radians counter-clockwise from the sender's east) a neighbour of relative
+    turn ``q`` sends, in one's own frame, wrapped to [−π, π) (NaN stays NaN)."""
+    b = np.asarray(bearing, float) - np.asarray(q) * (math.pi / 2)
+    out = np.mod(b + math.pi, 2 * math.pi) - math.pi
+    return float(out) if out.ndim == 0 else out
+
+
+def world_faces(turns) -> np.ndarray:
+    """(N, 4): the world's face of each module's own faces 1–4 (slot k−1), for modules of
+    turns ``turns`` (N,)."""
+    r = np.atleast_1d(np.asarray(turns, np.int64))
+    return TURNED[np.mod(r, 4)[:, None], np.arange(1, 5)[None, :]]
+
+
+def own_slots(turns) -> np.ndarray:
+    """(N, 4): for each module, the world slot (face − 1) of its own face slot k; so
+    ``world_array[i, own_slots(turns)[i]]`` is a per-face row of module i in its own face
+    order."""
+    return world_faces(turns) - 1
+
+
+__all__ = ["TURNED", "TURNS", "turn_face", "relative_turn", "direction_from", "bearing_from",
+           "world_faces", "own_slots"]
