@@ -1,12 +1,20 @@
 """Robot shapes: the text-grid format, the built-ins, and the module graph they make.
 
-A shape is a text grid: ``#`` a module, ``.`` empty, one row per line, north at the top.
-Module ids are 0…N−1 in reading order (top line first, left to right). A module's
-neighbour slots are its faces: slot k−1 holds the id on face k (1 east, 2 west, 3 north,
-4 south) or −1. Module (row 0, col 0) sits at the origin, x east, y north, 1 unit a module.
+A shape is a text grid, one row per line, north at the top: ``.`` an empty cell, and a
+module's character the way its own north faces (its *turn*, see
+:mod:`module_node.core.frames`): ``#`` or ``^`` unturned, ``>`` a quarter turn clockwise
+(its north faces east), ``v`` half a turn, ``<`` three quarters. Module ids are 0…N−1 in
+reading order (top line first, left to right). A module's neighbour slots are its faces:
+slot k−1 holds the id on face k (1 east, 2 west, 3 north, 4 south) or −1, in the world's
+frame (``neighbours``) or in the module's own (``own_neighbours``). Module (row 0, col 0)
+sits at the origin, x east, y north, 1 unit a module.
+
+A shape name ``SPEC+turns:SEED`` is the shape SPEC names with every module turned at
+random from SEED (see :func:`resolve_shape`).
 """
 from __future__ import annotations
 
+import operator
 import re
 from collections import deque
 from dataclasses import dataclass
@@ -17,8 +25,18 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
+from module_node.core.compass import opposite
+from module_node.core.frames import TURNED, own_slots, world_faces
+
 # (d_row, d_col) of the cell on face k, in slot order (east, west, north, south).
 FACE_STEPS = ((0, 1), (0, -1), (-1, 0), (1, 0))
+
+#: A module's character in a shape grid by its turn (what ``to_text`` writes), and the
+#: turn of each character a grid may hold.
+TURN_CHARS = "#>v<"
+CHAR_TURNS = {"#": 0, "^": 0, ">": 1, "v": 2, "<": 3}
+#: Each turn's arrow: the way a module's own north faces, as ``amorph shapes`` draws it.
+TURN_ARROWS = "^>v<"
 
 
 class ShapeError(ValueError):
@@ -33,14 +51,45 @@ class ShapeError(ValueError):
 
 @dataclass(frozen=True)
 class Shape:
-    """An immutable robot shape. ``cells[i]`` is (row, col) of module i."""
+    """An immutable robot shape. ``cells[i]`` is (row, col) of module i; ``turns[i]`` its
+    turn 0–3 (quarter turns clockwise of its own north from the world's), or ``()``: every
+    module unturned. Turns all 0 are kept as ``()``, so such a shape equals the unturned
+    one."""
 
     name: str
     cells: tuple[tuple[int, int], ...]
+    turns: tuple[int, ...] = ()
+
+    def __post_init__(self) -> None:
+        if not self.turns:
+            return
+        try:
+            turns = tuple(operator.index(t) for t in self.turns)
+        except TypeError:
+            raise ValueError(f"turns must be whole numbers 0-3, got {self.turns!r}") from None
+        if len(turns) != len(self.cells):
+            raise ValueError(f"turns must give one turn a module: {len(turns)} turns for "
+                             f"{len(self.cells)} modules")
+        bad = next((t for t in turns if not 0 <= t <= 3), None)
+        if bad is not None:
+            raise ValueError(f"a turn is 0-3 quarter turns, got {bad}")
+        object.__setattr__(self, "turns", turns if any(turns) else ())
 
     @property
     def n(self) -> int:
         return len(self.cells)
+
+    @property
+    def turned(self) -> bool:
+        """Whether any module is turned."""
+        return bool(self.turns)
+
+    @cached_property
+    def turn(self) -> np.ndarray:
+        """(N,) every module's turn 0–3 (all 0 for an unturned shape)."""
+        out = np.array(self.turns, dtype=np.int64) if self.turns else np.zeros(self.n, dtype=np.int64)
+        out.setflags(write=False)
+        return out
 
     def _cache(self, **values: np.ndarray) -> Shape:
         """Give cached properties values worked out elsewhere (what they would compute),
@@ -54,6 +103,29 @@ class Shape:
     def neighbours(self) -> np.ndarray:
         """(N, 4) neighbour ids by face slot, −1 where the face is free."""
         out = _neighbours([self.cells])[0]
+        out.setflags(write=False)
+        return out
+
+    @cached_property
+    def own_neighbours(self) -> np.ndarray:
+        """(N, 4) neighbour ids by each module's own face slot (slot k−1: its own face k),
+        −1 where the face is free: ``neighbours`` read in the module's own face order. The
+        same array as ``neighbours`` for an unturned shape."""
+        if not self.turns:
+            return self.neighbours
+        out = np.take_along_axis(self.neighbours, own_slots(self.turn), axis=1)
+        out.setflags(write=False)
+        return out
+
+    @cached_property
+    def neighbour_faces(self) -> np.ndarray:
+        """(N, 4) by each module's own face slot, the neighbour's own face (1–4) that
+        touches it, −1 where the face is free. For an unturned shape, the opposite face
+        wherever there is a neighbour."""
+        nb = self.own_neighbours
+        world = opposite(world_faces(self.turn))  # the neighbour's face each meets, world frame
+        theirs = np.where(nb >= 0, self.turn[np.maximum(nb, 0)], 0)
+        out = np.where(nb >= 0, TURNED[(-theirs) % 4, world], -1).astype(np.int64)
         out.setflags(write=False)
         return out
 
@@ -88,8 +160,12 @@ class Shape:
         return int(self.degrees.max(initial=0))
 
     def faces(self, i: int) -> dict[int, int | None]:
-        """{face 1-4: neighbour id or None} of module i."""
+        """{face 1-4: neighbour id or None} of module i, faces in the world's frame."""
         return face_map(self.neighbours[i])
+
+    def own_faces(self, i: int) -> dict[int, int | None]:
+        """{face 1-4: neighbour id or None} of module i, faces in its own frame."""
+        return face_map(self.own_neighbours[i])
 
     def distances(self, source: int) -> np.ndarray:
         """Hop distances from ``source`` (BFS over shared edges)."""
@@ -119,8 +195,8 @@ class Shape:
         rows = max(r for r, _ in self.cells) + 1
         cols = max(c for _, c in self.cells) + 1
         grid = [["."] * cols for _ in range(rows)]
-        for r, c in self.cells:
-            grid[r][c] = "#"
+        for (r, c), t in zip(self.cells, self.turn.tolist()):
+            grid[r][c] = TURN_CHARS[t]
         return "\n".join("".join(row) for row in grid)
 
 
@@ -215,6 +291,9 @@ def parse_shape(text: str, name: str = "<shape>", source: str | None = None,
     """Parse and validate a text grid named ``name``. Raises :class:`ShapeError` with line
     and column in ``source`` (where the text came from; default the name).
 
+    A module's character is the way its own north faces (``#`` or ``^`` unturned, ``>``,
+    ``v``, ``<`` a quarter, a half, three quarters turn clockwise); ``.`` is empty.
+
     A shape must be connected, unless ``parts``: then each connected part is a robot of its
     own, and no two parts may touch, not even at a corner (a corner would be a shared node).
 
@@ -227,19 +306,23 @@ def parse_shape(text: str, name: str = "<shape>", source: str | None = None,
     if first is None:
         raise ShapeError("shape is empty: no '#' module in it", where)
     last = max(i for i, ln in enumerate(lines) if ln.strip())
-    cells = []
+    cells, turns = [], []
     for li in range(first, last + 1):
         row = lines[li].rstrip()
         for ci, ch in enumerate(row):
-            if ch == "#":
+            turn = CHAR_TURNS.get(ch)
+            if turn is not None:
                 cells.append((li - first, ci))
+                turns.append(turn)
             elif ch != ".":
                 shown = repr(ch)
-                raise ShapeError(f"unexpected character {shown}: use '#' for a module and "
-                                 "'.' for an empty cell", where, li + 1, ci + 1)
+                raise ShapeError(f"unexpected character {shown}: use '#' (or '^') for a module, "
+                                 "'>', 'v' or '<' for one turned a quarter, a half or three "
+                                 "quarters clockwise (the way its own north faces), and '.' for "
+                                 "an empty cell", where, li + 1, ci + 1)
     if not cells:
         raise ShapeError("shape is empty: no '#' module in it", where)
-    shape = Shape(name, tuple(cells))
+    shape = Shape(name, tuple(cells), tuple(turns))
     if parts:
         _check_parts_apart(shape, where, first)
         return shape
@@ -280,6 +363,12 @@ _PARAMETRIC = {
     "random-N[:SEED]": "seeded random connected shape of N modules, 1 ≤ N ≤ 10000 (seed 0 unless given)",
 }
 
+#: Suffixes any shape name (or file) takes.
+_SUFFIXES = {
+    "SPEC+turns:SEED": "shape SPEC (any above, or a file) with every module turned at random "
+                       "from SEED, 0 ≤ SEED < 2**63 (e.g. fig4+turns:3)",
+}
+
 _DESCRIPTIONS = {
     "single": "one module",
     "pair-along": "two modules in a row along x",
@@ -293,8 +382,9 @@ _DESCRIPTIONS = {
 
 
 def builtin_catalogue() -> list[tuple[str, str]]:
-    """(name, description) of every built-in, parametric ones last."""
-    return [(k, _DESCRIPTIONS[k]) for k in BUILTIN_TEXT] + list(_PARAMETRIC.items())
+    """(name, description) of every built-in, parametric ones last, then the suffixes a
+    shape name takes."""
+    return [(k, _DESCRIPTIONS[k]) for k in BUILTIN_TEXT] + list(_PARAMETRIC.items()) + list(_SUFFIXES.items())
 
 
 def square(k: int) -> Shape:
@@ -490,11 +580,45 @@ def _pcg64_agrees() -> bool:
 #: The largest parametric shapes: a robot of 10,000 modules runs in the batch engine.
 MAX_SQUARE, MAX_MODULES = 100, 10_000
 _PARAM_RE = re.compile(r"^(square|line|random)-(\d+)(?::(\d+))?$")
+_TURNS = "+turns"
 
 
 def resolve_shape(spec: str, parts: bool = False) -> Shape:
     """A built-in name (``L``, ``square-4``, ``random-30:7`` …) or a path to a shape file
-    (``parts``: which may hold several robots, see :func:`parse_shape`)."""
+    (``parts``: which may hold several robots, see :func:`parse_shape`), either with the
+    suffix ``+turns:SEED``: every module turned at random, the turns
+    ``np.random.default_rng(SEED).integers(0, 4, size=N)`` (in place of any the file
+    gave), the shape named as the base with the suffix (``fig4+turns:3``)."""
+    if _TURNS in spec and not Path(spec).is_file():
+        return _turned(spec, parts)
+    return _resolve(spec, parts)
+
+
+def _turned(spec: str, parts: bool) -> Shape:
+    """The shape ``BASE+turns:SEED`` names."""
+    base, _, tail = spec.rpartition(_TURNS)
+    if not base:
+        raise ShapeError("+turns:SEED follows a shape name, as in fig4+turns:3", spec)
+    if _TURNS in base and not Path(base).is_file():
+        raise ShapeError("give +turns:SEED once", spec)
+    if not tail.startswith(":") or tail == ":":
+        raise ShapeError("+turns needs a seed: +turns:SEED, as in fig4+turns:3", spec)
+    seed = tail[1:]
+    if re.fullmatch(r"-[0-9]+", seed):
+        raise ShapeError(f"the +turns seed must not be negative, got {seed}", spec)
+    if not re.fullmatch(r"[0-9]+", seed):
+        raise ShapeError(f"the +turns seed must be a whole number 0 ≤ SEED < 2**63, got {seed!r}", spec)
+    value = int(seed)
+    if value >= 2**63:
+        raise ShapeError(f"the +turns seed must be below 2**63, got {seed}", spec)
+    shape = _resolve(base, parts)
+    turns = np.random.default_rng(value).integers(0, 4, size=shape.n)
+    out = Shape(f"{shape.name}{_TURNS}:{value}", shape.cells, tuple(turns.tolist()))
+    return out._cache(**{k: shape.__dict__[k] for k in ("neighbours", "positions", "part_of")
+                         if k in shape.__dict__})
+
+
+def _resolve(spec: str, parts: bool) -> Shape:
     if spec in BUILTIN_TEXT:
         return parse_shape(BUILTIN_TEXT[spec], spec)
     m = _PARAM_RE.match(spec)

@@ -118,7 +118,8 @@ def out_dir(path: Path) -> Path:
     return path
 
 
-ShapeOpt = Annotated[str, typer.Option("--shape", "-s", help="Built-in shape name (see `amorph shapes`) or a shape file.")]
+ShapeOpt = Annotated[str, typer.Option("--shape", "-s", help="Built-in shape name (see `amorph shapes`) or a shape file; "
+                                                            "either may end in +turns:SEED to turn every module at random.")]
 LIGHT_HELP = "Light as X,Y in module units (module row 0, col 0 at the origin, x east, y north) or east|west|north|south (far away)."
 LightOpt = Annotated[str, typer.Option(help=LIGHT_HELP)]
 FaultOpt = Annotated[Optional[list[str]], typer.Option("--fault", help="Fault, repeatable: sensor:ID:stuck:VALUE[:DIR], sensor:ID:nan, sensor:ID:noise:SIGMA, sensor:ID:clear; with module processes also kill:ID@T, stop:ID@T, cont:ID@T, restart:ID@T (T seconds after start: wall seconds for consensus, sim seconds for run).")]
