@@ -25,6 +25,7 @@ from module_node.core import ESTIMATE_FIELDS, DiameterEstimate, Reading, desired
 from module_node.core.compass import EAST, NORTH
 from module_node.core.draws import STREAM_PHASE, STREAM_ROUND, STREAM_SENSOR, STREAM_START, Draws
 from module_node.core.rules import DirectionRule
+from module_node.core.frames import turn_offers
 from module_node.faults import apply_sensor_fault, fault_bearing
 
 #: How a module picks its phase: Alg. 1 from a random start; all φ = 0 and never updated;
@@ -114,7 +115,7 @@ def faulty_reading(direction: int, confidence: float, fault, seed: int, module: 
 def round_update(rule: DirectionRule, params, phase_rule: str, alpha, coordinated, state,
                  reading: Reading, offers, held: dict, phase, phase_prev,
                  estimate: DiameterEstimate | None, ids, rounds, seed: int, lag=None, still: bool = False,
-                 walking=None, settled: list | None = None):
+                 walking=None, settled: list | None = None, turns=None):
     """One round of modules ``ids`` (B,), computing their round ``rounds`` (B,).
 
     ``offers``: the direction rule's offers of each face's neighbour (its dataclass, (B, 4)
@@ -129,12 +130,17 @@ def round_update(rule: DirectionRule, params, phase_rule: str, alpha, coordinate
     ``walking``), and ``offers`` need hold only ``present``.
     ``settled``: a list to which the rows whose direction update was a fixed point
     (``rule.settled``; None for a rule without) are appended.
+    ``turns`` (B, 4): the relative turn of each face's neighbour
+    (:func:`module_node.core.frames.relative_turn`; −1 or 0: none, as None is for all),
+    by which the directions and bearings it offers are carried into the module's own frame.
     Returns (state, phase, phase_prev, estimate), the inputs untouched.
     """
     if still:
         state = None if state is None else dataclasses.replace(state, seq=state.seq + 1)
     else:
         draws = Draws(seed, STREAM_ROUND, ids, rounds)
+        if turns is not None:
+            offers = turn_offers(offers, turns)
         old, state = state, rule.update(state, reading, offers, params, draws)
         if settled is not None:
             settled.append(None if rule.settled is None else rule.settled(old, state, draws.drawn))

@@ -37,6 +37,15 @@ DEFAULT_ARRIVE_AT = 1.0
 #: both phase fields always in step (docs/results.md, "Toward a light off the axes"). The
 #: paper's figures and `amorph consensus` keep the paper's rules.
 MAIN_JOB = {"direction": "adaptive", "phase_rule": "accelerated", "gait": "heading"}
+def refuse_turned(shape: Shape, engine: str) -> None:
+    """Turned modules (a shape with ``>``, ``v``, ``<`` or ``+turns:SEED``) run on the batch
+    engine only so far: ConfigError naming the shape for any other ``engine``."""
+    if shape.turns:
+        raise ConfigError(f"--shape {shape.name}: its modules are turned, and the {engine} does not turn "
+                          "them yet; only the batch engine does (amorph consensus --engine batch, "
+                          "amorph experiment direction-scaling --turn-modules)")
+
+
 #: How long a physics run over processes may take (wall seconds) before it is given up: long
 #: enough for any run a user starts on a loaded machine; `amorph run --timeout` changes it.
 RUN_TIMEOUT_S = 3600.0
@@ -335,6 +344,7 @@ def run_config(consensus: ConsensusConfig, cycles: int = 10, warmup: int = 1,
     """A :class:`RunConfig`; ``params`` a JSON file of body parameters; ``light_path``
     ``X,Y@T;…`` a light that moves on the sim clock (instead of the consensus config's
     fixed one). Raises ConfigError."""
+    refuse_turned(consensus.shape, "physics")
     if light_path is not None:
         try:
             consensus = replace(consensus, light=parse_light_path(light_path))

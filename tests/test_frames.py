@@ -2,6 +2,7 @@
 agrees with the world it cannot see, and the gaits are the same walk in any frame."""
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -10,7 +11,9 @@ from hypothesis import strategies as st
 
 from module_node.core import setpoints
 from module_node.core.compass import DIRECTIONS, EAST, NORTH, SOUTH, WEST, opposite
-from module_node.core.frames import bearing_from, direction_from, own_slots, relative_turn, turn_face, world_faces
+from module_node.core.frames import (
+    bearing_from, direction_from, own_slots, relative_turn, turn_face, turn_offers, world_faces,
+)
 from module_node.core.gait import ACTUATORS, heading_setpoints
 
 turns = st.integers(0, 3)
@@ -41,10 +44,23 @@ def test_the_faces_that_touch_tell_the_relative_turn_and_carry_a_direction_acros
 def test_a_bearing_carried_across_a_face_is_the_same_world_bearing(mine, theirs, world):
     """A module turned r reads a world bearing β as β + r·π/2 in its own frame."""
     q = (theirs - mine) % 4
-    got = bearing_from(world + theirs * math.pi / 2, q)
+    sent = world + theirs * math.pi / 2
+    got = bearing_from(sent, q)
     want = world + mine * math.pi / 2
-    assert abs(math.remainder(got - want, 2 * math.pi)) < 1e-9 and -math.pi <= got < math.pi
+    assert abs(math.remainder(got - want, 2 * math.pi)) < 1e-9
+    assert got == sent if q == 0 else -math.pi <= got < math.pi  # unturned: exactly as sent
     assert math.isnan(bearing_from(math.nan, q))
+
+
+def test_offers_are_turned_face_by_face_and_untouched_where_unturned():
+    from module_node.core.direction import NeighbourOffers
+
+    o = NeighbourOffers.empty(1)
+    o = dataclasses.replace(o, direction=np.array([[EAST, NORTH, 0, WEST]]), bearing=np.array([[0.0, 1.0, np.nan, 3.0]]))
+    t = turn_offers(o, np.array([[1, 0, 2, -1]]))
+    assert t.direction.tolist() == [[SOUTH, NORTH, 0, WEST]]
+    assert t.bearing[0, 0] == -math.pi / 2 and t.bearing[0, 1] == 1.0 and np.isnan(t.bearing[0, 2]) and t.bearing[0, 3] == 3.0
+    assert turn_offers(o, np.zeros((1, 4), int)) is o
 
 
 def _to_world(own_setpoints: np.ndarray, r: int) -> np.ndarray:

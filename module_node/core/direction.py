@@ -26,7 +26,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from module_node.core.compass import NONE
-from module_node.core.draws import normal_where, pick
+from module_node.core.draws import id_rank, normal_where, pick
 
 #: Default "much higher" margin. Adjacent modules' readings of the light field
 #: (module_node.sensing) differ by at most 0.30, steps included; 0.4 leaves room.
@@ -271,7 +271,8 @@ def direction_update(state: DirectionState, reading: Reading, offers: NeighbourO
     alike = ~(top & ((cdir != np.take_along_axis(cdir, first, 1))
                      | (own != np.take_along_axis(own, first, 1))
                      | ((cbear != b0) & ~(np.isnan(cbear) & np.isnan(b0))))).any(axis=1)
-    c = pick(rng, top & ~(alike[:, None] & (np.arange(k + 2)[None, :] != first)))
+    c = pick(rng, top & ~(alike[:, None] & (np.arange(k + 2)[None, :] != first)),
+             id_rank(offers.id, offers.present, 2))  # by neighbour id: the same whichever face
     any_ok = ok.any(axis=1)
 
     new_tie = np.where(mine[:, 0], ctie[:, 0], state.tie)  # my perturbation is kept

@@ -123,17 +123,38 @@ def normal_where(rng, loc: float, scale: float, b: int, rows: np.ndarray) -> np.
     return rng.normal(loc, scale, size=b)
 
 
-def pick(rng, top: np.ndarray) -> np.ndarray:
+def pick(rng, top: np.ndarray, rank: np.ndarray | None = None) -> np.ndarray:
     """For each row of ``top`` (B, n) bool, the index of one of its True entries, each as
     likely (one uniform key per entry, the largest wins). Keyed draws compute keys only for
-    rows with more than one True; a Generator draws B·n keys, as it always has."""
+    rows with more than one True; a Generator draws B·n keys, as it always has. ``rank``
+    (B, n), a permutation of 0…n−1 per row: entry c takes the ``rank[:, c]``-th key, so the
+    pick follows the entries' ranks, not their columns (a module ranks its neighbours by id,
+    not by the face they touch: it has no compass)."""
     if not isinstance(rng, Draws):
-        return np.argmax(np.where(top, rng.random(top.shape), -1.0), axis=1)
+        keys = rng.random(top.shape)
+        if rank is not None:
+            keys = np.take_along_axis(keys, rank, axis=1)
+        return np.argmax(np.where(top, keys, -1.0), axis=1)
     c = np.argmax(top, axis=1)
     multi = np.flatnonzero(top.sum(axis=1) > 1)
     keys = rng.random(top.shape, rows=multi)
+    if rank is not None:
+        keys = np.take_along_axis(keys, rank[multi], axis=1)
     c[multi] = np.argmax(np.where(top[multi], keys, -1.0), axis=1)
     return c
+
+
+def id_rank(ids: np.ndarray, present: np.ndarray, ahead: int = 0) -> np.ndarray:
+    """(B, ahead + K): a rank per candidate for :func:`pick`, the first ``ahead`` candidates
+    (a module's own) in their order, then its neighbours' by ascending id (``ids``,
+    ``present`` (B, K); absent faces last, by face)."""
+    ids = np.asarray(ids, np.int64)
+    key = np.where(present, ids, np.iinfo(np.int64).max)
+    order = np.argsort(key, axis=1, kind="stable")
+    rank = np.empty_like(order)
+    np.put_along_axis(rank, order, np.broadcast_to(np.arange(ids.shape[1]), ids.shape), axis=1)
+    head = np.broadcast_to(np.arange(ahead), (ids.shape[0], ahead))
+    return np.concatenate([head, ahead + rank], axis=1)
 
 
 def lost(seed: int, receiver, sender, seq, loss: float, sending: int = 0) -> np.ndarray:
@@ -145,5 +166,5 @@ def lost(seed: int, receiver, sender, seq, loss: float, sending: int = 0) -> np.
     return uniforms(key(seed, STREAM_LINK, receiver, sender, seq, sending)) < loss
 
 
-__all__ = ["STREAM_ROUND", "STREAM_START", "STREAM_PHASE", "STREAM_SENSOR", "STREAM_LINK",
+__all__ = ["id_rank", "STREAM_ROUND", "STREAM_START", "STREAM_PHASE", "STREAM_SENSOR", "STREAM_LINK",
            "Draws", "key", "uniforms", "normal_where", "pick", "lost"]

@@ -14,6 +14,7 @@ physics, which place the modules.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -59,10 +60,23 @@ def direction_from(direction, q):
 
 def bearing_from(bearing, q):
     """A bearing (radians counter-clockwise from the sender's east) a neighbour of relative
-    turn ``q`` sends, in one's own frame, wrapped to [−π, π) (NaN stays NaN)."""
-    b = np.asarray(bearing, float) - np.asarray(q) * (math.pi / 2)
-    out = np.mod(b + math.pi, 2 * math.pi) - math.pi
+    turn ``q`` sends, in one's own frame, wrapped to [−π, π) (NaN stays NaN); q = 0 (or
+    −1, no face) leaves it exactly as sent."""
+    b, q = np.asarray(bearing, float), np.asarray(q)
+    turned = np.mod(b - q * (math.pi / 2) + math.pi, 2 * math.pi) - math.pi
+    out = np.where(q > 0, turned, b)
     return float(out) if out.ndim == 0 else out
+
+
+def turn_offers(offers, q):
+    """A direction rule's offers (a dataclass of (B, K) fields) with each face's direction
+    and bearing carried into the module's own frame from its neighbour's, ``q`` (B, K) the
+    relative turn of each face's neighbour (−1 or 0: as sent)."""
+    q = np.asarray(q)
+    if not (q > 0).any():
+        return offers
+    return dataclasses.replace(offers, direction=np.where(q > 0, turn_face(offers.direction, q), offers.direction),
+                               bearing=bearing_from(offers.bearing, q))
 
 
 def world_faces(turns) -> np.ndarray:
@@ -79,5 +93,5 @@ def own_slots(turns) -> np.ndarray:
     return world_faces(turns) - 1
 
 
-__all__ = ["TURNED", "TURNS", "turn_face", "relative_turn", "direction_from", "bearing_from",
+__all__ = ["TURNED", "TURNS", "turn_face", "relative_turn", "direction_from", "bearing_from", "turn_offers",
            "world_faces", "own_slots"]

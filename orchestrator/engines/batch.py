@@ -24,6 +24,7 @@ from module_node.core import (
     module_errors,
 )
 from module_node.core.draws import lost
+from module_node.core.frames import bearing_from, own_slots, relative_turn, turn_face
 from module_node.protocol import MODES, STREAM_SCHEDULE
 from module_node.core.phase import TARGET_RATIO
 from module_node.core.rules import RULES, DirectionRule
@@ -44,19 +45,42 @@ Progress = Callable[[int], None]
 class Fleet:
     """Robots as one graph: module m of robot t is global index ``starts[t] + m``."""
 
-    neighbours: np.ndarray  # (M, 4) global ids, −1 for a free face
+    neighbours: np.ndarray  # (M, 4) global ids on each module's own faces, −1 for a free face
     robot: np.ndarray  # (M,) robot index of each module
     starts: np.ndarray  # (T,)
     sizes: np.ndarray  # (T,)
+    #: (M,) each module's turn (quarter turns clockwise of its own north from the world's),
+    #: and (M, 4) the relative turn of each own face's neighbour (−1 free); None: every
+    #: module unturned. Only the shape and the measures know the turns; a module's rounds
+    #: see the relative ones, as a module learns them from its faces.
+    turn: np.ndarray | None = None
+    turns: np.ndarray | None = None
 
     @staticmethod
     def of(shapes: Sequence[Shape]) -> "Fleet":
         sizes = np.array([s.n for s in shapes], dtype=np.int64)
         starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
-        nb = np.concatenate([np.where(s.neighbours >= 0, s.neighbours + o, -1)
-                             for s, o in zip(shapes, starts)])
+        turned = any(s.turns for s in shapes)
+        nb = np.concatenate([np.where(g >= 0, g + o, -1)
+                             for g, o in zip((s.own_neighbours if turned else s.neighbours for s in shapes), starts)])
         robot = np.repeat(np.arange(len(shapes)), sizes)
-        return Fleet(nb, robot, starts, sizes)
+        if not turned:
+            return Fleet(nb, robot, starts, sizes)
+        turn = np.concatenate([s.turn for s in shapes]).astype(np.int64)
+        turns = np.concatenate([relative_turn(np.arange(1, 5)[None, :], s.neighbour_faces) for s in shapes])
+        return Fleet(nb, robot, starts, sizes, turn, np.asarray(turns, np.int64).reshape(-1, 4))
+
+    def own_reading(self, reading: Reading) -> Reading:
+        """A reading of every module in the world's frame (direction, bearing) in each
+        module's own frame, as its sensors read it."""
+        if self.turn is None:
+            return reading
+        own_b = bearing_from(reading.bearing, (-self.turn) % 4)  # as a neighbour of the world's frame sends it
+        return Reading(turn_face(reading.direction, -self.turn), reading.confidence, own_b)
+
+    def world_direction(self, direction: np.ndarray) -> np.ndarray:
+        """Each module's ``direction`` (M,), in its own frame, in the world's."""
+        return direction if self.turn is None else turn_face(direction, self.turn)
 
     @property
     def modules(self) -> int:
@@ -91,7 +115,9 @@ def back_slots(neighbours: np.ndarray) -> np.ndarray:
 
 
 def agreement(fleet: Fleet, direction: np.ndarray) -> np.ndarray:
-    """Per robot: every module holds the same direction (and not "none")."""
+    """Per robot: every module holds the same direction (and not "none"), in the world (a
+    turned module names it in its own frame)."""
+    direction = fleet.world_direction(direction)
     lo = np.minimum.reduceat(direction, fleet.starts)
     hi = np.maximum.reduceat(direction, fleet.starts)
     return (lo == hi) & (lo != 0)
@@ -396,7 +422,7 @@ class Rounds:
             None if self.still else self._perceive(rows, rounds), offers, held, phi, was,
             None if self.estimate is None else self.estimate.take(rows), self.ids[rows], rounds,
             self.seed[rows], lag, still=self.still, walking=self.walking[rows] if self.still else None,
-            settled=settled)
+            settled=settled, turns=None if self.fleet.turns is None else self.fleet.turns[rows])
         if self.skip:
             self.fixed[rows], self.dirty[rows] = settled[0], False
         if self.still:
@@ -624,8 +650,13 @@ def run_phase(fleet: Fleet, phase0: np.ndarray, direction: np.ndarray, alpha: np
 # ---- one robot, as `amorph consensus --engine batch` runs it ----------------------------
 
 def true_readings(config) -> Reading:
-    """Every module's reading of ``config.light`` before any sensor fault."""
-    raw = face_readings(config.light, *grid_faces(config.shape.positions))
+    """Every module's reading of ``config.light`` before any sensor fault, by its own faces
+    (a turned module reads its own east first, and names the light's bearing and brightest
+    face in its own frame)."""
+    shape = config.shape
+    raw = face_readings(config.light, *grid_faces(shape.positions))
+    if shape.turns:
+        raw = raw[np.arange(shape.n)[:, None], own_slots(shape.turn)]
     d, c = perceive(raw)
     return Reading.of(d, c.astype(float), bearing(raw))
 
@@ -668,11 +699,12 @@ def run_batch(config) -> Summary:
     agreed = agreed_at is not None
     valid = start.valid()
     two = len(starts) > 1
-    initial = [Snapshot(int(start.direction[i]) if valid[i] else None,
+    start_dir, final_dir = fleet.world_direction(start.direction), fleet.world_direction(run.state.direction)
+    initial = [Snapshot(int(start_dir[i]) if valid[i] else None,
                         finite_or_none(start.confidence[i]) if valid[i] else None, float(phi0[i]),
                         phase_y=float(starts[1][i]) if two else None)
                for i in range(shape.n)]
-    final = [Snapshot(int(run.state.direction[i]) or None, float(run.state.confidence[i]), float(run.phi[i]),
+    final = [Snapshot(int(final_dir[i]) or None, float(run.state.confidence[i]), float(run.phi[i]),
                       phase_y=float(run.phi_y[i]) if two else None)
              for i in range(shape.n)]
     return Summary(
@@ -681,7 +713,7 @@ def run_batch(config) -> Summary:
         outlier_margin=config.params.outlier_margin,
         faults=[FaultRecord(f.spec()) for f in config.faults],
         modules=module_records(shape, config.faulty_modules, initial, final), agreed=agreed,
-        agreed_direction=int(run.walking[0]) if agreed else None,
+        agreed_direction=int(fleet.world_direction(run.walking)[0]) if agreed else None,
         direction_iterations=agreed_at if agreed else None,
         phase_t_min=t_min,
         phase_error_ratio=ratio if ratio is not None else 1.0,

@@ -6,11 +6,13 @@ placed uniformly over the robot's bounding box grown by 3 modules, and — in
 direction. The stuck module is drawn among those whose neighbours all read below
 1 − margin, so it is an outlier in the paper's sense; a trial where none qualifies has no
 outlier. A trial is correct when every module agreed on the direction of the highest
-non-outlier reading. Both modes run on the same trials.
+non-outlier reading. Both modes run on the same trials. With ``turn_modules`` every
+module of every trial is turned at random (:func:`turned`): each reads the light and its
+neighbours' values in its own frame, and the robot must agree on the same world direction.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Callable
 
 import numpy as np
@@ -105,10 +107,18 @@ def _make(rngs, params: DirectionParams, sizes, outlier_share: float) -> list[Tr
     return made
 
 
+def turned(made: list[Trial], seed: int) -> list[Trial]:
+    """The same trials with every module of trial t turned at random from ``seed`` (the
+    t-th child): the robots, lights and readings in the world are the same."""
+    rngs = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(len(made))]
+    return [replace(t, shape=Shape(t.shape.name, t.shape.cells, tuple(int(x) for x in rng.integers(0, 4, t.shape.n))))
+            for t, rng in zip(made, rngs)]
+
+
 def _batch_rows(made: list[Trial], modes, params, seed: int, progress, direction: str = "paper") -> list[dict]:
     fleet = Fleet.of([t.shape for t in made])
-    reading = Reading.of(np.concatenate([t.direction for t in made]),
-                         np.concatenate([t.confidence for t in made]))
+    reading = fleet.own_reading(Reading.of(np.concatenate([t.direction for t in made]),
+                                           np.concatenate([t.confidence for t in made])))
     expected = [_expected(t, params) for t in made]
     max_iter = direction_iteration_cap(int(fleet.sizes.max()))
     rngs = np.random.SeedSequence([seed, 1]).spawn(len(modes))
@@ -117,7 +127,7 @@ def _batch_rows(made: list[Trial], modes, params, seed: int, progress, direction
         cb = (lambda it, m=mode: progress(m, it, max_iter)) if progress else None
         rule = RULES[direction]
         res = run_direction(fleet, reading, mode, params, np.random.default_rng(ss), max_iter, cb, rule)
-        final = getattr(res.state, rule.walks)[fleet.starts]
+        final = fleet.world_direction(getattr(res.state, rule.walks))[fleet.starts]
         for t, trial in enumerate(made):
             rows.append({**_row(t, trial, "batch", mode, int(res.iterations[t]) if res.agreed[t] else None,
                                 bool(res.agreed[t]) and int(final[t]) in expected[t]), "rule": direction})
@@ -184,7 +194,8 @@ def _fits(rows, engine, modes) -> dict:
 def run(trials: int, seed: int, params: DirectionParams | None = None,
         modes=MODES, progress: Callable[[str, int, int], None] | None = None,
         engine: str = "batch", sizes=SIZES, out=None, period: float = 0.05,
-        direction: str = "paper", outlier_share: float = OUTLIER_SHARE) -> dict:
+        direction: str = "paper", outlier_share: float = OUTLIER_SHARE,
+        turn_modules: int | None = None) -> dict:
     """Run ``trials`` trials; returns the results dict written to results.json.
 
     ``outlier_share`` of the trials get a stuck-high sensor where one can be an outlier
@@ -194,17 +205,23 @@ def run(trials: int, seed: int, params: DirectionParams | None = None,
     (asynchronous) and ``fits`` are theirs; the batch engine's fits on the same trials
     are in ``batch_fits``. With ``direction="adaptive"`` the trials run on the adaptive
     rule, and on the paper's too, for the extra rounds it takes (``extra_over_paper``).
+    With ``turn_modules`` (batch only) every trial's modules are turned at random from that
+    seed (:func:`turned`).
     """
     params = params or DirectionParams()
     if not 0.0 <= outlier_share <= 1.0:
         raise ValueError(f"outlier_share must be in [0, 1], got {outlier_share!r}")
+    if turn_modules is not None and engine != "batch":
+        raise ValueError("turn_modules: the batch engine only (module processes take no turned shapes yet)")
     made = make_trials(trials, seed, params, sizes, progress, outlier_share)
+    if turn_modules is not None:
+        made = turned(made, turn_modules)
     if engine == "processes":  # the largest robot must fit before the first process starts
         check_processes_fit(max(t.shape.n for t in made), option="--max-modules",
                             advice="give a smaller --max-modules, or --engine batch")
     rows = _batch_rows(made, modes, params, seed, progress, direction)
     result = {"experiment": "direction-scaling", "engine": engine, "seed": seed, "trials": trials,
-              "direction_rule": direction,
+              "direction_rule": direction, "turn_modules": turn_modules,
               "outlier_margin": params.outlier_margin, "outlier_share": outlier_share,
               "sizes": list(sizes), "trials_with_outlier": sum(t.outlier is not None for t in made),
               "paper_fits": PAPER_FITS}

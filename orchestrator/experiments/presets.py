@@ -63,16 +63,20 @@ class DirectionScaling(Experiment):
     period: float = ProtocolConfig.period
     direction: str = "paper"
     outlier_share: float = OUTLIER_SHARE  # of the trials with a stuck-high sensor
+    turn_modules: int | None = None  # every trial's modules turned at random from this seed
 
     def run(self, out: Path, progress: Progress | None = None) -> dict:
         ds = self.impl()
         top = self.max_modules or (40 if self.engine == "processes" else ds.SIZES[1])
         return ds.run(self.trials, self.seed, DirectionParams(outlier_margin=self.outlier_margin),
                       progress=progress, engine=self.engine, sizes=(2, top), out=out, period=self.period,
-                      direction=self.direction, outlier_share=self.outlier_share)
+                      direction=self.direction, outlier_share=self.outlier_share, turn_modules=self.turn_modules)
 
     def report(self, results: dict) -> list[str]:
         lines = []
+        if results.get("turn_modules") is not None:
+            lines.append(f"every module turned at random (--turn-modules {results['turn_modules']}): each reads "
+                         "in its own frame")
         if results["engine"] == "processes":
             bf = results["batch_fits"]["async"]
             lines.append(f"batch async on the same trials: n = {line_label(bf['slope'], bf['intercept'], 'd')}")
@@ -318,7 +322,8 @@ PRESETS: dict[str, Preset] = {p.full.name: p for p in (
 CHOICES = {"engine": ("batch", "processes"), "mode": MODES, "direction": DIRECTION_RULES,
            "phase_rule": PHASE_RULES, "gait": GAITS}
 #: Number options with bounds other than "positive": (lowest, highest), None for none.
-BOUNDS = {"seed": (0, None), "loss": (0.0, 0.9), "outlier_share": (0.0, 1.0), "max_modules": (2, None)}
+BOUNDS = {"seed": (0, None), "loss": (0.0, 0.9), "outlier_share": (0.0, 1.0), "max_modules": (2, None),
+          "turn_modules": (0, 2**63 - 1)}
 
 
 def checked(config):
@@ -348,7 +353,7 @@ def checked(config):
             if value not in CHOICES[f.name]:
                 raise ConfigError(f"{what}: expected one of {', '.join(CHOICES[f.name])}")
         elif isinstance(default, (int, float)) or f.name in BOUNDS:
-            integer = isinstance(default, int) or f.name == "max_modules"
+            integer = isinstance(default, int) or f.name in ("max_modules", "turn_modules")
             lo, hi = BOUNDS.get(f.name, (1 if integer else 0.0, None))
             strict = f.name not in BOUNDS and not integer  # a plain number must be > 0
             ok = (not isinstance(value, bool) and isinstance(value, int if integer else (int, float))
