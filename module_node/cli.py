@@ -37,10 +37,30 @@ def parse_faces(text: str) -> tuple[int, int, int, int]:
     return faces  # type: ignore[return-value]
 
 
+def parse_touching(text: str | None, faces: str | None) -> tuple[int, int, int, int] | None:
+    """``--touching F,F,F,F`` (with ``--faces``): the neighbour's own face on each face."""
+    if text is None:
+        return None
+    if faces is None:
+        raise ValueError("--touching needs --faces")
+    parts = text.split(",")
+    try:
+        out = tuple(int(p) for p in parts)
+    except ValueError:
+        raise ValueError(f"--touching {text!r}: faces must be whole numbers") from None
+    if len(out) != 4 or any(f not in (-1, 1, 2, 3, 4) for f in out):
+        raise ValueError(f"--touching {text!r}: expected four faces E,W,N,S, each 1-4 (-1 for a free face)")
+    if [f < 0 for f in out] != [f < 0 for f in parse_faces(faces)]:
+        raise ValueError(f"--touching {text!r}: a face is free here exactly where --faces has -1")
+    return out  # type: ignore[return-value]
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m module_node", description=__doc__.splitlines()[0])
     ap.add_argument("--robot", required=True, help="run id: every key starts amorph/ROBOT/")
     ap.add_argument("--faces", help="neighbour ids on faces E,W,N,S (-1 free); else wait for them over zenoh")
+    ap.add_argument("--touching", help="with --faces: the neighbour's own face (1-4: E,W,N,S; -1 free) that "
+                                       "touches each face E,W,N,S; default the opposite one (nobody turned)")
     ap.add_argument("--connect", action="append", default=[], help="zenoh endpoint to connect to (repeatable)")
     ap.add_argument("--listen", action="append", default=[], help="zenoh endpoint to listen on (repeatable)")
     ap.add_argument("--zenoh-mode", default="client", choices=["client", "peer"])
@@ -65,6 +85,7 @@ def config_from_args(args) -> NodeConfig:
                          password_file=args.password_file)
     return NodeConfig(robot=args.robot, zenoh=zopts, protocol=proto,
                       faces=parse_faces(args.faces) if args.faces else None,
+                      touching=parse_touching(args.touching, args.faces),
                       link=LinkFaults(args.loss, args.delay_ms / 1000.0, args.reorder))
 
 
@@ -75,6 +96,8 @@ def node_args(config: NodeConfig) -> list[str]:
     args = ["--robot", config.robot, *to_argv(p), f"--lease-ms={z.lease_ms}", f"--zenoh-mode={z.mode}"]
     if config.faces is not None:
         args.append("--faces=" + ",".join(str(f) for f in config.faces))
+    if config.touching is not None:
+        args.append("--touching=" + ",".join(str(f) for f in config.touching))
     for e in z.connect:
         args.append(f"--connect={e}")
     for e in z.listen:

@@ -36,12 +36,14 @@ QUERY_TIMEOUT = 2.0  # seconds a neighbour just watched has to answer for its la
 @dataclass(frozen=True)
 class NodeConfig:
     """A module process: its robot, how it joins zenoh, what the protocol knows, and the
-    faults of its own links. ``faces`` None: wait for them over zenoh."""
+    faults of its own links. ``faces`` None: wait for them over zenoh; ``touching``: by which
+    of its own faces each neighbour touches (None: the opposite one, nobody turned)."""
 
     robot: str
     zenoh: ZenohOptions
     protocol: ProtocolConfig
     faces: tuple[int, int, int, int] | None = None
+    touching: tuple[int, int, int, int] | None = None
     link: LinkFaults = field(default_factory=LinkFaults)  # injected on neighbour states received
 
     @property
@@ -85,7 +87,7 @@ class ModuleNode:
         self._decls += [s.declare_queryable(k.state(self.me), self._enqueue("query-state")),
                         s.declare_queryable(k.info(self.me), self._enqueue("query-info"))]
         if self.cfg.faces is not None:
-            self.proto.set_faces(self.cfg.faces)
+            self.proto.set_faces(self.cfg.faces, touching=self.cfg.touching)
             self._perform()
         self._decls.append(s.liveliness().declare_token(k.alive(self.me)))
 

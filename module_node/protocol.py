@@ -42,6 +42,7 @@ from module_node.core import (
 from module_node.core.rules import DIRECTION_RULES, RULES
 from module_node.core.gait import CYCLE_SECONDS, HEADING_SCHEME, MAX_EXTENSION, step_heading_setpoints
 from module_node.faults import FaultSpecError, SensorFault, parse_fault
+from module_node.core.frames import relative_turn
 from module_node.rounds import (
     GAITS, PHASE_SCHEMES, SEED_LIMIT, arrival_lags, faulty_reading, field_count, initial_phase, initial_state,
     next_interval, phase_fields, round_update,
@@ -282,6 +283,8 @@ class ModuleProtocol:
         self.detections: list[tuple[int, float, bool]] = []  # (neighbour, stamp, came back)
         self._seen_alive: dict[int, bool] = {}
         self.faces: tuple[int, int, int, int] | None = None
+        #: the relative turn of each face's neighbour (module_node.core.frames), None: all 0
+        self.turns: np.ndarray | None = None
         self.neighbours: dict[int, _Neighbour] = {}
         self.fault: SensorFault | None = None
         for f in config.faults:
@@ -324,12 +327,12 @@ class ModuleProtocol:
                 msg = SenseMsg.from_wire(payload)
                 self._mine(msg.module, "sense")
                 if msg.faces is not None:  # a connector opened or latched: the faces come with the readings
-                    self.set_faces(msg.faces, now)
+                    self.set_faces(msg.faces, now, msg.touching)
                 self.raw, self._raw_tick = msg.readings, msg.tick
             elif topic == "faces":
                 msg = FacesMsg.from_wire(payload)
                 self._mine(msg.module, "faces")
-                self.set_faces(msg.faces, now)
+                self.set_faces(msg.faces, now, msg.touching)
             elif topic == "clock":
                 self._tick = ClockMsg.from_wire(payload)
             elif topic == "fault":
@@ -379,11 +382,18 @@ class ModuleProtocol:
             if not up:  # gone: its values are stale from now on
                 nb.latest, nb.by_round = None, {}
 
-    def set_faces(self, faces, now: float | None = None) -> None:
+    def set_faces(self, faces, now: float | None = None, touching=None) -> None:
         """Which neighbour touches each face (E, W, N, S; −1 free), since ``now`` (None: since
-        the start). A neighbour new on a face is waited for, as at the start, until it is
-        seen dead or ``neighbour_grace`` has passed unseen."""
+        the start), and by which of its own faces (``touching``; None: each by the opposite
+        face, no neighbour turned against this module), from which values it sends are turned
+        into this module's frame. A neighbour new on a face is waited for, as at the start,
+        until it is seen dead or ``neighbour_grace`` has passed unseen."""
         faces = tuple(int(f) for f in faces)
+        turns = None
+        if touching is not None:
+            q = np.where(np.array(faces) >= 0, relative_turn(np.arange(1, 5), np.asarray(touching, np.int64)), -1)
+            turns = q[None, :] if (q > 0).any() else None
+        self.turns = turns
         if faces == self.faces:
             return
         old = set(self.neighbours)
@@ -555,7 +565,7 @@ class ModuleProtocol:
         was = np.array([[self.phase_prev, self.phase_y_prev]] if two else [self.phase_prev])
         self.state, phase, prev, self.estimate = round_update(
             self.rule, self.params, cfg.phase_rule, cfg.alpha, cfg.phases == "coordinated", self.state,
-            self._perceive(r), offers, nb, phi, was, self.estimate, [self.me], [r], cfg.seed, lag)
+            self._perceive(r), offers, nb, phi, was, self.estimate, [self.me], [r], cfg.seed, lag, turns=self.turns)
         if two:
             (self.phase, self.phase_y), (self.phase_prev, self.phase_y_prev) = map(float, phase[0]), map(float, prev[0])
         else:

@@ -25,8 +25,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from module_node.core.compass import opposite
-from module_node.core.frames import TURNED, own_slots, world_faces
+from module_node.core.frames import faces_told
 
 # (d_row, d_col) of the cell on face k, in slot order (east, west, north, south).
 FACE_STEPS = ((0, 1), (0, -1), (-1, 0), (1, 0))
@@ -111,23 +110,30 @@ class Shape:
         """(N, 4) neighbour ids by each module's own face slot (slot k−1: its own face k),
         −1 where the face is free: ``neighbours`` read in the module's own face order. The
         same array as ``neighbours`` for an unturned shape."""
-        if not self.turns:
-            return self.neighbours
-        out = np.take_along_axis(self.neighbours, own_slots(self.turn), axis=1)
-        out.setflags(write=False)
-        return out
+        return self._told[0]
 
     @cached_property
     def neighbour_faces(self) -> np.ndarray:
         """(N, 4) by each module's own face slot, the neighbour's own face (1–4) that
         touches it, −1 where the face is free. For an unturned shape, the opposite face
         wherever there is a neighbour."""
-        nb = self.own_neighbours
-        world = opposite(world_faces(self.turn))  # the neighbour's face each meets, world frame
-        theirs = np.where(nb >= 0, self.turn[np.maximum(nb, 0)], 0)
-        out = np.where(nb >= 0, TURNED[(-theirs) % 4, world], -1).astype(np.int64)
-        out.setflags(write=False)
-        return out
+        return self._told[1]
+
+    @cached_property
+    def _told(self) -> tuple[np.ndarray, np.ndarray]:
+        nb, touching = faces_told(self.neighbours, self.turn)
+        if not self.turns:
+            nb = self.neighbours
+        for a in (nb, touching):
+            a.setflags(write=False)
+        return nb, touching
+
+    def told(self, i: int) -> tuple[tuple[int, int, int, int], tuple[int, int, int, int] | None]:
+        """What module ``i`` is told of its faces: the neighbour on each of its own faces
+        (−1 free) and, if the shape has turned modules, by which of its own faces each
+        neighbour touches (else None: the opposite one)."""
+        faces = tuple(int(f) for f in self.own_neighbours[i])
+        return faces, (tuple(int(f) for f in self.neighbour_faces[i]) if self.turns else None)
 
     @cached_property
     def part_of(self) -> np.ndarray:

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from module_node.core.compass import FACE_VECTORS
+from module_node.core.frames import turn_face
 from module_node.rounds import field_count, field_offsets
 from module_node.shapes import Shape, face_map
 from orchestrator.measure import mean_angle
@@ -242,6 +243,10 @@ def observed_summary(config, obs, judge, engine: str, processes: ProcessReport |
     initial, final = [], []
     for i in range(shape.n):
         first, last = obs.first.get(i), obs.latest.get(i)
+        if shape.turns:  # each module names directions in its own frame; the summary, the world's
+            r = int(shape.turn[i])
+            first = None if first is None else replace(first, direction=turn_face(first.direction, r))
+            last = None if last is None else replace(last, heading=turn_face(last.heading, r))
         sensed = first is not None and first.sensed is not None
         initial.append(Snapshot((first.direction or None) if sensed else None,
                                 finite_or_none(first.sensed) if first else None,

@@ -28,6 +28,7 @@ from typing import TYPE_CHECKING, Protocol
 import numpy as np
 
 from module_node.core.compass import direction_name
+from module_node.core.frames import bearing_from, faces_told, own_rows, turn_face, world_actuators
 from module_node.sensing import Light, LightPath, face_readings
 from module_node.wire.messages import ActMsg, ClockMsg, FacesMsg, SenseMsg, SimStatusMsg
 from sim_bridge.params import BodyParams
@@ -88,6 +89,10 @@ class PhysicsTask:
         self._changed: set[int] = set()  # modules whose faces changed since last asked
         self.merges: list[dict] = []  # per latching: its joints, and its modules' phases per step
         self.n = world.shape.n
+        # Each module's turn: it reads, names and drives its own faces; the task turns what
+        # crosses between it and the world (readings, faces, setpoints, what is recorded).
+        self.turn = world.shape.turn
+        self._actuators = world_actuators(self.turn)  # (N, 8): the world's actuator of each own one
         self.t0 = world.t  # sim time of tick 0
         self.tick = 0  # the next tick to simulate
         self.late = 0  # steps at which some live module's setpoints had not come in
@@ -151,9 +156,19 @@ class PhysicsTask:
             carrier.wait(min(0.01, max(0.0, deadline - time.monotonic())))
 
     # ---- what the modules are told ----------------------------------------------------
+    def _told(self) -> tuple[np.ndarray, np.ndarray | None]:
+        """Every module's neighbour on each of its own faces now, and (turned robots only)
+        by which of its own faces each touches."""
+        nb = self.world.neighbours()
+        if not self.world.shape.turns:
+            return nb, None
+        return faces_told(nb, self.turn)
+
     def faces(self, module: int) -> bytes:
         """What module ``module`` touches now (a detached neighbour no longer)."""
-        return FacesMsg(module, tuple(int(f) for f in self.world.neighbours()[module])).to_wire()
+        nb, touching = self._told()
+        return FacesMsg(module, tuple(int(f) for f in nb[module]),
+                        None if touching is None else tuple(int(f) for f in touching[module])).to_wire()
 
     def _topology(self) -> None:
         """Carry out the events that have fallen due (before the tick at :attr:`time`)."""
@@ -196,12 +211,23 @@ class PhysicsTask:
         module whose faces changed since it was last told."""
         centres, normals = self.world.faces(self.node_xy())
         readings = np.clip(face_readings(self.light.at(self.time), centres, normals), 0.0, 1.0)
+        readings = own_rows(readings, self.turn)  # each module reads its own faces
         tick = -1 if clock is None else ClockMsg.from_wire(clock).tick
         changed, self._changed = self._changed, set()
-        nb = self.world.neighbours()
+        nb, touching = self._told() if changed else (None, None)
         return [SenseMsg(i, tuple(float(x) for x in readings[i]), tick,
-                         tuple(int(f) for f in nb[i]) if i in changed else None).to_wire()
+                         tuple(int(f) for f in nb[i]) if i in changed else None,
+                         tuple(int(f) for f in touching[i]) if i in changed and touching is not None else None
+                         ).to_wire()
                 for i in range(self.n)]
+
+    def _world_way(self, m: int, act: ActMsg) -> tuple[int, float | None]:
+        """The direction and heading module ``m`` walks (its own frame) in the world's."""
+        r = int(self.turn[m])
+        if not r:
+            return act.direction, act.heading
+        heading = None if act.heading is None else float(bearing_from(act.heading, r))
+        return turn_face(act.direction, r), heading
 
     def status(self, ticks: int, done: bool) -> SimStatusMsg:
         """Where the physics is, for observers (with every connector latched so far)."""
@@ -248,12 +274,13 @@ class PhysicsTask:
         if any(m not in fresh for m in live):
             self.late += 1
         active = np.zeros(self.n, bool)
+        world = {m: self._world_way(m, a) for m, a in acts.items()}  # (direction, heading) in the world
         for m, a in acts.items():
             if m in live:
-                self.phase[m], self.direction[m], active[m] = a.phase, a.direction, True
+                (self.direction[m], heading), self.phase[m], active[m] = world[m], a.phase, True
                 self.phase_y[m] = np.nan if a.phase_y is None else a.phase_y
-                self.heading[m] = np.nan if a.heading is None else a.heading
-        self.steps.append((round(self.time, 6), {m: (a.direction, a.resting, a.heading) for m, a in fresh.items()},
+                self.heading[m] = np.nan if heading is None else heading
+        self.steps.append((round(self.time, 6), {m: (world[m][0], a.resting, world[m][1]) for m, a in fresh.items()},
                            self.light_distance()))
         for merge in self.merges:  # one more round since each latched
             self._held(merge)
@@ -265,7 +292,7 @@ class PhysicsTask:
                 self._latch()
             for m, a in fresh.items():  # a late module's last setpoints stay in last_sp
                 if i < a.ticks:
-                    self.last_sp[m] = a.at(i)
+                    self.last_sp[m, self._actuators[m]] = a.at(i)  # its own actuators, in the world's order
             self.world.set_setpoints(self.last_sp, active)
             self.world.step(self.P.steps_per_tick)
             self._xy = None
@@ -282,7 +309,9 @@ class PhysicsTask:
                            ("phase_y", self.phase_y.copy()), ("heading", self.heading.copy()),
                            ("direction", self.direction.copy()), ("light_xy", light_xy)):
             self._frames[key].append(value)
-        for m, (x, y, yaw) in enumerate(self.world.module_poses(xy)):
+        poses = self.world.module_poses(xy)
+        poses[:, 2] = bearing_from(poses[:, 2], self.turn)  # the way its own east points (a turned module's is turned)
+        for m, (x, y, yaw) in enumerate(poses):
             self.rows.append((round(t, 6), m, x, y, yaw))
 
     # ---- the record -------------------------------------------------------------------

@@ -78,11 +78,14 @@ def test_a_tie_between_neighbours_is_drawn_by_their_ids_whichever_faces_they_tou
 
 
 @pytest.mark.parametrize("args, what", [
-    (["run", "--shape", "fig4+turns:3"], "turned"),
-    (["consensus", "--engine", "processes", "--shape", "L+turns:1"], "turned"),
+    (["run", "--shape", "fig4+turns:3"], "--gait paper"),  # amorph run's default gait is the heading gait
+    (["consensus", "--engine", "processes", "--shape", "L+turns:1", "--gait", "heading"], "turned"),
+    (["consensus", "--shape", "L+turns:1", "--gait", "heading"], "turned"),
     (["experiment", "direction-scaling", "--engine", "processes", "--turn-modules", "1"], "--turn-modules"),
 ])
-def test_engines_that_do_not_turn_modules_yet_refuse_a_turned_robot(tmp_path, args, what):
+def test_what_cannot_turn_modules_yet_refuses_a_turned_robot(tmp_path, args, what):
+    """The heading gait's two fields need a frame the robot agrees on; Fig. 10 over module
+    processes takes its trials' readings as the batch engine does."""
     r = CliRunner().invoke(app, [*args, "--out", str(tmp_path / "x")])
     assert r.exit_code == 2 and what in r.output, r.output
     assert not (tmp_path / "x").exists()
@@ -91,3 +94,67 @@ def test_engines_that_do_not_turn_modules_yet_refuse_a_turned_robot(tmp_path, ar
 def test_a_turned_shape_still_walks_the_same_world_graph():
     s = resolve_shape("fig4+turns:5")
     assert s.turns and sorted(map(sorted, s.own_neighbours.tolist())) == sorted(map(sorted, resolve_shape("fig4").neighbours.tolist()))
+
+
+def test_what_a_module_is_told_of_its_faces_matches_the_world():
+    """faces_told: each module's own-face neighbours and the face each touches by, from the
+    world's table; world_actuators: a turned module's own actuator k is the world's."""
+    from module_node.core.frames import faces_told, relative_turn, turn_face, world_actuators
+    from module_node.core.gait import ACTUATORS
+
+    s = resolve_shape("fig4+turns:5")
+    nb, touching = faces_told(s.neighbours, s.turn)
+    np.testing.assert_array_equal(nb, s.own_neighbours)
+    for i in range(s.n):
+        for k in range(4):
+            j = nb[i, k]
+            if j >= 0:
+                assert relative_turn(k + 1, touching[i, k]) == (s.turn[j] - s.turn[i]) % 4
+    acts = world_actuators(s.turn)
+    for i in range(s.n):
+        for k, (a, b) in enumerate(ACTUATORS):
+            assert ACTUATORS[acts[i, k]] == (turn_face(a, s.turn[i]), turn_face(b, s.turn[i]))
+
+
+def test_the_faces_message_and_the_module_command_line_carry_the_touching_faces():
+    from module_node.cli import build_parser, config_from_args, node_args
+    from module_node.wire.messages import FacesMsg
+
+    m = FacesMsg(3, (4, -1, 1, -1), (3, -1, 2, -1))
+    assert FacesMsg.from_wire(m.to_wire()) == m
+    assert b"touching" not in FacesMsg(3, (4, -1, 1, -1)).to_wire()  # unturned: the bytes of before
+    argv = ["--robot", "r1", "--id", "3", "--zenoh-mode", "peer", "--faces", "4,-1,1,-1", "--touching", "3,-1,2,-1"]
+    cfg = config_from_args(build_parser().parse_args(argv))
+    assert cfg.touching == (3, -1, 2, -1)
+    assert config_from_args(build_parser().parse_args(node_args(cfg))) == cfg
+    with pytest.raises(ValueError, match="free here exactly"):
+        config_from_args(build_parser().parse_args(["--robot", "r1", "--id", "3", "--zenoh-mode", "peer", "--faces", "4,-1,1,-1",
+                                                    "--touching", "3,1,2,-1"]))
+
+
+@pytest.mark.e2e
+def test_a_turned_robot_walks_as_unturned_and_its_processes_walk_the_in_process_path(tmp_path):
+    """L with every module turned at random, the paper's gait: module processes over zenoh
+    walk the in-process engine's path (1e-6, sync, same seed), and that path is the unturned
+    L's, each module's yaw its own east (its turn less)."""
+    from orchestrator import api
+
+    args = dict(light="9,-1", seed=2, direction="adaptive", gait="paper")
+    runs = {}
+    for name, spec in (("turned", "L+turns:5"), ("plain", "L")):
+        rc = api.run_config(api.consensus_config(spec, **args), cycles=1, warmup=0)
+        runs[name] = api.run(rc, tmp_path / name, engine="inprocess")
+    r = CliRunner().invoke(app, ["run", "--shape", "L+turns:5", "--light", "9,-1", "--seed", "2", "--gait", "paper",
+                                 "--phase-rule", "paper", "--cycles", "1", "--warmup", "0", "--no-pictures",
+                                 "--out", str(tmp_path / "proc")])
+    assert r.exit_code == 0, r.output
+    track = {n: np.loadtxt(tmp_path / n / "trajectory.csv", delimiter=",", skiprows=1) for n in ("turned", "plain", "proc")}
+    np.testing.assert_allclose(track["proc"], track["turned"], atol=1e-6, rtol=0)
+    np.testing.assert_allclose(track["turned"][:, :4], track["plain"][:, :4], atol=1e-9, rtol=0)
+    turn = resolve_shape("L+turns:5").turn[track["plain"][:, 1].astype(int)]
+    want = np.angle(np.exp(1j * (track["plain"][:, 4] - turn * np.pi / 2)))
+    np.testing.assert_allclose(np.angle(np.exp(1j * (track["turned"][:, 4] - want))), 0.0, atol=2e-7)  # the file keeps 7 decimals
+    a, b = runs["turned"], runs["plain"]
+    assert a.agreed_direction == b.agreed_direction == 1
+    assert [m.final.direction for m in a.modules] == [m.final.direction for m in b.modules]
+    assert a.crawl.direction_history == b.crawl.direction_history

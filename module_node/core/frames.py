@@ -93,5 +93,38 @@ def own_slots(turns) -> np.ndarray:
     return world_faces(turns) - 1
 
 
-__all__ = ["TURNED", "TURNS", "turn_face", "relative_turn", "direction_from", "bearing_from", "turn_offers",
+def own_rows(rows, turns) -> np.ndarray:
+    """(N, 4) rows by the world's face slots (what lies on or is read at each) in each
+    module's own face order, for modules of ``turns`` (N,); the rows themselves when every
+    module is unturned."""
+    rows = np.asarray(rows)
+    r = np.atleast_1d(np.asarray(turns, np.int64))
+    if not r.any():
+        return rows
+    return np.take_along_axis(rows, own_slots(r), axis=1)
+
+
+def faces_told(world_neighbours, turns) -> tuple[np.ndarray, np.ndarray]:
+    """What each module learns of its faces, from the world's neighbour table (N, 4; −1
+    free) and every module's turn (N,): (the neighbour on each of its own faces, and the
+    neighbour's own face that touches it, 1–4), each (N, 4) with −1 where free."""
+    nb = own_rows(np.asarray(world_neighbours, np.int64), turns)
+    r = np.atleast_1d(np.asarray(turns, np.int64)) % 4
+    met = opposite(world_faces(r))  # the world's face of the neighbour that each own face meets
+    theirs = np.where(nb >= 0, r[np.maximum(nb, 0)], 0)
+    return nb, np.where(nb >= 0, TURNED[(-theirs) % 4, met], -1).astype(np.int64)
+
+
+def world_actuators(turns) -> np.ndarray:
+    """(N, 8): the world's actuator (its index in :data:`~module_node.core.gait.ACTUATORS`)
+    that each of a module's own eight actuators is, for modules of ``turns`` (N,): its own
+    (link i, end next to j) is the world's (i, j) turned."""
+    from module_node.core.gait import ACTUATORS
+
+    index = {a: k for k, a in enumerate(ACTUATORS)}
+    table = np.array([[index[(turn_face(i, r), turn_face(j, r))] for i, j in ACTUATORS] for r in range(4)])
+    return table[np.atleast_1d(np.asarray(turns, np.int64)) % 4]
+
+
+__all__ = ["faces_told", "world_actuators", "own_rows", "TURNED", "TURNS", "turn_face", "relative_turn", "direction_from", "bearing_from", "turn_offers",
            "world_faces", "own_slots"]

@@ -110,6 +110,8 @@ class Message:
         body = {"v": SCHEMA, "t": self.TYPE}
         for name in _order(type(self)):
             val = getattr(self, name)
+            if val is None and name in _LEFT_OUT_WHEN_NONE:
+                continue  # absent on the wire: the same bytes as before the field existed
             body[name] = list(val) if isinstance(val, tuple) else val
         return msgpack.packb(body, use_bin_type=True)
 
@@ -250,13 +252,14 @@ class SenseMsg(Message):
     ``ClockMsg``); −1 (the default) for readings that go with no particular step. ``faces``:
     what the module touches now, when that changed (a connector opened) — in the same message
     as the readings, so that no step is computed with one and not the other; None (the
-    default) when unchanged."""
+    default) when unchanged; ``touching`` goes with it as in :class:`FacesMsg`."""
 
     TYPE: ClassVar[str] = "sense"
     module: int
     readings: tuple[float, float, float, float]
     tick: int = -1
     faces: tuple[int, int, int, int] | None = None
+    touching: tuple[int, int, int, int] | None = None
 
     @classmethod
     def _check(cls, d):
@@ -264,21 +267,39 @@ class SenseMsg(Message):
         return dict(module=_num(d["module"], "module", **_ID),
                     readings=_vec(d["readings"], "readings", 4, lo=0.0, hi=1.0),
                     tick=_num(d["tick"], "tick", lo=-1, hi=_SEQ["hi"], integer=True),
-                    faces=None if faces is None else _vec(faces, "faces", 4, lo=-1, hi=1_000_000, integer=True))
+                    faces=None if faces is None else _vec(faces, "faces", 4, lo=-1, hi=1_000_000, integer=True),
+                    touching=_touching(d["touching"]))
+
+
+#: Optional fields left off the wire when None (their default), so an unturned robot's
+#: messages are what they were before modules could be turned.
+_LEFT_OUT_WHEN_NONE = frozenset({"touching"})
+
+
+def _touching(value):
+    """``touching``: per face, the neighbour's own face (1–4) that touches it, −1 free;
+    None (absent): every neighbour touches by the opposite face (no module is turned)."""
+    return None if value is None else _vec(value, "touching", 4, lo=-1, hi=4, integer=True)
 
 
 @dataclass(frozen=True)
 class FacesMsg(Message):
-    """Neighbour id on each face (slot order), −1 where the face is free."""
+    """Neighbour id on each of the module's own faces (slot order), −1 where the face is
+    free; ``touching``: for each face, which of the neighbour's own faces touches it (1–4,
+    −1 free), so the module can tell how the neighbour is turned
+    (:func:`module_node.core.frames.relative_turn`); None: every neighbour by the opposite
+    face, as when no module is turned."""
 
     TYPE: ClassVar[str] = "faces"
     module: int
     faces: tuple[int, int, int, int]
+    touching: tuple[int, int, int, int] | None = None
 
     @classmethod
     def _check(cls, d):
         return dict(module=_num(d["module"], "module", **_ID),
-                    faces=_vec(d["faces"], "faces", 4, lo=-1, hi=1_000_000, integer=True))
+                    faces=_vec(d["faces"], "faces", 4, lo=-1, hi=1_000_000, integer=True),
+                    touching=_touching(d["touching"]))
 
 
 @dataclass(frozen=True)

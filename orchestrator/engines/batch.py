@@ -24,7 +24,7 @@ from module_node.core import (
     module_errors,
 )
 from module_node.core.draws import lost
-from module_node.core.frames import bearing_from, own_slots, relative_turn, turn_face
+from module_node.core.frames import bearing_from, own_rows, relative_turn, turn_face
 from module_node.protocol import MODES, STREAM_SCHEDULE
 from module_node.core.phase import TARGET_RATIO
 from module_node.core.rules import RULES, DirectionRule
@@ -35,6 +35,7 @@ from module_node.rounds import (
 )
 from module_node.sensing import bearing, face_readings, grid_faces, perceive
 from module_node.shapes import Shape
+from orchestrator.config import refuse_turned
 from orchestrator.summary import FaultRecord, Snapshot, Summary, finite_or_none, module_records
 
 PAPER = RULES["paper"]
@@ -655,8 +656,7 @@ def true_readings(config) -> Reading:
     face in its own frame)."""
     shape = config.shape
     raw = face_readings(config.light, *grid_faces(shape.positions))
-    if shape.turns:
-        raw = raw[np.arange(shape.n)[:, None], own_slots(shape.turn)]
+    raw = own_rows(raw, shape.turn)
     d, c = perceive(raw)
     return Reading.of(d, c.astype(float), bearing(raw))
 
@@ -674,6 +674,7 @@ def run_batch(config) -> Summary:
     both with the offsets of the direction agreed), or the iteration caps run out. The
     iterations are counted as the processes' judge counts rounds."""
     shape = config.shape
+    refuse_turned(shape, config.gait)
     fleet = Fleet.of([shape])
     rule = RULES[config.direction]
     faults = {f.module: f for f in config.sensor_faults}  # the last fault given for a module wins

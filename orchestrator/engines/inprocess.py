@@ -55,7 +55,7 @@ def run_in_process(cfg: RunConfig, out: Path | None = None, on_progress=None) ->
     ``on_progress(status, observation, judge)`` after every control step, as for
     :func:`~orchestrator.engines.physics.run_robot`."""
     cc, P = cfg.consensus, cfg.body
-    refuse_turned(cc.shape, "physics")
+    refuse_turned(cc.shape, cc.gait)
     if cc.mode != "sync":
         raise ValueError("the in-process engine runs synchronous updates only")
     if cc.process_faults:
@@ -67,7 +67,8 @@ def run_in_process(cfg: RunConfig, out: Path | None = None, on_progress=None) ->
     judge = Judge(cc)
     protocols = {i: ModuleProtocol(template.for_module(i, cc.sensor_faults), 0.0) for i in range(n)}
     for i, proto in protocols.items():
-        proto.set_faces(shape.neighbours[i])
+        faces, touching = shape.told(i)
+        proto.set_faces(faces, touching=touching)
     bus = Bus(protocols, observe=lambda wire: obs.add(StateMsg.from_wire(wire), sync=True))
     client = connect(cfg.gui)
     try:

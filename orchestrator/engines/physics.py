@@ -38,7 +38,7 @@ def run_robot(cfg: RunConfig, opts: ProcessOptions, out: Path, on_progress=None)
     passive weight, and a restarted one is told its faces again."""
     cc = cfg.consensus
     shape = cc.shape
-    refuse_turned(shape, "physics")
+    refuse_turned(shape, cc.gait)
     out.mkdir(parents=True, exist_ok=True)
     (out / "shape.txt").write_text(shape.to_text() + "\n")
     judge = Judge(cc)

@@ -32,7 +32,7 @@ def run_processes(config: ConsensusConfig, opts: ProcessOptions, out: Path,
     child is stopped before this returns or raises.
     """
     shape = config.shape
-    refuse_turned(shape, "module processes")
+    refuse_turned(shape, config.gait)
     judge = Judge(config, opts.until)
     log: list[Carried] = []
     with Host(opts.robot, opts.listen, opts.connect, opts.zenoh_config, out, shape,

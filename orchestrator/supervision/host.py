@@ -13,6 +13,7 @@ from pathlib import Path
 
 import zenoh
 
+from module_node.core.frames import own_rows
 from module_node.service import drain
 from module_node.shapes import Shape
 from module_node.transport import ZenohOptions, free_tcp_port, open_session
@@ -197,11 +198,12 @@ def inputs_publisher(session, keys: Keys, shape: Shape, readings):
     ``readings`` (N, 4) — what the world tells the modules when there is no physics."""
     rel = zenoh.Reliability.RELIABLE
     pubs = []
+    readings = own_rows(readings, shape.turn)  # each module reads its own faces
     for i in range(shape.n):
         pubs.append((session.declare_publisher(keys.sense(i), reliability=rel),
                      SenseMsg(i, tuple(float(x) for x in readings[i])).to_wire()))
         pubs.append((session.declare_publisher(keys.faces(i), reliability=rel),
-                     FacesMsg(i, tuple(int(f) for f in shape.neighbours[i])).to_wire()))
+                     FacesMsg(i, *shape.told(i)).to_wire()))
 
     def publish() -> None:
         for pub, wire in pubs:

@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from module_node.core import phase_error
+from module_node.core.frames import turn_face
 from module_node.rounds import PHASE_KEYS, field_count, field_offsets
 from module_node.core.phase import TARGET_RATIO
 from module_node.shapes import components, topology
@@ -55,6 +56,7 @@ class Judge:
         self.until = until
         self.sync = config.mode == "sync"
         self.nb = config.shape.neighbours
+        self.turn = config.shape.turn  # a module's direction is in its own frame: judged in the world's
         self.agree_iter: float | None = None
         self.phase_iter: float | None = None
         self.ratio: float | None = None
@@ -110,13 +112,13 @@ class Judge:
         if any(i not in msgs for i in live):
             return False, None
         for comp in components(self.nb, self.live):
-            dirs = {msgs[i].heading for i in comp}  # the direction it walks
+            dirs = {turn_face(msgs[i].heading, self.turn[i]) for i in comp}  # the direction it walks, in the world
             if len(dirs) != 1 or 0 in dirs:
                 return False, None
         n = self.cfg.shape.n
         nb = np.where(np.isin(self.nb, live), self.nb, -1)
         nb[[i for i in range(n) if i not in self.live]] = -1
-        dirs = np.array([msgs[i].heading if i in msgs else 0 for i in range(n)])
+        dirs = turn_face(np.array([msgs[i].heading if i in msgs else 0 for i in range(n)]), self.turn)
         worst = 0.0  # the heading gait's two fields: the one furthest from in step
         for f in range(field_count(self.cfg.gait)):
             offsets = field_offsets(self.cfg.gait, f, dirs)

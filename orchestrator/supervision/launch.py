@@ -41,8 +41,9 @@ class ModuleLaunch:
         proto = self.template.for_module(module, faults)
         zopts = ZenohOptions(mode="client", connect=self.connect, config_file=self.zenoh_config,
                              lease_ms=self.lease_ms)
+        faces, touching = shape.told(module)
         return NodeConfig(robot=self.robot, zenoh=zopts, protocol=proto, link=self.link,
-                          faces=tuple(int(f) for f in shape.neighbours[module]))
+                          faces=faces, touching=touching)
 
     def command(self, shape: Shape, module: int, faults: tuple[SensorFault, ...] = ()) -> list[str]:
         cmd = [*self.prefix, sys.executable, "-m", "module_node", *node_args(self.node(shape, module, faults))]
