@@ -191,8 +191,10 @@ def _phototaxis(out: Path) -> None:
 
 def _gathering(out: Path) -> None:
     ga = read_json(out / "results.json")
-    (row,) = ga["rows"]  # two 2×2 robots one behind the other: they latch, rest, and follow as one
-    assert row["layout"] == "behind" and row["ok"] and row["latches"] >= 1 and row["parts_at_end"] == 1, row
+    # two 2×2 robots one behind the other, the front one's modules a quarter turn round, so
+    # their own faces meet east to south: they latch, rest, and follow as one
+    (row,) = ga["rows"]
+    assert row["layout"] == "behind-turned1" and row["ok"] and row["latches"] >= 1 and row["parts_at_end"] == 1, row
     assert row["offset_error_rad_max"] < 0.3 and row["speed_vs_one_module"] >= 0.5
 
 

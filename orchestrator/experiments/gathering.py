@@ -34,6 +34,11 @@ LAYOUTS: dict[str, tuple[str, tuple[float, float], tuple[float, float], int, int
     "behind": ("##.##\n##.##", (5.3, 0.0), (9.5, 0.0), 8, 5),
     "behind-gap3": ("##...##\n##...##", (7.3, 0.0), (11.5, 0.0), 12, 5),
     "behind-L": ("#..##\n##.##", (5.3, 0.0), (9.5, 0.0), 8, 5),
+    # "behind" with the front robot's modules turned one, two and three quarter turns: its
+    # faces meet the other's by any pair of their own faces (docs/protocol.md, Turned modules)
+    "behind-turned1": ("##.>>\n##.>>", (5.3, 0.0), (9.5, 0.0), 8, 5),
+    "behind-turned2": ("##.vv\n##.vv", (5.3, 0.0), (9.5, 0.0), 8, 5),
+    "behind-turned3": ("##.<<\n##.<<", (5.3, 0.0), (9.5, 0.0), 8, 5),
     "head-on": ("##..##\n##..##", (2.3, 0.0), (2.3, 4.5), 8, 5),
     "side-by-side": ("##\n##\n..\n##\n##", (3.3, -2.0), (7.5, -2.0), 12, 5),
     "side-offset": ("##\n##\n..\n##\n##", (3.3, -2.3), (7.5, -2.3), 12, 5),

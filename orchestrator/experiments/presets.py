@@ -270,7 +270,8 @@ class Gathering(Experiment):
     runs_trials: ClassVar[bool] = True
     picture: ClassVar[str] = "gathering.png"
     module: ClassVar[str] = "gathering"
-    layouts: tuple[str, ...] = ("behind", "behind-gap3", "behind-L", "head-on", "side-by-side", "side-offset")
+    layouts: tuple[str, ...] = ("behind", "behind-gap3", "behind-L", "behind-turned1", "behind-turned2",
+                                "behind-turned3", "head-on", "side-by-side", "side-offset")
     seeds: int = 2
     split: bool = True
 
@@ -314,7 +315,7 @@ PRESETS: dict[str, Preset] = {p.full.name: p for p in (
     Preset(Reliability(), Reliability(quick=True)),
     Preset(Phototaxis(), Phototaxis(shapes=("L",), placements=("near",), faults=("none", "stuck-front"),
                                     seeds=1)),
-    Preset(Gathering(), Gathering(layouts=("behind",), seeds=1, split=False)),
+    Preset(Gathering(), Gathering(layouts=("behind-turned1",), seeds=1, split=False)),
 )}
 
 
