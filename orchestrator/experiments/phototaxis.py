@@ -423,8 +423,9 @@ def plot_gaits(runs: dict[str, dict], path: Path) -> None:
     for (label, colour) in zip(runs, ("tab:blue", "tab:red", "tab:green")):
         xs = [r["bearing_deg"] for r in rows if r[label] is not None]
         ys = [r[label] for r in rows if r[label] is not None]
-        ax.scatter(xs, ys, s=18, color=colour, label=f"{label}: median {np.median(ys):.2f}" if ys else label)
         missed = [r["bearing_deg"] for r in rows if r[label] is None]
+        of = f" of the {len(ys)} that arrived" if missed else ""
+        ax.scatter(xs, ys, s=18, color=colour, label=f"{label}: median {np.median(ys):.2f}{of}" if ys else label)
         if missed:
             ax.scatter(missed, [top] * len(missed), marker="x", color=colour, label=f"{label}: did not arrive")
     ax.axhline(1.15, color="k", lw=0.8, ls="--", label="1.15 × ideal")
@@ -435,22 +436,24 @@ def plot_gaits(runs: dict[str, dict], path: Path) -> None:
     _finish(fig, [ax], path)
 
 
-if __name__ == "__main__":  # python -m orchestrator.experiments.phototaxis OUT.png LABEL=DIR …
+if __name__ == "__main__":  # python -m orchestrator.experiments.phototaxis OUT.png LABEL=DIR[,DIR…] …
     import json
     import sys
 
-    usage = "usage: python -m orchestrator.experiments.phototaxis OUT.png LABEL=RESULTS_DIR …"
+    usage = "usage: python -m orchestrator.experiments.phototaxis OUT.png LABEL=RESULTS_DIR[,RESULTS_DIR…] …"
     target, *pairs = sys.argv[1:] or [""]
     if not target or not pairs or any("=" not in p for p in pairs):
         print(usage, file=sys.stderr)
         sys.exit(2)
     loaded = {}
-    for label, folder in (p.split("=", 1) for p in pairs):
-        try:
-            loaded[label] = json.loads((Path(folder) / "results.json").read_text())
-        except (OSError, ValueError) as exc:
-            print(f"error: {label}={folder}: cannot read results.json ({exc})", file=sys.stderr)
-            sys.exit(2)
+    for label, folders in (p.split("=", 1) for p in pairs):
+        loaded[label] = {"rows": []}  # the trials of every folder given for the label
+        for folder in folders.split(","):
+            try:
+                loaded[label]["rows"] += json.loads((Path(folder) / "results.json").read_text())["rows"]
+            except (OSError, ValueError, KeyError) as exc:
+                print(f"error: {label}={folder}: cannot read results.json ({exc!r})", file=sys.stderr)
+                sys.exit(2)
     plot_gaits(loaded, Path(target))
     for r in compare_gaits(loaded):
         print(r)
