@@ -42,7 +42,7 @@ from module_node.core import (
 from module_node.core.rules import DIRECTION_RULES, RULES
 from module_node.core.gait import CYCLE_SECONDS, HEADING_SCHEME, MAX_EXTENSION, step_heading_setpoints
 from module_node.faults import FaultSpecError, SensorFault, parse_fault
-from module_node.core.frames import relative_turn
+from module_node.core.frames import FRAME_FIELDS, fresh_frame, relative_turn
 from module_node.rounds import (
     GAITS, PHASE_SCHEMES, SEED_LIMIT, arrival_lags, faulty_reading, field_count, initial_phase, initial_state,
     next_interval, phase_fields, round_update,
@@ -297,6 +297,8 @@ class ModuleProtocol:
         self.phase = 0.0
         self.phase_prev = 0.0  # the phase before the last update (momentum of the accelerated rule)
         self.phase_y = self.phase_y_prev = 0.0  # the heading gait's second field, φy (φx is ``phase``)
+        # the heading gait's robot frame (lead, own turn from it): its fields are the robot's x and y
+        self.frame = fresh_frame([config.module]) if config.gait == "heading" else None
         self.estimate: DiameterEstimate | None = None  # the accelerated rule's diameter estimate
         self._updated_at: float | None = None  # when the phase was last set
         self._interval: float | None = None  # mean time between own updates (async lags)
@@ -521,7 +523,8 @@ class ModuleProtocol:
         phase (with, for the accelerated rule, its step and estimate fields), (1, 4) each."""
         o = self.rule.offers.empty(1)
         carried = phase_fields(self.cfg.phase_rule, self.cfg.gait)
-        nb = {f: np.full((1, 4), -1 if f == "lead" else 0, dtype=np.int64 if f in ESTIMATE_FIELDS else float)
+        nb = {f: np.full((1, 4), -1 if f in ("lead", "frame_lead") else 0,
+                         dtype=np.int64 if f in ESTIMATE_FIELDS + FRAME_FIELDS else float)
               for f in carried}
         for slot, nid in enumerate(self.faces):
             m = msgs.get(nid)
@@ -532,7 +535,9 @@ class ModuleProtocol:
                 value = getattr(m, f)
                 getattr(o, f)[0, slot] = np.nan if value is None else value
             for f in carried:
-                nb[f][0, slot] = getattr(m, f)
+                value = getattr(m, f)
+                if value is not None:  # a frame field a module of the paper's gait leaves out
+                    nb[f][0, slot] = value
         return o, nb
 
     @property
@@ -563,9 +568,10 @@ class ModuleProtocol:
         two = cfg.gait != "paper"
         phi = np.array([[self.phase, self.phase_y]] if two else [self.phase])
         was = np.array([[self.phase_prev, self.phase_y_prev]] if two else [self.phase_prev])
-        self.state, phase, prev, self.estimate = round_update(
+        self.state, phase, prev, self.estimate, self.frame = round_update(
             self.rule, self.params, cfg.phase_rule, cfg.alpha, cfg.phases == "coordinated", self.state,
-            self._perceive(r), offers, nb, phi, was, self.estimate, [self.me], [r], cfg.seed, lag, turns=self.turns)
+            self._perceive(r), offers, nb, phi, was, self.estimate, [self.me], [r], cfg.seed, lag, turns=self.turns,
+            frame=self.frame)
         if two:
             (self.phase, self.phase_y), (self.phase_prev, self.phase_y_prev) = map(float, phase[0]), map(float, prev[0])
         else:
@@ -664,15 +670,17 @@ class ModuleProtocol:
         heading = self.heading_angle
         if self.resting or (self.cfg.gait == "heading" and heading is None):  # arrived, or no bearing told
             sp = np.zeros((tick.ticks, 8))
-        elif self.cfg.gait == "heading":
-            sp = step_heading_setpoints(tick.time, tick.dt, tick.ticks, self.phase, self.phase_y, heading,
+        elif self.cfg.gait == "heading":  # the robot's x and y fields, on this module's own links
+            own_x, own_y = (self.phase_y, self.phase) if self.frame[0, 1] % 2 else (self.phase, self.phase_y)
+            sp = step_heading_setpoints(tick.time, tick.dt, tick.ticks, own_x, own_y, heading,
                                         self.cfg.cycle_seconds, self.cfg.gait_L, HEADING_SCHEME)
         else:
             sp = step_setpoints(tick.time, tick.dt, tick.ticks, self.phase, d, self.cfg.cycle_seconds,
                                 self.cfg.gait_L)
         self._out.append(Publish("act", ActMsg(self.me, tick.tick, tuple(float(x) for x in sp.ravel()),
                                                d, float(self.phase), self.resting, heading=heading,
-                                               phase_y=float(self.phase_y) if self.cfg.gait == "heading" else None
+                                               phase_y=float(self.phase_y) if self.cfg.gait == "heading" else None,
+                                               frame=None if self.frame is None else int(self.frame[0, 1])
                                                ).to_wire()))
         self._tick = None
 
@@ -695,6 +703,8 @@ class ModuleProtocol:
         if self.estimate is not None:
             source.update({f: int(getattr(self.estimate, f)[0]) for f in ESTIMATE_FIELDS},
                           step=float(self.phase - self.phase_prev), step_y=float(self.phase_y - self.phase_y_prev))
+        if self.frame is not None:
+            source.update(frame_lead=int(self.frame[0, 0]), frame=int(self.frame[0, 1]))
         held_bearing = float(s.bearing[0])
         msg = StateMsg(self.me, int(self.seq), int(s.direction[0]), float(s.confidence[0]),
                        float(s.tie[0]), float(self.reading.confidence[0]) if ok else None,

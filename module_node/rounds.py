@@ -25,7 +25,9 @@ from module_node.core import ESTIMATE_FIELDS, DiameterEstimate, Reading, desired
 from module_node.core.compass import EAST, NORTH
 from module_node.core.draws import STREAM_PHASE, STREAM_ROUND, STREAM_SENSOR, STREAM_START, Draws
 from module_node.core.rules import DirectionRule
-from module_node.core.frames import turn_offers
+from module_node.core.frames import (
+    FRAME_FIELDS, frame_update, frames_agree, swapped, turn_face, turn_offers,
+)
 from module_node.faults import apply_sensor_fault, fault_bearing
 
 #: How a module picks its phase: Alg. 1 from a random start; all φ = 0 and never updated;
@@ -50,7 +52,8 @@ def phase_fields(phase_rule: str, gait: str = "paper") -> tuple[str, ...]:
         raise ValueError(f"gait must be one of {GAITS}, got {gait!r}")
     n = 1 if gait == "paper" else len(FIELD_DIRECTIONS)
     out = PHASE_KEYS[:n] + (STEP_KEYS[:n] if phase_rule == "accelerated" else ())
-    return out + (ESTIMATE_FIELDS if phase_rule == "accelerated" else ())
+    out += ESTIMATE_FIELDS if phase_rule == "accelerated" else ()
+    return out + (FRAME_FIELDS if n > 1 else ())  # the heading gait's fields are the robot's frame's
 
 
 def field_count(gait: str) -> int:
@@ -58,13 +61,16 @@ def field_count(gait: str) -> int:
     return 1 if gait == "paper" else len(FIELD_DIRECTIONS)
 
 
-def field_offsets(gait: str, field: int, walking) -> np.ndarray:
+def field_offsets(gait: str, field: int, walking, frame=0) -> np.ndarray:
     """The desired offsets (B, 4) of phase field ``field`` for modules walking ``walking``
-    (B,): the paper's gait, those of the direction walked; the heading gait, the field's own."""
+    (B,), on each module's own faces: the paper's gait, those of the direction walked; the
+    heading gait, the field's own travel in the robot's frame, seen from modules turned
+    ``frame`` (B,) quarter turns from it (:mod:`module_node.core.frames`; 0: the robot's)."""
     walking = np.atleast_1d(np.asarray(walking, np.int64))
     if gait == "paper":
         return desired_offsets(walking)
-    return desired_offsets(np.full(walking.shape, FIELD_DIRECTIONS[field]))
+    travel = turn_face(np.full(walking.shape, FIELD_DIRECTIONS[field]), -np.broadcast_to(frame, walking.shape))
+    return desired_offsets(travel)
 #: Seeds are whole numbers 0 ≤ seed < SEED_LIMIT: a signed 64-bit int, which msgpack's and
 #: JSON's readers, numpy and typer all hold (2^64 would not fit a signed int64).
 SEED_LIMIT = 2**63
@@ -115,7 +121,7 @@ def faulty_reading(direction: int, confidence: float, fault, seed: int, module: 
 def round_update(rule: DirectionRule, params, phase_rule: str, alpha, coordinated, state,
                  reading: Reading, offers, held: dict, phase, phase_prev,
                  estimate: DiameterEstimate | None, ids, rounds, seed: int, lag=None, still: bool = False,
-                 walking=None, settled: list | None = None, turns=None):
+                 walking=None, settled: list | None = None, turns=None, frame=None):
     """One round of modules ``ids`` (B,), computing their round ``rounds`` (B,).
 
     ``offers``: the direction rule's offers of each face's neighbour (its dataclass, (B, 4)
@@ -133,7 +139,13 @@ def round_update(rule: DirectionRule, params, phase_rule: str, alpha, coordinate
     ``turns`` (B, 4): the relative turn of each face's neighbour
     (:func:`module_node.core.frames.relative_turn`; −1 or 0: none, as None is for all),
     by which the directions and bearings it offers are carried into the module's own frame.
-    Returns (state, phase, phase_prev, estimate), the inputs untouched.
+    ``frame`` (B, 2), the heading gait's (:func:`module_node.core.frames.fresh_frame`; None
+    under the paper's gait): the robot's frame as each module holds it, flooded each round
+    (``held`` then has its neighbours' :data:`~module_node.core.frames.FRAME_FIELDS`); the
+    two fields are the robot's x and y, exchanged where a module's turn from the robot's
+    frame changes by an odd number of quarter turns, and a field is coordinated only across
+    faces whose neighbour holds the same frame.
+    Returns (state, phase, phase_prev, estimate, frame), the inputs untouched.
     """
     if still:
         state = None if state is None else dataclasses.replace(state, seq=state.seq + 1)
@@ -146,30 +158,40 @@ def round_update(rule: DirectionRule, params, phase_rule: str, alpha, coordinate
             settled.append(None if rule.settled is None else rule.settled(old, state, draws.drawn))
     coordinated = np.broadcast_to(np.asarray(coordinated, bool), np.shape(phase)[:1])
     if not coordinated.any():
-        return state, phase, phase_prev, estimate
+        return state, phase, phase_prev, estimate, frame
+    present = offers.present
     if np.ndim(phase) == 1:  # the paper's gait: offsets of the direction walked
         offsets = [desired_offsets(getattr(state, rule.walks) if walking is None else walking)]
         phi, prev = np.asarray(phase, float)[:, None], np.asarray(phase_prev, float)[:, None]
-    else:  # the heading gait: each field's own, whichever way the robot walks
-        offsets = [field_offsets("heading", f, np.zeros(np.shape(phase)[0])) for f in range(len(FIELD_DIRECTIONS))]
+    else:  # the heading gait: each field's own in the robot's frame, whichever way it walks
         phi, prev = np.asarray(phase, float), np.asarray(phase_prev, float)
+        k = np.zeros(phi.shape[0], np.int64)
+        if frame is not None:
+            q = np.zeros(present.shape, np.int64) if turns is None else np.asarray(turns, np.int64)
+            old, frame = frame, frame_update(frame, held["frame_lead"], held["frame"], q, present)
+            swap = (frame[:, 1] - np.asarray(old)[:, 1]) % 2 == 1  # the robot's x is now my other axis
+            phi, prev = swapped(phi, swap), swapped(prev, swap)
+            phase, phase_prev = phi, prev
+            present = frames_agree(frame, held["frame"], q, present)
+            k = frame[:, 1]
+        offsets = [field_offsets("heading", f, k, k) for f in range(len(FIELD_DIRECTIONS))]
     est = estimate
     if phase_rule == "accelerated":  # one estimate a round, whatever the fields
         est = estimate_update(estimate, np.atleast_1d(ids), offers.present, *[held.get(f) for f in ESTIMATE_FIELDS])
-    new = np.stack([field_step(phase_rule, phi[:, f], held[PHASE_KEYS[f]], offsets[f], offers.present, alpha,
+    new = np.stack([field_step(phase_rule, phi[:, f], held[PHASE_KEYS[f]], offsets[f], present, alpha,
                                phi_prev=prev[:, f], diameter=None if est is None else est.diameter,
                                neighbour_step=held.get(STEP_KEYS[f]), lag=lag)
                     for f in range(phi.shape[1])], axis=1).reshape(np.shape(phase))
     if np.ndim(phase) == 2:
         new = quarter_lock(new)  # φy a quarter cycle after φx: the diagonal gait's best (gait.py)
     if coordinated.all():
-        return state, new, np.array(phase, float), est
+        return state, new, np.array(phase, float), est, frame
     wide = coordinated.reshape((-1,) + (1,) * (np.ndim(phase) - 1))
     new = np.where(wide, new, phase)
     prev = np.where(wide, phase, phase_prev)
     if est is not None and estimate is not None:
         est = _where(coordinated, est, estimate)
-    return state, new, prev, est
+    return state, new, prev, est, frame
 
 
 def _where(mask, a: DiameterEstimate, b: DiameterEstimate) -> DiameterEstimate:

@@ -37,16 +37,6 @@ DEFAULT_ARRIVE_AT = 1.0
 #: both phase fields always in step (docs/results.md, "Toward a light off the axes"). The
 #: paper's figures and `amorph consensus` keep the paper's rules.
 MAIN_JOB = {"direction": "adaptive", "phase_rule": "accelerated", "gait": "heading"}
-def refuse_turned(shape: Shape, gait: str) -> None:
-    """Turned modules (a shape with ``>``, ``v``, ``<`` or ``+turns:SEED``) walk the paper's
-    gait so far: the heading gait's two phase fields need a frame the robot agrees on, which
-    its modules cannot agree on yet. ConfigError naming the shape otherwise."""
-    if shape.turns and gait != "paper":
-        raise ConfigError(f"--shape {shape.name}: its modules are turned, and the {gait} gait cannot walk "
-                          "turned modules yet (its two phase fields need a frame the robot agrees on): "
-                          "give --gait paper")
-
-
 #: How long a physics run over processes may take (wall seconds) before it is given up: long
 #: enough for any run a user starts on a loaded machine; `amorph run --timeout` changes it.
 RUN_TIMEOUT_S = 3600.0
@@ -330,7 +320,6 @@ def consensus_config(shape: str | Shape, mode: str = "sync", light: str = "east"
         raise ConfigError(f"--gait: expected one of {', '.join(GAITS)}, got {gait!r}")
     if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < SEED_LIMIT:
         raise ConfigError(f"--seed: expected a whole number 0 ≤ seed < 2^63, got {seed!r}")
-    refuse_turned(s, gait)
     try:
         return ConsensusConfig(shape=s, mode=mode, light=lt, faults=fs, alpha=alpha, seed=seed,
                                params=params, direction=direction, phase_rule=phase_rule, gait=gait)
@@ -346,7 +335,6 @@ def run_config(consensus: ConsensusConfig, cycles: int = 10, warmup: int = 1,
     """A :class:`RunConfig`; ``params`` a JSON file of body parameters; ``light_path``
     ``X,Y@T;…`` a light that moves on the sim clock (instead of the consensus config's
     fixed one). Raises ConfigError."""
-    refuse_turned(consensus.shape, consensus.gait)
     if light_path is not None:
         try:
             consensus = replace(consensus, light=parse_light_path(light_path))

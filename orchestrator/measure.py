@@ -23,9 +23,12 @@ def _fields(held: dict, k: int, n: int) -> list[tuple[np.ndarray, np.ndarray]]:
     phy = held.get("phase_y")
     if phy is None or any(v is None for v in phy[k]):
         return [(phi, desired_offsets(d))]
-    phi_y = np.zeros(n)
+    phi_y, robot = np.zeros(n), np.zeros(n, dtype=np.int64)
     phi_y[mods] = phy[k]
-    return [(f, field_offsets("heading", i, d)) for i, f in enumerate((phi, phi_y)[:len(FIELD_DIRECTIONS)])]
+    if "robot_turn" in held:
+        robot[mods] = held["robot_turn"][k]
+    return [(f, field_offsets("heading", i, d, -robot % 4))  # on the world's faces
+            for i, f in enumerate((phi, phi_y)[:len(FIELD_DIRECTIONS)])]
 
 
 def joint_errors(merge: dict, n: int) -> list[list[float]]:
@@ -102,9 +105,12 @@ def field_errors(frames: dict) -> dict | None:
     if phy is None or not len(phy) or not np.isfinite(phy).all():
         return None
     n = phy.shape[1]
-    offsets = [field_offsets("heading", f, np.zeros(n)) for f in (0, 1)]
-    eps = np.array([[phase_error(phi, nb, offsets[f]) for f, phi in enumerate((px, py))]
-                    for px, py, nb in zip(frames["phase"], phy, frames["faces"])])
+    robot = frames.get("robot_turn")
+    robot = np.zeros((len(phy), n), np.int64) if robot is None or not len(robot) else np.asarray(robot)
+    # each module's fields are its robot frame's, on the world's faces turned as that frame is
+    eps = np.array([[phase_error(phi, nb, field_offsets("heading", f, np.zeros(n), -r % 4))
+                     for f, phi in enumerate((px, py))]
+                    for px, py, nb, r in zip(frames["phase"], phy, frames["faces"], robot)])
     with np.errstate(invalid="ignore", divide="ignore"):
         ratio = np.where(eps[0] > 0, eps / eps[0], 0.0)
     return {"t": [round(float(t), 6) for t in frames["t"]], "epsilon": eps.round(6).tolist(),
@@ -116,5 +122,7 @@ def measured(account: dict, frames: dict) -> dict:
     robots at the end with their tracks (``parts``) and, under the heading gait, the phase
     fields' errors (``fields``), as the summary takes them."""
     n = len(account["faces"])
+    robot = frames.get("robot_turn")
     return {**account, "merges": merge_report(account["merges"], n), "parts": part_tracks(frames, account["faces"]),
-            "fields": field_errors(frames)}
+            "fields": field_errors(frames),
+            "robot_turns": None if robot is None or not len(robot) else np.asarray(robot)[-1].tolist()}

@@ -440,26 +440,28 @@ def with_crawl(summary: Summary, cfg, sim: dict) -> Summary:
         late_ticks=sim["late_ticks"], body=body.to_dict(), arrived_s=arrived_at(history),
         light_distance_m=sim["light_distance_m"], direction_history=history,
         topology_events=sim.get("topology_events", []),
-        parts=parts_report(sim.get("parts", []), modules, cfg, body, sim["steps"]), merges=sim.get("merges", []),
+        parts=parts_report(sim.get("parts", []), modules, cfg, body, sim["steps"], sim.get("robot_turns")), merges=sim.get("merges", []),
         fields=fields_report(sim.get("fields")), turns=turns_report(history, sim["centroids"], body.cycle_seconds),
         stopped=stopped_reason(history))
     return Summary(**{f.name: getattr(summary, f.name) for f in fields(summary)} | {"crawl": crawl, "modules": modules})
 
 
-def parts_report(parts: list[dict], modules: list[ModuleRecord], cfg, body, steps=()) -> list[dict]:
+def parts_report(parts: list[dict], modules: list[ModuleRecord], cfg, body, steps=(), robot_turns=None) -> list[dict]:
     """Each robot at the end: its modules, the direction they all walk (None unless they
     agree), its speed over the measured cycles along it (% of a body length per cycle, from
     its centroid; under the heading gait along its modules' mean heading over those cycles,
     from ``steps`` as the record holds them) and its phase error ε/ε(0) over its own joints:
     the paper's gait, each module's offsets from the direction it walks at the end; the
     heading gait, the larger of its two fields' (each its own offsets; both in
-    ``phase_error_ratio_fields``)."""
+    ``phase_error_ratio_fields``; ``robot_turns``: how far each module's robot frame is
+    turned from the world's, as the record says, None: not at all)."""
     from module_node.core import phase_error
 
     nb = np.array([[-1 if j is None else j for _, j in sorted(m.faces.items())] for m in modules])
     gait = getattr(cfg, "gait", "paper")
     walking = [m.final.direction or 0 for m in modules]
-    offsets = [field_offsets(gait, f, walking) for f in range(field_count(gait))]
+    world = 0 if robot_turns is None else -np.asarray(robot_turns, np.int64) % 4  # on the world's faces
+    offsets = [field_offsets(gait, f, walking, world) for f in range(field_count(gait))]
     keys = ("phase", "phase_y")
     T = body.cycle_seconds
 

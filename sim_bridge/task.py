@@ -101,10 +101,12 @@ class PhysicsTask:
         self.phase_y = np.full(self.n, np.nan)  # the heading gait's φy (NaN: none sent)
         self.heading = np.full(self.n, np.nan)  # the bearing each walks toward (NaN: none)
         self.direction = np.zeros(self.n, dtype=np.int64)
+        # the heading gait: how far each module's robot frame (its fields' x and y) is turned from the world's
+        self.robot_turn = np.zeros(self.n, dtype=np.int64)
         self._xy: np.ndarray | None = None
         self.centroids = [(0.0, *world.centroid(self.node_xy()))]  # after every tick
         self._frames: dict[str, list] = {"t": [], "outlines": [], "faces": [], "phase": [], "phase_y": [],
-                                         "heading": [], "direction": [], "light_xy": []}
+                                         "heading": [], "direction": [], "robot_turn": [], "light_xy": []}
         self.rows: list[tuple] = []  # the trajectory: (t, module, x, y, yaw) per recorded frame
         self.steps: list[tuple] = []  # per control step: (t, each module's (direction, resting, heading), light distance)
 
@@ -203,6 +205,7 @@ class PhysicsTask:
         merge["phase"].append([float(self.phase[m]) for m in merge["modules"]])
         merge["phase_y"].append([float(self.phase_y[m]) if np.isfinite(self.phase_y[m]) else None
                                  for m in merge["modules"]])
+        merge.setdefault("robot_turn", []).append([int(self.robot_turn[m]) for m in merge["modules"]])
         merge["direction"].append([int(self.direction[m]) for m in merge["modules"]])
 
     def sense(self, clock: bytes | None = None) -> list[bytes]:
@@ -280,6 +283,7 @@ class PhysicsTask:
                 (self.direction[m], heading), self.phase[m], active[m] = world[m], a.phase, True
                 self.phase_y[m] = np.nan if a.phase_y is None else a.phase_y
                 self.heading[m] = np.nan if heading is None else heading
+                self.robot_turn[m] = (self.turn[m] - (a.frame or 0)) % 4
         self.steps.append((round(self.time, 6), {m: (world[m][0], a.resting, world[m][1]) for m, a in fresh.items()},
                            self.light_distance()))
         for merge in self.merges:  # one more round since each latched
@@ -307,7 +311,8 @@ class PhysicsTask:
         for key, value in (("t", t), ("outlines", self.world.module_outlines(xy)),
                            ("faces", self.world.neighbours()), ("phase", self.phase.copy()),
                            ("phase_y", self.phase_y.copy()), ("heading", self.heading.copy()),
-                           ("direction", self.direction.copy()), ("light_xy", light_xy)):
+                           ("direction", self.direction.copy()), ("robot_turn", self.robot_turn.copy()),
+                           ("light_xy", light_xy)):
             self._frames[key].append(value)
         poses = self.world.module_poses(xy)
         poses[:, 2] = bearing_from(poses[:, 2], self.turn)  # the way its own east points (a turned module's is turned)
@@ -327,12 +332,13 @@ class PhysicsTask:
     def frames(self) -> dict[str, np.ndarray]:
         """What ``frames.npz`` holds: per recorded frame its time, each module's corners
         (``outlines``), ``faces``, ``phase``, ``phase_y`` and ``heading`` (NaN unless the
-        heading gait) and ``direction``, where the light was (``light_xy``), and the module
-        ``side``."""
+        heading gait) and ``direction``, ``robot_turn`` (the heading gait: how far each
+        module's robot frame is turned from the world's), where the light was
+        (``light_xy``), and the module ``side``. Directions and headings are the world's.""" 
         f = self._frames
         return {"t": np.array(f["t"]), "outlines": np.array(f["outlines"]), "faces": np.array(f["faces"]),
                 "phase": np.array(f["phase"]), "phase_y": np.array(f["phase_y"]), "heading": np.array(f["heading"]),
-                "direction": np.array(f["direction"]),
+                "direction": np.array(f["direction"]), "robot_turn": np.array(f["robot_turn"]),
                 "light_xy": np.array(f["light_xy"], float), "side": np.float64(self.P.side)}
 
     def account(self, **extra) -> dict:

@@ -517,7 +517,7 @@ def test_phase_fields_of_section_7_3_are_the_code(rule, gait):
             else:
                 new = (fm.field_update(rule, o["phi"][0], o["prev"][0], walking[i], slots, alpha, dhat), 0.0)
             o["phi"], o["prev"] = new, o["phi"]
-        _, their_phi, their_prev, their_est = round_update(
+        _, their_phi, their_prev, their_est, _ = round_update(
             None, None, rule, alpha, True, None, None, types.SimpleNamespace(present=present), held, their_phi,
             their_prev, their_est, np.arange(n), np.full(n, r), 0, lag=lag if accel else None, still=True,
             walking=np.array(walking))

@@ -14,7 +14,7 @@ from module_node.core.draws import Draws, id_rank, pick
 from module_node.core.rules import RULES
 from module_node.shapes import resolve_shape
 from orchestrator.cli import app
-from orchestrator.config import consensus_config, direction_iteration_cap
+from orchestrator.config import MAIN_JOB, consensus_config, direction_iteration_cap
 from orchestrator.engines.batch import Fleet, run_batch, run_direction
 from orchestrator.experiments.direction_scaling import _expected, make_trials, turned
 
@@ -77,18 +77,52 @@ def test_a_tie_between_neighbours_is_drawn_by_their_ids_whichever_faces_they_tou
     assert who(c, [0, 1, 2, 3]) == who(c2, perm)
 
 
-@pytest.mark.parametrize("args, what", [
-    (["run", "--shape", "fig4+turns:3"], "--gait paper"),  # amorph run's default gait is the heading gait
-    (["consensus", "--engine", "processes", "--shape", "L+turns:1", "--gait", "heading"], "turned"),
-    (["consensus", "--shape", "L+turns:1", "--gait", "heading"], "turned"),
-    (["experiment", "direction-scaling", "--engine", "processes", "--turn-modules", "1"], "--turn-modules"),
-])
-def test_what_cannot_turn_modules_yet_refuses_a_turned_robot(tmp_path, args, what):
-    """The heading gait's two fields need a frame the robot agrees on; Fig. 10 over module
-    processes takes its trials' readings as the batch engine does."""
-    r = CliRunner().invoke(app, [*args, "--out", str(tmp_path / "x")])
-    assert r.exit_code == 2 and what in r.output, r.output
+def test_fig10_over_module_processes_refuses_turned_modules(tmp_path):
+    """Fig. 10's trials give each module a reading in the world's frame; over module
+    processes they are not turned yet (the batch engine turns them)."""
+    r = CliRunner().invoke(app, ["experiment", "direction-scaling", "--engine", "processes", "--turn-modules", "1",
+                                 "--out", str(tmp_path / "x")])
+    assert r.exit_code == 2 and "--turn-modules" in r.output, r.output
     assert not (tmp_path / "x").exists()
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(1, 60), st.integers(0, 2**16))
+def test_the_frame_flood_gives_every_module_the_smallest_ids_frame(n, seed):
+    """Rounds of frame_update over a random shape with random turns: every module ends on
+    lead 0, turned from it as it is turned from module 0, within a diameter of rounds."""
+    from module_node.core.frames import fresh_frame, frame_update, frames_agree, relative_turn
+
+    rng = np.random.default_rng(seed)
+    base = resolve_shape(f"random-{n}:{seed % 97}")
+    shape = type(base)(base.name, base.cells, tuple(int(x) for x in rng.integers(0, 4, base.n)))
+    nb = shape.own_neighbours
+    q = np.where(nb >= 0, relative_turn(np.arange(1, 5)[None, :], shape.neighbour_faces), -1)
+    present = nb >= 0
+    j = np.maximum(nb, 0)
+    frame = fresh_frame(np.arange(shape.n))
+    for _ in range(shape.diameter):
+        frame = frame_update(frame, np.where(present, frame[j, 0], -1), frame[j, 1], q, present)
+    assert (frame[:, 0] == 0).all()
+    np.testing.assert_array_equal(frame[:, 1], (shape.turn - shape.turn[0]) % 4)
+    assert (frames_agree(frame, frame[j, 1], q, present) == present).all()
+
+
+@pytest.mark.parametrize("phase_rule", ["paper", "accelerated"])
+@pytest.mark.parametrize("mode", ["sync", "async"])
+def test_turned_robots_coordinate_both_fields_of_the_heading_gait(phase_rule, mode):
+    """The heading gait on robots turned at random (batch engine): both phase fields, the
+    robot's x and y in its agreed frame, come in step (ε/ε(0) < 5 %) in about the rounds
+    of the unturned robot, which every unturned robot's run is unchanged by."""
+    for shape in ("fig4", "square-4", "comb"):
+        runs = [run_batch(consensus_config(spec, mode=mode, light="7.3,2.1", seed=3, phase_rule=phase_rule,
+                                           gait="heading", direction="adaptive"))
+                for spec in (shape, shape + "+turns:5")]
+        for s in runs:
+            assert s.agreed and s.phase_t_min is not None and s.phase_error_ratio < 0.05, (shape, s.shape)
+        a, b = runs
+        assert a.agreed_direction == b.agreed_direction
+        assert b.phase_t_min <= 2 * a.phase_t_min + 10, (shape, a.phase_t_min, b.phase_t_min)
 
 
 def test_a_turned_shape_still_walks_the_same_world_graph():
@@ -158,3 +192,45 @@ def test_a_turned_robot_walks_as_unturned_and_its_processes_walk_the_in_process_
     assert a.agreed_direction == b.agreed_direction == 1
     assert [m.final.direction for m in a.modules] == [m.final.direction for m in b.modules]
     assert a.crawl.direction_history == b.crawl.direction_history
+
+
+def test_a_module_that_takes_a_new_frame_keeps_driving_its_links_as_before():
+    """When the robot's frame reaches a module turned an odd number of quarter turns from
+    the one it held, the robot's x and y change places in it: the fields that drive its own
+    links carry on (Alg. 1 at a tiny α moves them by next to nothing meanwhile)."""
+    from module_node.core.frames import swapped
+    from orchestrator.engines.batch import Rounds
+    from orchestrator.engines.batch import true_readings
+
+    cc = consensus_config("comb+turns:5", light="7.3,2.1", seed=3, gait="heading", direction="adaptive")
+    fleet = Fleet.of([cc.shape])
+    run = Rounds(fleet, true_readings(cc), "sync", rule=RULES["adaptive"], alpha=1e-9, seeds=3, gait="heading")
+
+    def own():
+        return swapped(np.stack([run.phi, run.phi_y], 1), run.frame[:, 1] % 2 == 1)
+
+    before, moved = own(), 0
+    for _ in range(cc.shape.diameter + 2):
+        k = run.frame[:, 1].copy()
+        run.iterate()
+        moved += int((run.frame[:, 1] % 2 != k % 2).sum())
+        now = own()
+        assert np.abs(now - before).max() < 0.1
+        before = now
+    assert moved > 0 and (run.frame[:, 0] == 0).all()
+
+
+@pytest.mark.e2e
+def test_a_turned_robot_on_the_heading_gait_walks_the_same_path_over_processes_and_in_process(tmp_path):
+    """`amorph run`'s default gait on L with its modules turned at random: the modules agree
+    on a frame from their faces, and module processes walk the in-process path (1e-6)."""
+    from orchestrator import api
+
+    rc = api.run_config(api.consensus_config("L+turns:5", light="6,4", seed=2, **MAIN_JOB), cycles=1, warmup=0)
+    mine = api.run(rc, tmp_path / "mine", engine="inprocess")
+    r = CliRunner().invoke(app, ["run", "--shape", "L+turns:5", "--light", "6,4", "--seed", "2", "--cycles", "1",
+                                 "--warmup", "0", "--no-pictures", "--out", str(tmp_path / "proc")])
+    assert r.exit_code == 0, r.output
+    track = [np.loadtxt(tmp_path / n / "trajectory.csv", delimiter=",", skiprows=1) for n in ("mine", "proc")]
+    np.testing.assert_allclose(track[0], track[1], atol=1e-6, rtol=0)
+    assert mine.crawl.fields["in_step_s"] is not None  # both fields came in step

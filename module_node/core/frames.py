@@ -126,5 +126,58 @@ def world_actuators(turns) -> np.ndarray:
     return table[np.atleast_1d(np.asarray(turns, np.int64)) % 4]
 
 
-__all__ = ["faces_told", "world_actuators", "own_rows", "TURNED", "TURNS", "turn_face", "relative_turn", "direction_from", "bearing_from", "turn_offers",
+# ---- a frame the robot agrees on (the heading gait's two phase fields) --------------------
+#: What a module's state message carries of its frame: the smallest module id it has heard
+#: of (the *lead*, whose own frame is the robot's) and its own turn from the lead's frame
+#: (quarter turns clockwise of its own north from the lead's).
+FRAME_FIELDS = ("frame_lead", "frame")
+_NO_LEAD = np.iinfo(np.int64).max
+
+
+def fresh_frame(ids) -> np.ndarray:
+    """(B, 2) the frame of modules ``ids`` before they hear anyone: each its own lead, at
+    turn 0 from itself."""
+    ids = np.atleast_1d(np.asarray(ids, np.int64))
+    return np.stack([ids, np.zeros_like(ids)], axis=1)
+
+
+def frame_update(frame, nb_lead, nb_turn, q, present) -> np.ndarray:
+    """One round of the frame flood: a module takes the smallest lead it hears of, if
+    smaller than its own, with that neighbour's turn carried across the face (its turn less
+    the relative turn ``q``). ``frame`` (B, 2); the others (B, 4). The lead is the smallest
+    id that ever reached the module, dead or alive: the frame is a labelling, which no
+    module's death makes wrong, so the robot's fields never change frame but when two
+    robots latch."""
+    frame = np.asarray(frame, np.int64)
+    q = np.maximum(np.asarray(q, np.int64), 0)
+    cand = np.where(np.asarray(present, bool) & (np.asarray(nb_lead) >= 0), nb_lead, _NO_LEAD).astype(np.int64)
+    j = np.argmin(cand, axis=1)
+    rows = np.arange(frame.shape[0])
+    best = cand[rows, j]
+    take = best < frame[:, 0]
+    out = frame.copy()
+    out[take, 0] = best[take]
+    out[take, 1] = (np.asarray(nb_turn, np.int64)[rows, j] - q[rows, j])[take] % 4
+    return out
+
+
+def frames_agree(frame, nb_turn, q, present) -> np.ndarray:
+    """(B, 4): the faces whose neighbour's fields are in this module's frame (its turn,
+    carried across, is this module's), so that a phase field's offsets hold across them.
+    Any lead: modules that are not turned against each other agree before they hear a
+    common lead, as an unturned robot's do from the start."""
+    q = np.maximum(np.asarray(q, np.int64), 0)
+    turn = np.asarray(frame, np.int64)[:, 1:2]
+    return np.asarray(present, bool) & ((np.asarray(nb_turn, np.int64) - q) % 4 == turn)
+
+
+def swapped(fields, swap) -> np.ndarray:
+    """(B, 2) fields with the two columns exchanged in the rows where ``swap`` (B,): the
+    robot's x and y seen from a frame an odd number of quarter turns round."""
+    fields = np.asarray(fields, float)
+    swap = np.asarray(swap, bool)[:, None]
+    return np.where(swap, fields[:, ::-1], fields)
+
+
+__all__ = ["FRAME_FIELDS", "fresh_frame", "frame_update", "frames_agree", "swapped", "faces_told", "world_actuators", "own_rows", "TURNED", "TURNS", "turn_face", "relative_turn", "direction_from", "bearing_from", "turn_offers",
            "world_faces", "own_slots"]

@@ -192,7 +192,10 @@ class StateMsg(Message):
     known; see :data:`module_node.protocol.ARRIVALS`). ``bearing`` goes with the value held:
     the light's bearing, radians from east, where the value was sensed (None: none told; see
     :func:`module_node.sensing.bearing`). Under the heading gait ``phase`` is φx and
-    ``phase_y`` φy, with ``step_y`` its last step (see :data:`module_node.rounds.GAITS`)."""
+    ``phase_y`` φy, with ``step_y`` its last step (see :data:`module_node.rounds.GAITS`), the
+    robot's x and y in the frame of module ``frame_lead``, from which the sender is turned
+    ``frame`` quarter turns (:mod:`module_node.core.frames`; None: left out, as the paper's
+    gait does)."""
 
     TYPE: ClassVar[str] = "state"
     module: int
@@ -219,6 +222,8 @@ class StateMsg(Message):
     bearing: float | None = None
     phase_y: float = 0.0
     step_y: float = 0.0
+    frame_lead: int | None = None
+    frame: int | None = None
 
     @classmethod
     def _fill(cls, d):
@@ -238,7 +243,9 @@ class StateMsg(Message):
         ("gone_stamp", dict(lo=-1, hi=_SEQ["hi"], integer=True)), ("step", _PHASE),
         ("lead", dict(lo=-1, hi=_ID["hi"], integer=True)), ("hop", _HOPS), ("beat", _SEQ),
         ("far", _HOPS), ("dhat", _HOPS), ("under", dict(lo=-1, hi=_HOPS["hi"], integer=True)),
-        ("bearing", dict(lo=-math.pi, hi=math.pi, optional=True)), ("phase_y", _PHASE), ("step_y", _PHASE))
+        ("bearing", dict(lo=-math.pi, hi=math.pi, optional=True)), ("phase_y", _PHASE), ("step_y", _PHASE),
+        ("frame_lead", dict(lo=0, hi=_ID["hi"], integer=True, optional=True)),
+        ("frame", dict(lo=0, hi=3, integer=True, optional=True)))
 
     @classmethod
     def _check(cls, d):
@@ -273,7 +280,7 @@ class SenseMsg(Message):
 
 #: Optional fields left off the wire when None (their default), so an unturned robot's
 #: messages are what they were before modules could be turned.
-_LEFT_OUT_WHEN_NONE = frozenset({"touching"})
+_LEFT_OUT_WHEN_NONE = frozenset({"touching", "frame_lead", "frame"})
 
 
 def _touching(value):
@@ -327,8 +334,9 @@ class ActMsg(Message):
     tick (order ``core.gait.ACTUATORS``), ticks one after the other (``ticks`` of them).
     ``direction`` is the one it walks (or would: ``resting`` says it has arrived at the
     light and holds its actuators retracted). Under the heading gait ``heading`` is the
-    bearing it walks toward (radians from east; None: none told, and it stands still) and
-    ``phase_y`` its second field, φy (``phase`` is φx)."""
+    bearing it walks toward (radians from east; None: none told, and it stands still),
+    ``phase_y`` its second field, φy (``phase`` is φx), and ``frame`` its turn from the
+    robot's frame, in which both fields are (None under the paper's gait, left out)."""
 
     TYPE: ClassVar[str] = "act"
     module: int
@@ -339,6 +347,7 @@ class ActMsg(Message):
     resting: bool = False
     heading: float | None = None
     phase_y: float | None = None
+    frame: int | None = None
 
     @property
     def ticks(self) -> int:
@@ -356,7 +365,8 @@ class ActMsg(Message):
                     direction=_num(d["direction"], "direction", lo=0, hi=4, integer=True),
                     phase=_num(d["phase"], "phase", **_PHASE), resting=_bool(d["resting"], "resting"),
                     heading=None if d.get("heading") is None else _num(d["heading"], "heading", lo=-math.pi, hi=math.pi),
-                    phase_y=None if d.get("phase_y") is None else _num(d["phase_y"], "phase_y", **_PHASE))
+                    phase_y=None if d.get("phase_y") is None else _num(d["phase_y"], "phase_y", **_PHASE),
+                    frame=None if d.get("frame") is None else _num(d["frame"], "frame", lo=0, hi=3, integer=True))
 
 
 @dataclass(frozen=True)

@@ -24,7 +24,7 @@ from module_node.core import (
     module_errors,
 )
 from module_node.core.draws import lost
-from module_node.core.frames import bearing_from, own_rows, relative_turn, turn_face
+from module_node.core.frames import FRAME_FIELDS, bearing_from, fresh_frame, own_rows, relative_turn, turn_face
 from module_node.protocol import MODES, STREAM_SCHEDULE
 from module_node.core.phase import TARGET_RATIO
 from module_node.core.rules import RULES, DirectionRule
@@ -35,7 +35,6 @@ from module_node.rounds import (
 )
 from module_node.sensing import bearing, face_readings, grid_faces, perceive
 from module_node.shapes import Shape
-from orchestrator.config import refuse_turned
 from orchestrator.summary import FaultRecord, Snapshot, Summary, finite_or_none, module_records
 
 PAPER = RULES["paper"]
@@ -245,6 +244,7 @@ class Rounds:
         self.phi, self.phi_y = (phi, np.zeros(m)) if phi.ndim == 1 else (phi[:, 0].copy(), phi[:, 1].copy())
         self.prev, self.prev_y = self.phi.copy(), self.phi_y.copy()  # no momentum at the start
         self.estimate = DiameterEstimate.fresh(self.ids) if phase_rule == "accelerated" else None
+        self.frame = fresh_frame(self.ids) if field_count(gait) > 1 else None  # the heading gait's robot frame
         self.seq = np.zeros(m, np.int64)
         self.updated_at = np.zeros(m)
         self.interval = np.full(m, np.nan)
@@ -255,7 +255,7 @@ class Rounds:
         empty = rule.offers.empty(1)
         self._empty = {f: getattr(empty, f)[0, 0] for f in rule.carried}
         self._empty.update({f: -1 if f == "lead" else 0 for f in ESTIMATE_FIELDS}, phase=0.0, step=0.0,
-                           phase_y=0.0, step_y=0.0)
+                           phase_y=0.0, step_y=0.0, frame_lead=-1, frame=0)
         # In a still field nobody reads the direction fields: only the phase travels.
         carried = ("seq",) if self.still else rule.carried
         fields = carried + (phase_fields(phase_rule, gait) if self.coordinated else ())
@@ -310,6 +310,8 @@ class Rounds:
             out = self.phi_y[rows] - self.prev_y[rows]
         elif f in ESTIMATE_FIELDS:
             out = getattr(self.estimate, f)[rows]
+        elif f in FRAME_FIELDS:
+            out = self.frame[rows, FRAME_FIELDS.index(f)]
         else:
             out = getattr(self.state, f)[rows]
         if self.lie is not None and f in (lies := self.lie(self)):
@@ -417,13 +419,16 @@ class Rounds:
         two = self.gait != "paper"
         phi = np.stack([self.phi[rows], self.phi_y[rows]], 1) if two else self.phi[rows]
         was = np.stack([self.prev[rows], self.prev_y[rows]], 1) if two else self.prev[rows]
-        state, phi, prev, est = round_update(
+        state, phi, prev, est, frame = round_update(
             self.rule, self.params, self.phase_rule, self.alpha[rows], self.coordinated,
             None if self.still else self.state.take(rows),
             None if self.still else self._perceive(rows, rounds), offers, held, phi, was,
             None if self.estimate is None else self.estimate.take(rows), self.ids[rows], rounds,
             self.seed[rows], lag, still=self.still, walking=self.walking[rows] if self.still else None,
-            settled=settled, turns=None if self.fleet.turns is None else self.fleet.turns[rows])
+            settled=settled, turns=None if self.fleet.turns is None else self.fleet.turns[rows],
+            frame=None if self.frame is None else self.frame[rows])
+        if frame is not None:
+            self.frame[rows] = frame
         if self.skip:
             self.fixed[rows], self.dirty[rows] = settled[0], False
         if self.still:
@@ -500,6 +505,8 @@ class Rounds:
         self.prev[g], self.prev_y[g] = self.phi[g], self.phi_y[g]
         if self.estimate is not None:
             self.estimate.put(g, DiameterEstimate.fresh(self.ids[g]))
+        if self.frame is not None:
+            self.frame[g] = fresh_frame(self.ids[g])
         live_nb = (self.nb[g] >= 0) & self.alive[self.j[g]]
         self.seq[g] = np.where(live_nb, self.seq[self.j[g]], 0).max(axis=1, initial=0)
         self.state.seq[g] = self.seq[g]  # a module that joins a running robot takes its round
@@ -533,7 +540,8 @@ class Rounds:
                 on &= ~without[:, None] & ~without[self.j]
             nb = np.where(on, nb, -1)
         phi = self.published(PHASE_KEYS[field]) if phi0 is None else phi0
-        return self.fleet.per_robot_sum(module_errors(phi, nb, field_offsets(self.gait, field, self.walking)))
+        frame = 0 if self.frame is None else self.frame[:, 1]
+        return self.fleet.per_robot_sum(module_errors(phi, nb, field_offsets(self.gait, field, self.walking, frame)))
 
 
 class _Present:
@@ -674,7 +682,6 @@ def run_batch(config) -> Summary:
     both with the offsets of the direction agreed), or the iteration caps run out. The
     iterations are counted as the processes' judge counts rounds."""
     shape = config.shape
-    refuse_turned(shape, config.gait)
     fleet = Fleet.of([shape])
     rule = RULES[config.direction]
     faults = {f.module: f for f in config.sensor_faults}  # the last fault given for a module wins

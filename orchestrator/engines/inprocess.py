@@ -15,7 +15,7 @@ from pathlib import Path
 
 from module_node.protocol import ModuleProtocol
 from module_node.wire.messages import StateMsg
-from orchestrator.config import RunConfig, refuse_turned
+from orchestrator.config import RunConfig
 from orchestrator.engines.bus import Bus
 from orchestrator.measure import measured
 from orchestrator.summary import Summary, observed_summary, with_crawl
@@ -55,7 +55,6 @@ def run_in_process(cfg: RunConfig, out: Path | None = None, on_progress=None) ->
     ``on_progress(status, observation, judge)`` after every control step, as for
     :func:`~orchestrator.engines.physics.run_robot`."""
     cc, P = cfg.consensus, cfg.body
-    refuse_turned(cc.shape, cc.gait)
     if cc.mode != "sync":
         raise ValueError("the in-process engine runs synchronous updates only")
     if cc.process_faults:

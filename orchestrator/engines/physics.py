@@ -18,7 +18,7 @@ from pathlib import Path
 from module_node.transport import put_reliably
 from module_node.wire.keys import BRIDGE
 from module_node.wire.messages import SimControlMsg, SimStatusMsg, WireError
-from orchestrator.config import ProcessOptions, RunConfig, refuse_turned
+from orchestrator.config import ProcessOptions, RunConfig
 from orchestrator.measure import measured
 from orchestrator.summary import ProcessReport, Summary, observed_summary, with_crawl
 from orchestrator.supervision.faults import Carried, carry_out, fault_report, restarter
@@ -38,7 +38,6 @@ def run_robot(cfg: RunConfig, opts: ProcessOptions, out: Path, on_progress=None)
     passive weight, and a restarted one is told its faces again."""
     cc = cfg.consensus
     shape = cc.shape
-    refuse_turned(shape, cc.gait)
     out.mkdir(parents=True, exist_ok=True)
     (out / "shape.txt").write_text(shape.to_text() + "\n")
     judge = Judge(cc)

@@ -15,7 +15,7 @@ from module_node.core.phase import TARGET_RATIO
 from module_node.sensing import face_readings, grid_faces
 from module_node.wire.config import run_settings
 from module_node.wire.messages import RunMsg
-from orchestrator.config import ConsensusConfig, ProcessOptions, refuse_turned
+from orchestrator.config import ConsensusConfig, ProcessOptions
 from orchestrator.summary import ProcessReport, Summary, observed_summary
 from orchestrator.supervision.faults import SETTLE_AFTER, Carried, carry_out, fault_report, restarter
 from orchestrator.supervision.host import Host
@@ -32,7 +32,6 @@ def run_processes(config: ConsensusConfig, opts: ProcessOptions, out: Path,
     child is stopped before this returns or raises.
     """
     shape = config.shape
-    refuse_turned(shape, config.gait)
     judge = Judge(config, opts.until)
     log: list[Carried] = []
     with Host(opts.robot, opts.listen, opts.connect, opts.zenoh_config, out, shape,
