@@ -61,6 +61,33 @@ def test_the_ring_reaches_the_light_past_a_stuck_sensor_and_never_walks_west(tmp
     assert {h["direction"] for h in s.crawl.direction_history} <= {1, 3, 4}  # never west
 
 
+@pytest.mark.e2e
+def test_a_stuck_sensor_on_a_turned_module_is_never_followed(tmp_path):
+    """L with every module turned at random, on `amorph run`'s defaults (the heading gait):
+    the front module's sensor stuck at 1.0 on its own face that looks west in the world (the
+    quick experiment's stuck-front). The robot agrees on a frame from its faces, reaches
+    the light and rests there, and never walks west."""
+    from module_node.core.compass import WEST, direction_name
+    from module_node.core.frames import turn_face
+    from module_node.shapes import resolve_shape
+    from orchestrator.config import MAIN_JOB
+
+    spec = "L+turns:5"
+    sh = resolve_shape(spec)
+    light = ph.light_at(sh, "near")
+    module = int(ph.fault_spec(sh, light, "stuck-front").split(":")[1])
+    assert sh.turn[module] % 2 == 1  # its own west is the world's north or south
+    own = direction_name(turn_face(WEST, -int(sh.turn[module])))
+    cc = api.consensus_config(spec, light=f"{light[0]:g},{light[1]:g}", faults=[f"sensor:{module}:stuck:1.0:{own}"],
+                              seed=0, **MAIN_JOB)
+    s = api.run(api.run_config(cc, cycles=10, warmup=0), tmp_path / "run", engine="inprocess")
+    reached_and_rested(s)
+    track = centroid_track(tmp_path / "run")
+    assert track[:, 1].min() - track[0, 1] > -0.5, "it walked west"
+    walked = [h["heading_deg"] for h in s.crawl.direction_history if h["resting"] < 1 and h.get("heading_deg") is not None]
+    assert walked and all(abs(abs(h) - 180) > 45 for h in walked)  # never toward the west
+
+
 CASES = [(shape, where) for shape in ("fig4", "comb") for where in ("front", "middle", "back")]
 
 
