@@ -10,7 +10,10 @@ phase rule (§7.3, docs/phase_accelerated.md), in sync (§6.1) or async (§6.2) 
 clocked, it sends setpoints (§8) and rests by the arrival rule (§8.1, `near`). It walks
 the paper's gait (one phase field) or the heading gait (`--gait heading`: two phase
 fields with fixed offsets and a quarter lock, §7.3, toward the bearing held, §7.1 step 5
-and §8).
+and §8). It may be turned, and its neighbours too (§1, "Turned modules"): it reads which
+of a neighbour's faces touches each of its own (`touching`), turns what a neighbour sends
+into its own frame, and under the heading gait agrees with the robot on its frame (§7.3,
+"The robot's frame").
 
     python tests/foreign_module.py --robot R --id I --connect tcp/127.0.0.1:PORT \
         [--mode sync|async] [--period S] [--seed N] [--alpha A] [--outlier-margin M]
@@ -102,15 +105,18 @@ def state_bytes(module, seq, direction, confidence, tie, sensed, phase, extra=()
     )
 
 
-def act_bytes(module, tick, setpoints, direction, phase, resting, heading=(), phase_y=()) -> bytes:
+def act_bytes(module, tick, setpoints, direction, phase, resting, heading=(), phase_y=(), frame=None) -> bytes:
     """An ActMsg (§4.3); ``heading`` and ``phase_y`` (the heading gait's, a float or None)
-    are left out when not given (the paper's gait)."""
+    are left out when not given (the paper's gait), and so is ``frame`` (the heading gait's
+    turn from the robot's frame, §7.3) when None."""
     fields = [("module", int(module)), ("tick", int(tick)), ("setpoints", [float(x) for x in setpoints]),
               ("direction", int(direction)), ("phase", float(phase)), ("resting", bool(resting))]
     if heading != ():
         fields.append(("heading", None if heading is None else float(heading)))
     if phase_y != ():
         fields.append(("phase_y", None if phase_y is None else float(phase_y)))
+    if frame is not None:
+        fields.append(("frame", int(frame)))
     return encode("act", fields)
 
 
@@ -245,6 +251,9 @@ def parse_state(payload):
     out["bearing"] = opt_float(m, "bearing", -math.pi, math.pi, None, nil=True)
     out["phase_y"] = opt_float(m, "phase_y", -PHASE_LIMIT, PHASE_LIMIT, 0.0)
     out["step_y"] = opt_float(m, "step_y", -PHASE_LIMIT, PHASE_LIMIT, 0.0)
+    # the robot's frame (§7.3); left out (the paper's gait): lead −1, turn 0
+    out["frame_lead"] = opt_int(m, "frame_lead", 0, MAX_ID, -1)
+    out["frame"] = opt_int(m, "frame", 0, 3, 0)
     return out
 
 
@@ -259,8 +268,22 @@ def _faces_list(f):
     return out
 
 
+def _touching_list(t):
+    """``touching`` (§4.3 faces): per face the neighbour's own face 1–4, −1 free; None when
+    absent (every neighbour by the opposite face)."""
+    if t is None:
+        return None
+    if not isinstance(t, list) or len(t) != 4:
+        raise Invalid("touching")
+    for x in t:
+        if type(x) is not int or x not in (-1, 1, 2, 3, 4):
+            raise Invalid("touching face")
+    return list(t)
+
+
 def parse_sense(payload, full=False):
-    """(module, readings), or with ``full`` (module, readings, tick, faces or None)."""
+    """(module, readings), or with ``full`` (module, readings, tick, faces or None,
+    touching or None)."""
     m = decode(payload, "sense")
     mod = f_int(m, "module", 0, MAX_ID)
     r = m.get("readings")
@@ -275,7 +298,8 @@ def parse_sense(payload, full=False):
     tick = opt_int(m, "tick", -1, MAX_SEQ, -1)
     faces = m.get("faces")
     faces = None if faces is None else _faces_list(faces)
-    return (mod, vals, tick, faces) if full else (mod, vals)
+    touching = _touching_list(m.get("touching"))
+    return (mod, vals, tick, faces, touching) if full else (mod, vals)
 
 
 def parse_clock(payload):
@@ -285,8 +309,9 @@ def parse_clock(payload):
 
 
 def parse_faces(payload):
+    """(module, faces, touching or None)."""
     m = decode(payload, "faces")
-    return f_int(m, "module", 0, MAX_ID), _faces_list(m.get("faces"))
+    return f_int(m, "module", 0, MAX_ID), _faces_list(m.get("faces")), _touching_list(m.get("touching"))
 
 
 def parse_fault_msg(payload):
@@ -414,6 +439,55 @@ def parse_fault_spec(spec: str):
     if kind == "clear" and len(parts) == 3:
         return mid, None
     raise ValueError(f"bad sensor fault: {spec!r}")
+
+
+# --------------------------------------------------------------------------- turned modules (§1)
+
+#: A quarter turn clockwise takes north → east → south → west → north; 0 (no direction)
+#: stays 0.
+CLOCKWISE = {0: 0, 3: 1, 1: 4, 4: 2, 2: 3}
+
+
+def turned(d: int, q: int) -> int:
+    """Direction (or face) ``d`` turned ``q`` quarter turns clockwise (q taken mod 4, so −1
+    is a quarter turn counter-clockwise)."""
+    for _ in range(q % 4):
+        d = CLOCKWISE[d]
+    return d
+
+
+def relative_turn(a: int, b: int) -> int:
+    """§1: the relative turn q = r_neighbour − r_own (mod 4) of a neighbour whose own face
+    ``b`` touches my face ``a``: the q for which b turned q quarter turns clockwise is the
+    face opposite a (east to west 0, east to south 1, east to east 2, east to north 3).
+    0 where either is no face (a free face, or nothing told)."""
+    if a not in (1, 2, 3, 4) or b not in (1, 2, 3, 4):
+        return 0
+    return next(q for q in range(4) if turned(b, q) == OPPOSITE[a])
+
+
+def face_turns(faces, touching):
+    """Each face slot's relative turn q (0 where free, and everywhere when ``touching`` is
+    None: every neighbour then touches by the opposite face)."""
+    if touching is None:
+        return [0, 0, 0, 0]
+    return [relative_turn(k + 1, touching[k]) if faces[k] >= 0 else 0 for k in range(4)]
+
+
+def bearing_from(b, q: int):
+    """§1: a bearing a neighbour of relative turn q sends, in my own frame: β − q·π/2
+    wrapped to [−π, π); with q = 0 (and for no bearing, None) exactly as sent."""
+    if b is None or q % 4 == 0:
+        return b
+    return (b - (q % 4) * (math.pi / 2) + math.pi) % (2 * math.pi) - math.pi
+
+
+def message_in_my_frame(m: dict, q: int) -> dict:
+    """A neighbour's message with its direction and bearing turned into my own frame (§1;
+    nothing else it holds has a face). The message itself is not changed."""
+    if q % 4 == 0:
+        return m
+    return {**m, "direction": turned(m["direction"], q), "bearing": bearing_from(m["bearing"], q)}
 
 
 # --------------------------------------------------------------------------- pure maths (§7)
@@ -579,8 +653,14 @@ def direction_round(held, pending, reading, slots, margin, rng):
         if mine:
             cand[mine[0]][2] = cand[mine[0]][2] + nu
             T = best_set()
-    # 6. pick
-    pick = max(T, key=lambda i: u[i])
+    # 6. pick: the neighbours' candidates take the keys in the order of their ids, not of
+    # their faces (§1, "Turned modules"), so that a pick does not depend on how a module is
+    # turned; absent faces last, by face
+    order = sorted(range(4), key=lambda k: math.inf if slots[k] is None else slots[k]["id"])
+    key = u[:2] + [0.0] * 4
+    for rank, k in enumerate(order):
+        key[2 + k] = u[2 + rank]
+    pick = max(T, key=lambda i: key[i])
     d, c, t = cand[pick]
     fs = pick == 1 or (pick == 0 and fsH)
     return (d, c, t, fs), new_pending, pick
@@ -761,13 +841,54 @@ def field_update(rule, phi, phi_prev, d, slots, alpha, dhat, field="phase", step
     return phase_update(phi, d, [None if m is None else m[field] for m in slots], alpha)
 
 
-def heading_fields_update(rule, phis, prevs, slots, alpha, dhat):
-    """§7.3, the heading gait: φx (`phase`, offsets of east) and φy (`phase_y`, offsets of
-    north) each updated, then the quarter lock on the new values. ``phis``, ``prevs``:
-    (φx, φy) now and before the last update -> the new (φx, φy)."""
-    x = field_update(rule, phis[0], prevs[0], FIELD_DIRECTIONS[0], slots, alpha, dhat, "phase", "step")
-    y = field_update(rule, phis[1], prevs[1], FIELD_DIRECTIONS[1], slots, alpha, dhat, "phase_y", "step_y")
+def field_travels(k: int = 0) -> tuple[int, int]:
+    """§7.3 "The robot's frame" step 4: the robot's east and north as my own faces, for a
+    module turned k quarter turns from the robot's frame (each turned k counter-clockwise)."""
+    return turned(FIELD_DIRECTIONS[0], -k), turned(FIELD_DIRECTIONS[1], -k)
+
+
+def heading_fields_update(rule, phis, prevs, slots, alpha, dhat, k=0):
+    """§7.3, the heading gait: φx (`phase`, offsets of the robot's east) and φy (`phase_y`,
+    offsets of its north) each updated, then the quarter lock on the new values. ``phis``,
+    ``prevs``: (φx, φy) now and before the last update -> the new (φx, φy); ``k``: my turn
+    from the robot's frame (0 on an unturned robot: east and north)."""
+    east, north = field_travels(k)
+    x = field_update(rule, phis[0], prevs[0], east, slots, alpha, dhat, "phase", "step")
+    y = field_update(rule, phis[1], prevs[1], north, slots, alpha, dhat, "phase_y", "step_y")
     return quarter_lock(x, y)
+
+
+def frame_round(frame, slots, q):
+    """§7.3 "The robot's frame", steps 1 and 3. ``frame`` (lead, k); ``slots`` 4 × None
+    (not used this round) or a parsed StateMsg; ``q`` each face's relative turn -> (the new
+    frame, and for each face whether its neighbour holds my frame: whether it counts in the
+    phase update)."""
+    lead, k = frame
+    best = None
+    for j in range(4):  # the smallest lead heard, the first such face on a tie
+        m = slots[j]
+        if m is not None and m["frame_lead"] >= 0 and (best is None or m["frame_lead"] < slots[best]["frame_lead"]):
+            best = j
+    if best is not None and slots[best]["frame_lead"] < lead:
+        lead, k = slots[best]["frame_lead"], (slots[best]["frame"] - q[best]) % 4
+    agree = [m is not None and (m["frame"] - q[j]) % 4 == k for j, m in enumerate(slots)]
+    return (lead, k), agree
+
+
+def heading_round(rule, frame, phis, prevs, slots, q, alpha, dhat):
+    """§7.3, the heading gait's phase update on modules that may be turned ("The robot's
+    frame"): the frame flood, the relabel (φx and φy, and their φ_prev, exchanged when my
+    turn from the robot's frame changed by an odd number of quarter turns), both fields
+    over the faces whose neighbour holds my frame with the offsets of the robot's east and
+    north as my own faces, then the quarter lock. ``phis``, ``prevs``: (φx, φy) now and
+    before the last update; ``q``: each face's relative turn -> (the new frame, the new
+    (φx, φy), the new φ_prev: (φx, φy) before this update, after the relabel)."""
+    k_before = frame[1]
+    frame, agree = frame_round(frame, slots, q)
+    if (frame[1] - k_before) % 2:  # the robot's x is now my other axis
+        phis, prevs = (phis[1], phis[0]), (prevs[1], prevs[0])
+    counted = [m if ok else None for m, ok in zip(slots, agree)]
+    return frame, heading_fields_update(rule, phis, prevs, counted, alpha, dhat, frame[1]), tuple(phis)
 
 
 # --------------------------------------------------------------------------- the adaptive rule (§7.5)
@@ -1036,22 +1157,37 @@ def rests(was_resting, held, arrive_at, band):
     return held >= arrive_at or (was_resting and held > arrive_at - band + 1e-9)
 
 
+#: A module's character in a shape text and its turn (§1, "Turned modules"; §4.3 run).
+SHAPE_TURNS = {"#": 0, "^": 0, ">": 1, "v": 2, "<": 3}
+#: (d_row, d_col) of the world's face 1–4 (east, west, north, south; north at the top).
+WORLD_STEPS = {1: (0, 1), 2: (0, -1), 3: (-1, 0), 4: (1, 0)}
+
+
 def faces_from_shape(shape: str, my_id: int):
-    """Faces [E, W, N, S] of module my_id in a text-grid shape (ids in reading order)."""
+    """What module my_id of a text-grid shape (ids in reading order) is told of its faces:
+    (faces, touching). Both in its own frame (§1): its own face f is the world's face f
+    turned r quarter turns clockwise, r its turn; ``touching`` holds, per own face, the
+    neighbour's own face that touches it (the world's opposite face turned back by the
+    neighbour's turn), and is None when no module of the shape is turned (every neighbour
+    by the opposite face). None when my_id is not in the shape."""
     rows = [ln for ln in shape.splitlines() if ln.strip() != ""]
     pos = {}
-    nid = 0
     for r, line in enumerate(rows):
         for c, ch in enumerate(line):
-            if ch == "#":
-                pos[(r, c)] = nid
-                nid += 1
-    where = {v: k for k, v in pos.items()}
+            if ch in SHAPE_TURNS:
+                pos[(r, c)] = (len(pos), SHAPE_TURNS[ch])
+    where = {v[0]: k for k, v in pos.items()}
     if my_id not in where:
         return None
-    r, c = where[my_id]
-    return [pos.get((r, c + 1), -1), pos.get((r, c - 1), -1),
-            pos.get((r - 1, c), -1), pos.get((r + 1, c), -1)]
+    (r, c), mine = where[my_id], pos[where[my_id]][1]
+    faces, touching = [], []
+    for f in (1, 2, 3, 4):
+        w = turned(f, mine)  # my own face f lies on the world's face w
+        dr, dc = WORLD_STEPS[w]
+        there = pos.get((r + dr, c + dc))
+        faces.append(-1 if there is None else there[0])
+        touching.append(-1 if there is None else turned(OPPOSITE[w], -there[1]))
+    return faces, (touching if any(t for _, t in pos.values()) else None)
 
 
 # --------------------------------------------------------------------------- the module
@@ -1104,6 +1240,9 @@ class Module:
         self.pfx = f"amorph/{self.robot}"
         # state
         self.faces = None  # list of 4 ints
+        self.touching = None  # per face the neighbour's own face that touches it; None: the opposite one
+        self.turns = [0, 0, 0, 0]  # each face's neighbour's relative turn q (§1)
+        self.frame = (self.id, 0)  # the heading gait's robot frame (lead, my turn from it), §7.3
         self.neigh: dict[int, Neighbour] = {}
         self.readings = None
         self.fault = None
@@ -1192,7 +1331,7 @@ class Module:
         self.decls.append(session.declare_queryable(self.key_info, self._on_info_query))
         # 4. neighbours, if the faces are known already
         if self.faces is not None:
-            self._set_faces(self.faces, self.t_open, force=True)
+            self._set_faces(self.faces, self.t_open, self.touching, force=True)
         # (not in §2's table, but §9/§13 say a foreign module may stop with it)
         self.orch_sub = session.liveliness().declare_subscriber(
             self.k("alive", "orchestrator"), self._on_orch_alive, history=True)
@@ -1291,7 +1430,12 @@ class Module:
                     pass
         n.state_sub = n.alive_sub = None
 
-    def _set_faces(self, faces, since, force=False):
+    def _set_faces(self, faces, since, touching=None, force=False):
+        """The faces (§5.4) and by which of its own faces each neighbour touches them
+        (``touching``; None: each by the opposite face), from which each face's relative
+        turn (§1). A message that leaves ``touching`` out says that nothing is turned."""
+        self.touching = None if touching is None else list(touching)
+        self.turns = face_turns(faces, self.touching)
         if not force and faces == self.faces:
             return
         self.faces = list(faces)
@@ -1363,19 +1507,19 @@ class Module:
 
     def _handle_payload(self, key, payload, now):
         if key == self.key_sense:
-            mod, readings, tick, faces = parse_sense(payload, full=True)
+            mod, readings, tick, faces, touching = parse_sense(payload, full=True)
             if mod != self.id:
                 raise Invalid("sense for another module")
             if faces is not None:  # a connector opened: the faces first (§4.3 sense)
-                self._set_faces(faces, now)
+                self._set_faces(faces, now, touching)
             self.readings, self.raw_tick = readings, tick
         elif self.clocked and key == self.key_clock:
             self.clock = parse_clock(payload)  # a newer one replaces an unanswered older one (§5.3)
         elif key == self.key_faces:
-            mod, faces = parse_faces(payload)
+            mod, faces, touching = parse_faces(payload)
             if mod != self.id:
                 raise Invalid("faces for another module")
-            self._set_faces(faces, now)
+            self._set_faces(faces, now, touching)
         elif key == self.key_fault:
             mod, spec = parse_fault_msg(payload)
             if mod != self.id:
@@ -1481,10 +1625,11 @@ class Module:
             (d, c, t, _), extra = self.held, []
         if self.est is not None:  # the accelerated rule's step and estimate (§4.3, §7.3)
             extra = [*extra, ("step", self.phi - self.phi_prev), *estimate_fields(self.est)]
-        if self.gait == "heading":  # the bearing held, φy and its step (§4.3)
+        if self.gait == "heading":  # the bearing held, φy and its step, the robot's frame (§4.3)
             extra = [*extra, ("bearing", self.held_bearing), ("phase_y", self.phi_y)]
             if self.est is not None:
                 extra.append(("step_y", self.phi_y - self.phi_y_prev))
+            extra += [("frame_lead", self.frame[0]), ("frame", self.frame[1])]
         data = state_bytes(self.id, self.seq, d, c, t, cR if valid else None, self.phi, extra)
         self.state_pub.put(data)
         with self.lock:
@@ -1495,11 +1640,12 @@ class Module:
         self.last_put = now
 
     def _slots(self, chosen: dict[int, dict]):
+        """The messages a round uses, by face slot, each turned into my own frame (§1)."""
         slots = [None] * 4
         for k in range(4):
             nid = self.faces[k]
             if nid in chosen:
-                slots[k] = chosen[nid]
+                slots[k] = message_in_my_frame(chosen[nid], self.turns[k])
         return slots
 
     def do_round(self, chosen: dict[int, dict], now, lags: dict[int, float]):
@@ -1531,13 +1677,14 @@ class Module:
             self.est = estimate_update(self.est, self.id, offers)
             dhat = estimate_dhat(self.est)
         slots = [None if m is None else {**m, "lag": lags.get(m["id"], 0.0)} for m in slots]
-        before = (self.phi, self.phi_y)
-        if self.gait == "heading":
-            self.phi, self.phi_y = heading_fields_update(
-                self.phase_rule, before, (self.phi_prev, self.phi_y_prev), slots, self.alpha, dhat)
+        if self.gait == "heading":  # in the robot's frame (§7.3), which it first agrees on
+            self.frame, (self.phi, self.phi_y), (self.phi_prev, self.phi_y_prev) = heading_round(
+                self.phase_rule, self.frame, (self.phi, self.phi_y), (self.phi_prev, self.phi_y_prev), slots,
+                self.turns, self.alpha, dhat)
         else:
+            before = self.phi
             self.phi = field_update(self.phase_rule, self.phi, self.phi_prev, self.walking, slots, self.alpha, dhat)
-        self.phi_prev, self.phi_y_prev = before
+            self.phi_prev = before
 
     def try_sync_round(self, now) -> bool:
         P = [n for n in self.neigh.values() if self.present(n, now)]
@@ -1605,9 +1752,12 @@ class Module:
         self.resting = rests(self.resting, self.confidence, self.arrive_at, 2 * self.step)  # §8.1
         if self.gait == "heading":  # toward the bearing held; none: stand still (§8)
             h = self.held_bearing
+            # my own x field is the robot's x if my turn from its frame is even, else its y (§7.3)
+            own_x, own_y = (self.phi_y, self.phi) if self.frame[1] % 2 else (self.phi, self.phi_y)
             sp = [0.0] * (8 * c["ticks"]) if self.resting else heading_setpoints(
-                c["time"], c["dt"], c["ticks"], self.phi, self.phi_y, h, self.cycle_seconds, self.gait_l)
-            act = act_bytes(self.id, c["tick"], sp, d, self.phi, self.resting, heading=h, phase_y=self.phi_y)
+                c["time"], c["dt"], c["ticks"], own_x, own_y, h, self.cycle_seconds, self.gait_l)
+            act = act_bytes(self.id, c["tick"], sp, d, self.phi, self.resting, heading=h, phase_y=self.phi_y,
+                            frame=self.frame[1])
         else:
             sp = [0.0] * (8 * c["ticks"]) if self.resting else setpoints(
                 c["time"], c["dt"], c["ticks"], self.phi, d, self.cycle_seconds, self.gait_l)
@@ -1712,11 +1862,23 @@ def faces_arg(s: str):
     return f
 
 
+def touching_arg(s: str):
+    try:
+        t = [int(x) for x in s.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"bad touching {s!r}") from None
+    if len(t) != 4 or any(x not in (-1, 1, 2, 3, 4) for x in t):
+        raise argparse.ArgumentTypeError(f"bad touching {s!r}: four faces, each 1-4 or -1")
+    return t
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--robot", required=True)
     ap.add_argument("--connect", action="append", required=True)
     ap.add_argument("--faces", type=faces_arg, default=None, help="E,W,N,S (-1 = free)")
+    ap.add_argument("--touching", type=touching_arg, default=None,
+                    help="with --faces: the neighbour's own face (1-4) on each face E,W,N,S, -1 free")
     ap.add_argument("--lease-ms", type=int, default=1000)
     ap.add_argument("--no-run-query", action="store_true",
                     help="do not ask amorph/<robot>/run for the run's parameters (clocked: never asked)")
@@ -1749,6 +1911,10 @@ def main(argv=None) -> int:
         (args.user is not None or args.password_file is not None, "--secure runs are not supported (§12)"),
         (args.loss or args.delay_ms or args.reorder, "--loss/--delay-ms/--reorder are not implemented"),
         (not ROBOT_RE.match(args.robot), f"bad --robot {args.robot!r}"),
+        (args.touching is not None and args.faces is None, "--touching needs --faces (§5.1)"),
+        (args.touching is not None and args.faces is not None
+         and [t < 0 for t in args.touching] != [f < 0 for f in args.faces],
+         "--touching: -1 exactly where --faces has -1 (§5.1)"),
     ]
     for bad, why in refused:
         if bad:
@@ -1841,10 +2007,10 @@ def main(argv=None) -> int:
           f"clocked {params['clocked']}, arrive at {params['arrive_at']}, phase rule {params['phase_rule']}, "
           f"gait {params['gait']}, prompt {params['adaptive']['prompt']}", file=sys.stderr, flush=True)
     mod = Module(args, params)
-    faces = args.faces
-    if faces is None and run is not None:
-        faces = faces_from_shape(run["shape"], args.id)
-    mod.faces = faces
+    faces, touching = args.faces, args.touching
+    if faces is None and run is not None:  # the shape in the RunMsg: faces and touching (§1)
+        faces, touching = faces_from_shape(run["shape"], args.id) or (None, None)
+    mod.faces, mod.touching = faces, touching
     try:
         mod.open(session)
     except Exception as e:

@@ -165,10 +165,14 @@ def gathering(ctx: typer.Context, out: OutOpt,
               layouts: Annotated[str, typer.Option(help=f"Comma-separated, of: {', '.join(Gathering.layouts)}.")] = ",".join(Gathering.layouts),
               seeds: SeedsOpt = Gathering.seeds,
               split: Annotated[bool, typer.Option("--split/--no-split", help="Also cut a 2×4 robot in two under a far light.")] = Gathering.split,
+              gait: Annotated[Gait, typer.Option(help=GAIT_HELP)] = Gait(Gathering.gait),
+              phase_rule: Annotated[PhaseRule, typer.Option(help=PHASE_RULE_HELP)] = PhaseRule(Gathering.phase_rule),
               quick: QuickOpt = False, cluster: ClusterOpt = None):
-    """Robots walk to a light, latch where they meet and walk on as one when it moves; a robot cut in two walks on as two."""
+    """Robots walk to a light, latch where they meet and walk on as one when it moves; a robot cut in two walks on as two.
+
+    By default on amorph run's rules (the heading gait, the accelerated phase rule)."""
     if quick:
-        refuse_given(on_command_line(ctx, "layouts", "seeds", "split"),
+        refuse_given(on_command_line(ctx, "layouts", "seeds", "split", "gait", "phase_rule"),
                      "cannot be given with --quick (it runs its own small preset)")
         _run(PRESETS["gathering"].quick, out, cluster)
         return
@@ -178,7 +182,7 @@ def gathering(ctx: typer.Context, out: OutOpt,
     unknown = [x for x in names if x not in LAYOUTS]
     if not names or unknown:
         raise bad_input(f"--layouts {layouts!r}: expected some of {', '.join(LAYOUTS)}")
-    _run(Gathering(names, seeds, split), out, cluster)
+    _run(Gathering(names, seeds, split, gait.value, phase_rule.value), out, cluster)
 
 
 @command("reliability")

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from orchestrator.config import MAIN_JOB
 from orchestrator.experiments import trials as trials_common
 from orchestrator.experiments.phototaxis import cycle_seconds, single_module_speed
 
@@ -52,10 +53,12 @@ FOLLOWS = 0.5  # of one module's speed: the merged robot follows the moved light
 class Trial:
     layout: str  # a LAYOUTS name, or "split"
     seed: int
+    gait: str = MAIN_JOB["gait"]
+    phase_rule: str = MAIN_JOB["phase_rule"]
 
     @property
     def key(self) -> str:
-        return f"{self.layout}-s{self.seed}-{trials_common.body_fingerprint()}"
+        return f"{self.layout}-s{self.seed}-{self.gait}-{self.phase_rule}-{trials_common.body_fingerprint()}"
 
 
 def _run_trial(trial: Trial) -> dict:
@@ -70,7 +73,8 @@ def _run_trial(trial: Trial) -> dict:
 
     if trial.layout == "split":
         text, events, cycles = SPLIT
-        cc = consensus_config(parse_shape(text, "split"), light="east", seed=trial.seed, direction="adaptive")
+        cc = consensus_config(parse_shape(text, "split"), light="east", seed=trial.seed, direction="adaptive",
+                              gait=trial.gait, phase_rule=trial.phase_rule)
         rc = run_config(cc, cycles=cycles, warmup=0, events=events)
         move_s, away = None, None
     else:
@@ -78,7 +82,7 @@ def _run_trial(trial: Trial) -> dict:
         move_s = before * cycle_seconds()
         path = f"{x0!r},{y0!r}@0;{x0!r},{y0!r}@{move_s!r};{away[0]!r},{away[1]!r}@{move_s + 0.2!r}"
         cc = consensus_config(parse_shape(text, trial.layout, parts=True), light="east", seed=trial.seed,
-                              direction="adaptive")
+                              direction="adaptive", gait=trial.gait, phase_rule=trial.phase_rule)
         rc = run_config(cc, cycles=before + after, warmup=0, light_path=path, arrival="under")
     with tempfile.TemporaryDirectory() as tmp:
         s = run_in_process(rc, Path(tmp))
@@ -140,17 +144,19 @@ def judge(r: dict, v_cycle: float) -> dict:
     return out
 
 
-def run(layouts, seeds: int, split: bool, out, progress=None) -> dict:
+def run(layouts, seeds: int, split: bool, out, progress=None, gait: str = MAIN_JOB["gait"],
+        phase_rule: str = MAIN_JOB["phase_rule"]) -> dict:
     v = single_module_speed() * cycle_seconds()  # one module's modules per cycle
-    todo = [Trial(name, s) for name in layouts for s in range(seeds)]
+    todo = [Trial(name, s, gait, phase_rule) for name in layouts for s in range(seeds)]
     if split:
-        todo += [Trial("split", s) for s in range(seeds)]
+        todo += [Trial("split", s, gait, phase_rule) for s in range(seeds)]
     res = trials_common.run_trials(todo, out, _run_trial, progress, "gathering")
     rows = [judge(res[t.key], v) for t in todo]
     merging = [r for r in rows if r["layout"] != "split"]
     rounds = [k for r in merging for k in r["rounds_to_coordinate"] if k is not None]
     ratios = [r["speed_vs_one_module"] for r in merging if r.get("speed_vs_one_module") is not None]
-    return {"experiment": "gathering", "arrival": "under", "direction_rule": "adaptive",
+    return {"experiment": "gathering", "arrival": "under", "direction_rule": "adaptive", "gait": gait,
+            "phase_rule": phase_rule,
             "single_module_modules_per_cycle": v, "seeds": seeds, "offset_bound_rad": OFFSET_BOUND,
             "layouts": {name: {"shape": LAYOUTS[name][0], "light": LAYOUTS[name][1], "away": LAYOUTS[name][2]}
                         for name in layouts},

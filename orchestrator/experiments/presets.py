@@ -19,7 +19,7 @@ from module_node.core.direction import DEFAULT_OUTLIER_MARGIN
 from module_node.core.rules import DIRECTION_RULES
 from module_node.protocol import MODES, ProtocolConfig
 from module_node.rounds import GAITS
-from orchestrator.config import ConfigError
+from orchestrator.config import MAIN_JOB, ConfigError
 from orchestrator.experiments.common import line_label, r2_text
 from orchestrator.experiments.direction_scaling import OUTLIER_SHARE
 from orchestrator.experiments.trials import sent_to
@@ -274,9 +274,12 @@ class Gathering(Experiment):
                                 "behind-turned3", "head-on", "side-by-side", "side-offset")
     seeds: int = 2
     split: bool = True
+    gait: str = MAIN_JOB["gait"]  # amorph run's rules, as amorph run --parts walks
+    phase_rule: str = MAIN_JOB["phase_rule"]
 
     def run(self, out: Path, progress: Progress | None = None) -> dict:
-        return self.impl().run(list(self.layouts), self.seeds, self.split, out, progress=progress)
+        return self.impl().run(list(self.layouts), self.seeds, self.split, out, progress=progress,
+                               gait=self.gait, phase_rule=self.phase_rule)
 
     def report(self, results: dict) -> list[str]:
         lines = []
