@@ -8,14 +8,16 @@ run's endpoint, and judge OUT/summary.json.  The batch engine, run with the same
 light and seed, gives the expected direction.  The `--external` tests start `amorph run`
 (or `amorph consensus`) with `--external ID` and the foreign module with the arguments
 OUT/run.json gives it; in physics it runs clocked, on the adaptive rule, with the paper's
-gait or the heading gait (and the accelerated phase rule).
+gait or the heading gait (and the accelerated phase rule), also in the place of a turned
+module of a robot whose modules are turned (§1, "Turned modules").
 
 The unit tests at the top hold the foreign module's maths to the worked examples of
 docs/protocol.md §4.3 and §7.4, and its adaptive rule (§7.5, with the prompt and the
 bearing that goes with the held value) to the code's; then the heading gait's pieces to
 the code's: the bearing (§7.1 step 5), the two phase fields with the quarter lock and the
-accelerated rule's estimate (§7.3, against module_node.rounds.round_update) and the
-heading setpoints (§8).
+accelerated rule's estimate (§7.3, against module_node.rounds.round_update, on turned
+robots too, with the robot's frame) and the heading setpoints (§8); and what turned modules
+read and turn (§1, §4.3) against module_node/core/frames.py and module_node/shapes.py.
 """
 from __future__ import annotations
 
@@ -83,7 +85,28 @@ def test_state_encoding_matches_the_documented_bytes():
     assert fm.parse_state(doc)["phase"] == 1.1
     faces = bytes.fromhex("84 a1 76 03 a1 74 a5 66 61 63 65 73 a6 6d 6f 64 75 6c 65 05"
                           " a5 66 61 63 65 73 94 06 04 ff 09")
-    assert fm.parse_faces(faces) == (5, [6, 4, -1, 9])
+    assert fm.parse_faces(faces) == (5, [6, 4, -1, 9], None)  # no touching: nothing is turned
+
+
+def test_turned_robots_fields_on_the_wire_are_the_code():
+    """§4.3's fields of turned robots, as amorph encodes them: `touching` in FacesMsg and
+    SenseMsg, `frame_lead`/`frame` in StateMsg (absent: lead −1, turn 0) and `frame` in
+    ActMsg, which the foreign module leaves out under the paper's gait."""
+    from module_node.wire.messages import ActMsg, FacesMsg, SenseMsg, StateMsg
+
+    assert fm.parse_faces(FacesMsg(3, (4, -1, 1, -1), (3, -1, 2, -1)).to_wire()) == (3, [4, -1, 1, -1], [3, -1, 2, -1])
+    sense = SenseMsg(3, (0.1, 0.2, 0.3, 0.4), 8, (4, -1, 1, -1), (3, -1, 2, -1)).to_wire()
+    assert fm.parse_sense(sense, full=True) == (3, [0.1, 0.2, 0.3, 0.4], 8, [4, -1, 1, -1], [3, -1, 2, -1])
+    state = fm.parse_state(StateMsg(3, 1, 1, 0.5, 0.0, 0.5, 1.0, frame_lead=2, frame=3).to_wire())
+    assert (state["frame_lead"], state["frame"]) == (2, 3)
+    state = fm.parse_state(StateMsg(3, 1, 1, 0.5, 0.0, 0.5, 1.0).to_wire())
+    assert (state["frame_lead"], state["frame"]) == (-1, 0)
+    for bad in ([3, -1, 0, -1], [3, -1, 5, -1], [3, -1, 2]):
+        with pytest.raises(fm.Invalid):
+            fm.parse_faces(fm.encode("faces", [("module", 3), ("faces", [4, -1, 1, -1]), ("touching", bad)]))
+    act = fm.act_bytes(3, 8, [0.0] * 8, 1, 1.0, False, heading=0.5, phase_y=2.0, frame=3)
+    assert ActMsg.from_wire(act).frame == 3 and ActMsg.from_wire(act).phase_y == 2.0
+    assert b"frame" not in fm.act_bytes(3, 8, [0.0] * 8, 1, 1.0, False)
 
 
 def test_validation_drops_what_section_4_2_drops():
@@ -202,9 +225,77 @@ def test_example_e_rule_1():
 
 def test_faces_from_shape_text():
     fig4 = "..##..\n.####.\n##..##\n.#...#\n.##...\n"
-    assert fm.faces_from_shape(fig4, 7) == [-1, 6, 2, 10]
-    assert fm.faces_from_shape("###\n###\n###\n", 4) == [5, 3, 1, 7]
+    assert fm.faces_from_shape(fig4, 7) == ([-1, 6, 2, 10], None)
+    assert fm.faces_from_shape("###\n###\n###\n", 4) == ([5, 3, 1, 7], None)
+    # a turned module (§1): module 1, turned a quarter (its north faces east, so its south
+    # west), has 0 on its own south, touching by 0's east; 0 has 1 on its east, by 1's south
+    assert fm.faces_from_shape("#>\n", 1) == ([-1, -1, -1, 0], [-1, -1, -1, 1])
+    assert fm.faces_from_shape("#>\n", 0) == ([1, -1, -1, -1], [4, -1, -1, -1])
 
+
+def test_turned_modules_of_section_1_are_the_code():
+    """§1 "Turned modules" as the foreign module reads it, against module_node/core/frames.py
+    and module_node/shapes.py: a quarter turn of a direction, the relative turn of every
+    pair of touching faces, a bearing carried across a face, and the faces and touching
+    faces every module of a turned shape's text is told (the bridge's and the
+    orchestrator's FacesMsg, and `--faces`/`--touching`)."""
+    import random as rnd
+
+    from module_node.core import frames
+    from module_node.shapes import resolve_shape
+
+    for d in range(5):
+        for q in range(-1, 5):
+            assert fm.turned(d, q) == frames.turn_face(d, q % 4), (d, q)
+    for a in range(1, 5):
+        for b in range(1, 5):
+            assert fm.relative_turn(a, b) == frames.relative_turn(a, b), (a, b)
+    assert [fm.relative_turn(1, b) for b in (2, 4, 1, 3)] == [0, 1, 2, 3]  # §1's examples
+    rng = rnd.Random(5)
+    for i in range(4000):
+        b = rng.choice([0.0, math.pi / 2, -math.pi / 2, -math.pi, math.pi, 1e-17]) if i % 4 == 0 else \
+            rng.uniform(-math.pi, math.pi)
+        for q in range(4):
+            assert fm.bearing_from(b, q) == frames.bearing_from(b, q), (b, q)  # bit for bit
+    assert fm.bearing_from(None, 1) is None and fm.bearing_from(0.3, 0) == 0.3
+    m = {"id": 4, "direction": 3, "bearing": 1.0, "confidence": 0.5}
+    assert fm.message_in_my_frame(m, 1) == {**m, "direction": 1, "bearing": 1.0 - math.pi / 2}
+    assert m["direction"] == 3 and fm.message_in_my_frame(m, 0) is m  # the stored message stays
+    for name in ("L+turns:5", "fig4+turns:5", "square-4+turns:3", "comb+turns:5", "fig4"):
+        shape = resolve_shape(name)
+        text = shape.to_text()
+        for i in range(shape.n):
+            faces, touching = fm.faces_from_shape(text, i)
+            want_faces, want_touching = shape.told(i)
+            assert tuple(faces) == want_faces, (name, i)
+            assert (touching is None) == (want_touching is None), (name, i)
+            if touching is not None:
+                assert tuple(touching) == want_touching, (name, i)
+                assert fm.face_turns(faces, touching) == [max(int(q), 0) for q in frames.relative_turn(
+                    range(1, 5), [t if t > 0 else 0 for t in touching])], (name, i)
+    text = resolve_shape("L+turns:5").to_text()
+    assert any(c in text for c in "<>v") and fm.faces_from_shape(text.replace("#", "^"), 2) == \
+        fm.faces_from_shape(text, 2)
+
+
+def test_a_tie_between_neighbours_goes_by_their_ids_not_their_faces():
+    """§1 (§7.2 step 6): which of several equally good neighbours' values the paper's rule
+    takes goes by the neighbours' ids, whichever faces they touch: the same draws, the
+    neighbours on their faces in every order."""
+    import itertools
+
+    offers = [slot(7, 1, 0.70, 0.0, 0.70, 3), slot(3, 3, 0.70, 0.0, 0.70, 3), slot(9, 4, 0.70, 0.0, 0.70, 3), None]
+    picked = set()
+    for u in ((0.5, 0.4, 0.3, 0.2, 0.1, 0.05), (0.1, 0.2, 0.05, 0.3, 0.9, 0.4), (0.0, 0.0, 0.1, 0.9, 0.2, 0.3)):
+        seen = set()
+        for order in itertools.permutations(range(4)):
+            slots = [offers[j] for j in order]
+            held, _, pick = fm.direction_round((0, 0.0, 0.0, False), fm.NO_PENDING, (0, float("nan"), False), slots,
+                                               0.4, FakeRng(u=u))
+            seen.add(slots[pick - 2]["id"])
+        assert len(seen) == 1, (u, seen)
+        picked |= seen
+    assert picked == {3, 7, 9}  # each draw picked another
 
 def test_fault_specs():
     assert fm.parse_fault_spec("sensor:3:stuck:0.98:north") == (3, ("stuck", 0.98, 3))
@@ -453,8 +544,10 @@ def _estimate_row(est, i):
     return f
 
 
-@pytest.mark.parametrize("rule, gait", [("paper", "heading"), ("accelerated", "heading"), ("accelerated", "paper")])
-def test_phase_fields_of_section_7_3_are_the_code(rule, gait):
+@pytest.mark.parametrize("rule, gait, turned", [("paper", "heading", False), ("accelerated", "heading", False),
+                                               ("accelerated", "paper", False), ("accelerated", "heading", True),
+                                               ("paper", "heading", True)])
+def test_phase_fields_of_section_7_3_are_the_code(rule, gait, turned):
     """§7.3's phase update as the foreign module runs it, against
     module_node.rounds.round_update (the round every amorph module makes): a 3×3 robot,
     the heading gait's two fields with fixed offsets and the quarter lock after both, or
@@ -462,13 +555,17 @@ def test_phase_fields_of_section_7_3_are_the_code(rule, gait):
     diameter estimate once a round first, and each field's momentum from its own step.
     Messages are lost now and then, their lags vary (the clip of ±2 included), and the
     leader, module 0, is cut off for a while (its neighbours time it out, a new leader
-    floods, then 0 comes back). Every phase field, step and estimate field, every round."""
+    floods, then 0 comes back). Every phase field, step and estimate field, every round.
+    ``turned``: every module turned at random, the foreign side's faces, touching faces and
+    relative turns read from the shape's text (§1), the robot's frame flooded, relabelled
+    and compared every round too (§7.3, "The robot's frame")."""
     import random as rnd
     import types
 
     import numpy as np
 
     from module_node.core import DiameterEstimate
+    from module_node.core.frames import faces_told, fresh_frame, relative_turn
     from module_node.rounds import round_update
 
     rng = rnd.Random(7)
@@ -476,12 +573,28 @@ def test_phase_fields_of_section_7_3_are_the_code(rule, gait):
     faces = [[(i + 1) if i % side < side - 1 else -1, (i - 1) if i % side else -1,
               (i - side) if i >= side else -1, (i + side) if i < n - side else -1] for i in range(n)]
     two, accel = gait == "heading", rule == "accelerated"
+    q = [[0] * 4 for _ in range(n)]
+    their_q = their_frame = None
+    if turned:
+        turns = [rng.randint(0, 3) for _ in range(n)]
+        text = "\n".join("".join("#>v<"[turns[side * r + c]] for c in range(side)) for r in range(side)) + "\n"
+        told = [fm.faces_from_shape(text, i) for i in range(n)]
+        faces, q = [f for f, _ in told], [fm.face_turns(f, t) for f, t in told]
+        nb, touching = faces_told(np.array([[(i + 1) if i % side < side - 1 else -1, (i - 1) if i % side else -1,
+                                             (i - side) if i >= side else -1, (i + side) if i < n - side else -1]
+                                            for i in range(n)]), np.array(turns))
+        assert nb.tolist() == faces and sum(map(any, q)) >= 5  # most modules have a turned neighbour
+        their_q = np.where(nb >= 0, relative_turn(np.arange(1, 5)[None, :], touching), -1)
+        assert np.maximum(their_q, 0).tolist() == q
+    if two:
+        their_frame = fresh_frame(np.arange(n))
     walking = [rng.randint(1, 4) for _ in range(n)]  # the paper's gait: each module's direction walked
     start = [(rng.uniform(0, 2 * math.pi), rng.uniform(0, 2 * math.pi) if two else 0.0) for _ in range(n)]
-    ours = [{"phi": start[i], "prev": start[i], "est": fm.estimate_start(i) if accel else None} for i in range(n)]
+    ours = [{"phi": start[i], "prev": start[i], "est": fm.estimate_start(i) if accel else None, "frame": (i, 0)}
+            for i in range(n)]
     their_phi = np.array(start) if two else np.array([s[0] for s in start])
     their_prev, their_est = their_phi.copy(), DiameterEstimate.fresh(np.arange(n)) if accel else None
-    locked = drops = phantoms = 0
+    locked = drops = phantoms = relabelled = 0
     for r in range(1, 90):
         msgs = []
         for i, o in enumerate(ours):  # each module's state after r − 1 rounds (§4.3)
@@ -489,12 +602,16 @@ def test_phase_fields_of_section_7_3_are_the_code(rule, gait):
                  "step": o["phi"][0] - o["prev"][0], "step_y": o["phi"][1] - o["prev"][1]}
             if accel:
                 m.update(fm.estimate_fields(o["est"]))
+            if two:
+                m["frame_lead"], m["frame"] = o["frame"]
             msgs.append(m)
         cut = 0 if 20 <= r < 50 else None  # module 0 hears nobody, and nobody hears it
         present = np.zeros((n, 4), bool)
         lag = np.zeros((n, 4))
-        held = {f: np.zeros((n, 4), np.int64 if f in ("lead", "hop", "beat", "far", "dhat") else float)
-                for f in ("phase", "phase_y", "step", "step_y", "lead", "hop", "beat", "far", "dhat")}
+        held = {f: np.zeros((n, 4), np.int64 if f in ("lead", "hop", "beat", "far", "dhat", "frame_lead", "frame")
+                            else float)
+                for f in ("phase", "phase_y", "step", "step_y", "lead", "hop", "beat", "far", "dhat",
+                          "frame_lead", "frame")}
         for i in range(n):
             slots = []
             for k, nid in enumerate(faces[i]):
@@ -512,15 +629,19 @@ def test_phase_fields_of_section_7_3_are_the_code(rule, gait):
                 o["est"] = fm.estimate_update(o["est"], i, offers)
                 dhat = fm.estimate_dhat(o["est"])
             if two:
-                new = fm.heading_fields_update(rule, o["phi"], o["prev"], slots, alpha, dhat)
+                k = o["frame"][1]
+                o["frame"], new, o["prev"] = fm.heading_round(rule, o["frame"], o["phi"], o["prev"], slots, q[i],
+                                                              alpha, dhat)
+                relabelled += (o["frame"][1] - k) % 2
                 locked += abs(math.sin(2 * (new[1] - new[0]))) > 0.1
             else:
                 new = (fm.field_update(rule, o["phi"][0], o["prev"][0], walking[i], slots, alpha, dhat), 0.0)
-            o["phi"], o["prev"] = new, o["phi"]
-        _, their_phi, their_prev, their_est, _ = round_update(
+                o["prev"] = o["phi"]
+            o["phi"] = new
+        _, their_phi, their_prev, their_est, their_frame = round_update(
             None, None, rule, alpha, True, None, None, types.SimpleNamespace(present=present), held, their_phi,
             their_prev, their_est, np.arange(n), np.full(n, r), 0, lag=lag if accel else None, still=True,
-            walking=np.array(walking))
+            walking=np.array(walking), turns=their_q, frame=their_frame)
         for i, o in enumerate(ours):
             want = their_phi[i] if two else [their_phi[i], 0.0]
             was = their_prev[i] if two else [their_prev[i], 0.0]
@@ -530,12 +651,18 @@ def test_phase_fields_of_section_7_3_are_the_code(rule, gait):
                 assert o["est"] == _estimate_row(their_est, i), (r, i)
                 drops += o["est"]["dead"][0] >= 0
                 phantoms += o["est"]["gone"][0] >= 0
+            if two:
+                assert o["frame"] == tuple(int(x) for x in their_frame[i]), (r, i)
     if accel:  # 0 led again at the end, D̂ = ecc(0) = 4 everywhere; leaders were timed out and given up
         assert [o["est"]["lead"] for o in ours] == [0] * n
         assert [fm.estimate_dhat(o["est"]) for o in ours] == [4] * n
         assert drops > 20 and phantoms > 20, (drops, phantoms)
     if two:
         assert locked > 100, locked  # δ was away from π/2 (mod π): the lock pulled
+        assert [o["frame"][0] for o in ours] == [0] * n  # everyone holds module 0's frame
+    if turned:  # each turned from module 0's as it is turned from module 0
+        assert [o["frame"][1] for o in ours] == [(t - turns[0]) % 4 for t in turns]
+        assert relabelled > 0, relabelled
 
 
 @pytest.mark.e2e
@@ -965,6 +1092,44 @@ def test_foreign_module_walks_the_heading_gait_toward_a_light_off_the_axes(tmp_p
     # foreign module that walks one field's stroke unscaled costs the robot 1.7 %.
     walked, base_walked = summary["travel_heading_deg"], baseline["travel_heading_deg"]
     assert abs(walked - base_walked) < 2 and abs(walked - 148) < 10, (walked, base_walked)
+    speed, base_speed = summary["speed_pct_body_per_cycle"], baseline["speed_pct_body_per_cycle"]
+    assert base_speed > 20 and abs(speed - base_speed) < 0.01 * base_speed, (speed, base_speed)
+    assert summary["displacement_m"] == pytest.approx(baseline["displacement_m"], rel=0.01)
+
+
+@pytest.mark.e2e
+def test_foreign_module_takes_a_turned_modules_place_in_a_turned_robot(tmp_path):
+    """`amorph run --shape L+turns:5` under its defaults (the heading gait, the accelerated
+    phase rule, the adaptive direction rule) toward a point light at 6,4, with module 3
+    foreign: turned three quarter turns, between module 2 (relative turn 1) and module 4
+    (relative turn 2), and turned an odd number of quarter turns from the robot's frame
+    (module 0's, turned half a turn). It is told its faces in its own frame with the faces
+    of its neighbours that touch them (`--touching`, §1, §5.1), turns the values and the
+    bearings they send into its own frame, takes the robot's frame (relabelling its two
+    fields) and walks its own links with the field that is its own x (§7.3). The robot
+    walks the all-amorph robot's heading, as fast and as far, to the tolerances of the
+    unturned heading-gait walk above, and both fields come in step as the bridge judges
+    them on the world's faces from the frame each ActMsg gives."""
+    from module_node.shapes import resolve_shape
+
+    shape = resolve_shape("L+turns:5")
+    assert shape.turn.tolist() == [2, 3, 0, 3, 1]
+    walk = walk_args("L+turns:5", "6,4", 2, 1)
+    summary, run, logs = run_external(tmp_path, walk, 3)
+    base = tmp_path / "all-amorph"
+    p = subprocess.run([*amorph_cmd(), *walk_args("L+turns:5", "6,4", 2, 1), "--out", str(base)], cwd=ROOT,
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    baseline = json.loads((base / "summary.json").read_text())
+    given = run["external"]["3"]
+    assert {"--gait=heading", "--phase-rule=accelerated", "--direction=adaptive", "--clocked"} <= set(given), given
+    assert "--faces=-1,-1,2,4" in given and "--touching=-1,-1,1,4" in given, given  # own N: 2 by its E; own S: 4 by its S
+    assert summary["late_ticks"] == 0 and summary["stopped"] is None, logs
+    me = summary["modules"][3]
+    assert me["alive"] and me["final"]["updates"] > 0
+    assert max(summary["fields"]["ratio_end"]) < 0.05, (summary["fields"], logs)
+    walked, base_walked = summary["travel_heading_deg"], baseline["travel_heading_deg"]
+    assert abs(walked - base_walked) < 2, (walked, base_walked)
     speed, base_speed = summary["speed_pct_body_per_cycle"], baseline["speed_pct_body_per_cycle"]
     assert base_speed > 20 and abs(speed - base_speed) < 0.01 * base_speed, (speed, base_speed)
     assert summary["displacement_m"] == pytest.approx(baseline["displacement_m"], rel=0.01)
