@@ -157,6 +157,13 @@ def test_the_faces_message_and_the_module_command_line_carry_the_touching_faces(
     m = FacesMsg(3, (4, -1, 1, -1), (3, -1, 2, -1))
     assert FacesMsg.from_wire(m.to_wire()) == m
     assert b"touching" not in FacesMsg(3, (4, -1, 1, -1)).to_wire()  # unturned: the bytes of before
+    import msgpack
+    from module_node.wire.messages import WireError
+
+    for bad in ([3, 0, 2, -1], [3, 1, 2, -1], [3, -1, -1, -1]):  # 0 is no face; −1 only where free
+        with pytest.raises(WireError, match="touching"):
+            FacesMsg.from_wire(msgpack.packb({"v": 3, "t": "faces", "module": 3, "faces": [4, -1, 1, -1],
+                                              "touching": bad}))
     argv = ["--robot", "r1", "--id", "3", "--zenoh-mode", "peer", "--faces", "4,-1,1,-1", "--touching", "3,-1,2,-1"]
     cfg = config_from_args(build_parser().parse_args(argv))
     assert cfg.touching == (3, -1, 2, -1)

@@ -275,7 +275,7 @@ class SenseMsg(Message):
                     readings=_vec(d["readings"], "readings", 4, lo=0.0, hi=1.0),
                     tick=_num(d["tick"], "tick", lo=-1, hi=_SEQ["hi"], integer=True),
                     faces=None if faces is None else _vec(faces, "faces", 4, lo=-1, hi=1_000_000, integer=True),
-                    touching=_touching(d["touching"]))
+                    touching=_touching(d["touching"], faces))
 
 
 #: Optional fields left off the wire when None (their default), so an unturned robot's
@@ -283,10 +283,18 @@ class SenseMsg(Message):
 _LEFT_OUT_WHEN_NONE = frozenset({"touching", "frame_lead", "frame"})
 
 
-def _touching(value):
-    """``touching``: per face, the neighbour's own face (1–4) that touches it, −1 free;
-    None (absent): every neighbour touches by the opposite face (no module is turned)."""
-    return None if value is None else _vec(value, "touching", 4, lo=-1, hi=4, integer=True)
+def _touching(value, faces):
+    """``touching``: per face, the neighbour's own face (1–4) that touches it, −1 exactly
+    where ``faces`` has a free face; None (absent): every neighbour touches by the opposite
+    face (no module is turned)."""
+    if value is None:
+        return None
+    out = _vec(value, "touching", 4, lo=-1, hi=4, integer=True)
+    if 0 in out:
+        raise WireError("touching: a face is 1-4, or -1 where it is free, got 0")
+    if faces is None or [f < 0 for f in out] != [int(f) < 0 for f in faces]:
+        raise WireError("touching: -1 exactly where faces has a free face, and only with faces")
+    return out
 
 
 @dataclass(frozen=True)
@@ -306,7 +314,7 @@ class FacesMsg(Message):
     def _check(cls, d):
         return dict(module=_num(d["module"], "module", **_ID),
                     faces=_vec(d["faces"], "faces", 4, lo=-1, hi=1_000_000, integer=True),
-                    touching=_touching(d["touching"]))
+                    touching=_touching(d["touching"], d["faces"]))
 
 
 @dataclass(frozen=True)
