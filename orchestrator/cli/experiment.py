@@ -170,7 +170,8 @@ def gathering(ctx: typer.Context, out: OutOpt,
               quick: QuickOpt = False, cluster: ClusterOpt = None):
     """Robots walk to a light, latch where they meet and walk on as one when it moves; a robot cut in two walks on as two.
 
-    By default on amorph run's rules (the heading gait, the accelerated phase rule)."""
+    By default on the paper's gait and Alg. 1 (--gait heading walks amorph run's default
+    gait: a robot coming up behind one over the light may meet it out of line)."""
     if quick:
         refuse_given(on_command_line(ctx, "layouts", "seeds", "split", "gait", "phase_rule"),
                      "cannot be given with --quick (it runs its own small preset)")

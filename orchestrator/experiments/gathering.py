@@ -22,7 +22,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from orchestrator.config import MAIN_JOB
 from orchestrator.experiments import trials as trials_common
 from orchestrator.experiments.phototaxis import cycle_seconds, single_module_speed
 
@@ -53,12 +52,13 @@ FOLLOWS = 0.5  # of one module's speed: the merged robot follows the moved light
 class Trial:
     layout: str  # a LAYOUTS name, or "split"
     seed: int
-    gait: str = MAIN_JOB["gait"]
-    phase_rule: str = MAIN_JOB["phase_rule"]
+    gait: str = "paper"
+    phase_rule: str = "paper"
 
     @property
     def key(self) -> str:
-        return f"{self.layout}-s{self.seed}-{self.gait}-{self.phase_rule}-{trials_common.body_fingerprint()}"
+        walk = "" if (self.gait, self.phase_rule) == ("paper", "paper") else f"-{self.gait}-{self.phase_rule}"
+        return f"{self.layout}-s{self.seed}{walk}-{trials_common.body_fingerprint()}"
 
 
 def _run_trial(trial: Trial) -> dict:
@@ -144,8 +144,8 @@ def judge(r: dict, v_cycle: float) -> dict:
     return out
 
 
-def run(layouts, seeds: int, split: bool, out, progress=None, gait: str = MAIN_JOB["gait"],
-        phase_rule: str = MAIN_JOB["phase_rule"]) -> dict:
+def run(layouts, seeds: int, split: bool, out, progress=None, gait: str = "paper",
+        phase_rule: str = "paper") -> dict:
     v = single_module_speed() * cycle_seconds()  # one module's modules per cycle
     todo = [Trial(name, s, gait, phase_rule) for name in layouts for s in range(seeds)]
     if split:

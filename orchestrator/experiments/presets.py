@@ -19,7 +19,7 @@ from module_node.core.direction import DEFAULT_OUTLIER_MARGIN
 from module_node.core.rules import DIRECTION_RULES
 from module_node.protocol import MODES, ProtocolConfig
 from module_node.rounds import GAITS
-from orchestrator.config import MAIN_JOB, ConfigError
+from orchestrator.config import ConfigError
 from orchestrator.experiments.common import line_label, r2_text
 from orchestrator.experiments.direction_scaling import OUTLIER_SHARE
 from orchestrator.experiments.trials import sent_to
@@ -274,8 +274,10 @@ class Gathering(Experiment):
                                 "behind-turned3", "head-on", "side-by-side", "side-offset")
     seeds: int = 2
     split: bool = True
-    gait: str = MAIN_JOB["gait"]  # amorph run's rules, as amorph run --parts walks
-    phase_rule: str = MAIN_JOB["phase_rule"]
+    # The paper's gait: under the heading gait a robot coming up behind one that rests over
+    # the light heads for the light's point and may meet it out of line (docs/results.md)
+    gait: str = "paper"
+    phase_rule: str = "paper"
 
     def run(self, out: Path, progress: Progress | None = None) -> dict:
         return self.impl().run(list(self.layouts), self.seeds, self.split, out, progress=progress,
