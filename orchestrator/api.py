@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from orchestrator.config import (  # noqa: F401  (the API's configs, re-exported)
-    RUN_TIMEOUT_S, ConfigError, ConsensusConfig, ProcessOptions, RunConfig, check_physics_cpu, check_processes_fit,
+    MAIN_JOB, RUN_TIMEOUT_S, ConfigError, ConsensusConfig, ProcessOptions, RunConfig, check_physics_cpu, check_processes_fit,
     consensus_config, run_config,
 )
 from orchestrator.experiments.presets import PRESETS, run_experiment

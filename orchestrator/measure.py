@@ -54,7 +54,6 @@ def merge_report(merges: list[dict], n: int) -> list[dict]:
         with np.errstate(invalid="ignore", divide="ignore"):
             low = np.where(e0 > 0, e / np.where(e0 > 0, e0, 1.0) < TARGET_RATIO, True).all(axis=1)
         hit = next((k for k in range(len(e)) if low[k]), None)
-        at = {mod: k for k, mod in enumerate(m["modules"])}
         fields = _fields(m, len(m["phase"]) - 1, n)  # at the end
         wrapped = []
         for a, sa, b, sb in m["joints"]:

@@ -1026,19 +1026,24 @@ def walk_args(shape, light, cycles, warmup):
             "--seed", "0", "--no-pictures", "--robot", "foreign-" + uuid.uuid4().hex]
 
 
+def walk_beside_all_amorph(tmp_path: Path, args, external: int):
+    """:func:`run_external` of ``amorph ARGS`` with module ``external`` foreign, then the
+    same command all-amorph; returns (summary, run.json, logs, the all-amorph summary)."""
+    summary, run, logs = run_external(tmp_path, args, external)
+    base = tmp_path / "all-amorph"
+    p = subprocess.run([*amorph_cmd(), *args, "--out", str(base)], cwd=ROOT, capture_output=True, text=True,
+                       timeout=300)
+    assert p.returncode == 0, p.stderr
+    return summary, run, logs, json.loads((base / "summary.json").read_text())
+
+
 @pytest.mark.e2e
 def test_foreign_module_walks_in_physics_with_the_adaptive_rule(tmp_path):
     """Module 1 of square-2 is foreign, clocked, on the adaptive rule (`amorph run`'s
     default), under a far light: every module reads 1.0 toward east, so ties are settled
     by the sources' keys, and no module may rest (a far light is never reached, §8.1). The
     robot walks as fast as an all-amorph one with the same seed."""
-    args = walk_args("square-2", "east", 2, 1)
-    summary, run, logs = run_external(tmp_path, args, 1)
-    base = tmp_path / "all-amorph"
-    p = subprocess.run([*amorph_cmd(), *walk_args("square-2", "east", 2, 1), "--out", str(base)], cwd=ROOT,
-                       capture_output=True, text=True, timeout=300)
-    assert p.returncode == 0, p.stderr
-    baseline = json.loads((base / "summary.json").read_text())
+    summary, run, logs, baseline = walk_beside_all_amorph(tmp_path, walk_args("square-2", "east", 2, 1), 1)
     given = run["external"]["1"]
     assert "--clocked" in given and "--direction=adaptive" in given
     assert summary["direction_rule"] == "adaptive" and summary["travel_direction"] == 1, logs
@@ -1066,13 +1071,8 @@ def test_foreign_module_walks_the_heading_gait_toward_a_light_off_the_axes(tmp_p
     east and south neighbours tell its φy offsets from φx's) and walks the heading gait:
     the robot walks the heading of an all-amorph robot of the same seed, as fast and as far."""
     heading = ["--gait", "heading", "--phase-rule", "accelerated"]
-    walk = walk_args("square-2", "-3.5,2", 2, 1)
-    summary, run, logs = run_external(tmp_path, [*walk, *heading], 0)
-    base = tmp_path / "all-amorph"
-    p = subprocess.run([*amorph_cmd(), *walk_args("square-2", "-3.5,2", 2, 1), *heading, "--out", str(base)],
-                       cwd=ROOT, capture_output=True, text=True, timeout=300)
-    assert p.returncode == 0, p.stderr
-    baseline = json.loads((base / "summary.json").read_text())
+    summary, run, logs, baseline = walk_beside_all_amorph(
+        tmp_path, [*walk_args("square-2", "-3.5,2", 2, 1), *heading], 0)
     given = run["external"]["0"]
     assert {"--gait=heading", "--phase-rule=accelerated", "--arrive-at=1.0", "--clocked"} <= set(given), given
     assert summary["phase_rule"] == "accelerated" and summary["late_ticks"] == 0, logs
@@ -1114,13 +1114,7 @@ def test_foreign_module_takes_a_turned_modules_place_in_a_turned_robot(tmp_path)
 
     shape = resolve_shape("L+turns:5")
     assert shape.turn.tolist() == [2, 3, 0, 3, 1]
-    walk = walk_args("L+turns:5", "6,4", 2, 1)
-    summary, run, logs = run_external(tmp_path, walk, 3)
-    base = tmp_path / "all-amorph"
-    p = subprocess.run([*amorph_cmd(), *walk_args("L+turns:5", "6,4", 2, 1), "--out", str(base)], cwd=ROOT,
-                       capture_output=True, text=True, timeout=300)
-    assert p.returncode == 0, p.stderr
-    baseline = json.loads((base / "summary.json").read_text())
+    summary, run, logs, baseline = walk_beside_all_amorph(tmp_path, walk_args("L+turns:5", "6,4", 2, 1), 3)
     given = run["external"]["3"]
     assert {"--gait=heading", "--phase-rule=accelerated", "--direction=adaptive", "--clocked"} <= set(given), given
     assert "--faces=-1,-1,2,4" in given and "--touching=-1,-1,1,4" in given, given  # own N: 2 by its E; own S: 4 by its S

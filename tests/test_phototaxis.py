@@ -51,36 +51,23 @@ def reached_and_rested(s, stay: float = 1.5) -> None:
 def test_the_ring_reaches_the_light_past_a_stuck_sensor_and_never_walks_west(tmp_path):
     """The run that failed on the paper's rule: module 3 (top row) stuck at 1.0 toward
     west, an outlier at the start; as the robot nears the light, honest readings come
-    close to it, and the paper's rule then followed it west for good. Real processes. Seed 0
-    rests at the light at 88 s, in cycle 9 of 12 (the paper's rule turns west at 33 s)."""
-    assert RING.read_text() == "#####\n#...#\n#...#\n#####\n"
-    s = walk(tmp_path / "run", str(RING), "2,4", ["sensor:3:stuck:1.0:west"], cycles=12, engine="processes")
-    reached_and_rested(s)
-    track = centroid_track(tmp_path / "run")
-    assert track[:, 1].min() - track[0, 1] > -0.5, "it walked west"
-    assert {h["direction"] for h in s.crawl.direction_history} <= {1, 3, 4}  # never west
-
-
-@pytest.mark.e2e
-def test_a_stuck_sensor_on_a_turned_module_is_never_followed(tmp_path):
-    """L with every module turned at random, on `amorph run`'s defaults (the heading gait):
-    the front module's sensor stuck at 1.0 on its own face that looks west in the world (the
-    quick experiment's stuck-front). The robot agrees on a frame from its faces, reaches
-    the light and rests there, and never walks west."""
+    close to it, and the paper's rule then followed it west for good (docs/phototaxis.md).
+    Here on `amorph run`'s defaults (the heading gait), over real processes, with every
+    module of the ring turned at random: module 3 is stuck on its own face that looks west
+    in the world. The robot agrees on a frame from its faces, reaches the light, rests
+    there, and never heads west."""
     from module_node.core.compass import WEST, direction_name
     from module_node.core.frames import turn_face
     from module_node.shapes import resolve_shape
     from orchestrator.config import MAIN_JOB
 
-    spec = "L+turns:5"
-    sh = resolve_shape(spec)
-    light = ph.light_at(sh, "near")
-    module = int(ph.fault_spec(sh, light, "stuck-front").split(":")[1])
-    assert sh.turn[module] % 2 == 1  # its own west is the world's north or south
-    own = direction_name(turn_face(WEST, -int(sh.turn[module])))
-    cc = api.consensus_config(spec, light=f"{light[0]:g},{light[1]:g}", faults=[f"sensor:{module}:stuck:1.0:{own}"],
-                              seed=0, **MAIN_JOB)
-    s = api.run(api.run_config(cc, cycles=10, warmup=0), tmp_path / "run", engine="inprocess")
+    assert RING.read_text() == "#####\n#...#\n#...#\n#####\n"
+    spec = f"{RING}+turns:1"
+    turn = int(resolve_shape(spec).turn[3])
+    assert turn % 2 == 1  # its own west is the world's north or south
+    own = direction_name(turn_face(WEST, -turn))
+    cc = api.consensus_config(spec, light="2,4", faults=[f"sensor:3:stuck:1.0:{own}"], seed=0, **MAIN_JOB)
+    s = api.run(api.run_config(cc, cycles=10, warmup=0), tmp_path / "run", engine="processes")
     reached_and_rested(s)
     track = centroid_track(tmp_path / "run")
     assert track[:, 1].min() - track[0, 1] > -0.5, "it walked west"
