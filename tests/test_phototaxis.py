@@ -6,7 +6,6 @@ experiment, tests/test_experiments.py); the rest of the cases are marked slow
 (``scripts/test -m slow -k phototaxis``)."""
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,7 +15,6 @@ from orchestrator.experiments import phototaxis as ph
 from tests.helpers import read_json
 
 SIDE = 0.16
-RING = Path(__file__).resolve().parents[1] / "docs" / "shapes" / "ring.txt"  # docs/phototaxis.md's
 
 
 def centroid_track(out) -> np.ndarray:
@@ -48,26 +46,29 @@ def reached_and_rested(s, stay: float = 1.5) -> None:
 
 
 @pytest.mark.e2e
-def test_the_ring_reaches_the_light_past_a_stuck_sensor_and_never_walks_west(tmp_path):
-    """The run that failed on the paper's rule: module 3 (top row) stuck at 1.0 toward
-    west, an outlier at the start; as the robot nears the light, honest readings come
-    close to it, and the paper's rule then followed it west for good (docs/phototaxis.md).
-    Here on `amorph run`'s defaults (the heading gait), over real processes, with every
-    module of the ring turned at random: module 3 is stuck on its own face that looks west
-    in the world. The robot agrees on a frame from its faces, reaches the light, rests
-    there, and never heads west."""
+def test_a_stuck_sensor_on_a_turned_module_is_never_followed(tmp_path):
+    """The run that failed on the paper's rule (docs/phototaxis.md: a sensor stuck at 1.0
+    toward west is an outlier at the start; as the robot nears the light, honest readings
+    come close to it, and the paper's rule then follows it for good), on `amorph run`'s
+    defaults (the heading gait) and with every module of L turned at random: the front
+    module's sensor is stuck on its own face that looks west in the world (the quick
+    experiment's stuck-front). In process, which the processes walk to 1e-6
+    (test_turned_robots.py). The robot agrees on a frame from its faces, reaches the
+    light, rests there, and never heads west."""
     from module_node.core.compass import WEST, direction_name
     from module_node.core.frames import turn_face
     from module_node.shapes import resolve_shape
     from orchestrator.config import MAIN_JOB
 
-    assert RING.read_text() == "#####\n#...#\n#...#\n#####\n"
-    spec = f"{RING}+turns:1"
-    turn = int(resolve_shape(spec).turn[3])
-    assert turn % 2 == 1  # its own west is the world's north or south
-    own = direction_name(turn_face(WEST, -turn))
-    cc = api.consensus_config(spec, light="2,4", faults=[f"sensor:3:stuck:1.0:{own}"], seed=0, **MAIN_JOB)
-    s = api.run(api.run_config(cc, cycles=10, warmup=0), tmp_path / "run", engine="processes")
+    spec = "L+turns:5"
+    sh = resolve_shape(spec)
+    light = ph.light_at(sh, "near")
+    module = int(ph.fault_spec(sh, light, "stuck-front").split(":")[1])
+    assert sh.turn[module] % 2 == 1  # its own west is the world's north or south
+    own = direction_name(turn_face(WEST, -int(sh.turn[module])))
+    cc = api.consensus_config(spec, light=f"{light[0]:g},{light[1]:g}", faults=[f"sensor:{module}:stuck:1.0:{own}"],
+                              seed=0, **MAIN_JOB)
+    s = api.run(api.run_config(cc, cycles=10, warmup=0), tmp_path / "run", engine="inprocess")
     reached_and_rested(s)
     track = centroid_track(tmp_path / "run")
     assert track[:, 1].min() - track[0, 1] > -0.5, "it walked west"
