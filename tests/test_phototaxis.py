@@ -1,11 +1,10 @@
 """Phototaxis while walking, on the adaptive direction rule: a robot reaches a light past a
 stuck sensor and rests there, reaches one off the axes and stays, turns round when the
 light jumps to its other side. The default suite runs one of each kind (the stuck sensor:
-the ring over real processes here, and L's stuck front sensor in-process in the phototaxis
-experiment, tests/test_experiments.py); the rest of the cases are marked slow
-(``scripts/test -m slow -k phototaxis``)."""
+on L turned at random under the heading gait here, and L's stuck front sensor on the
+paper's gait in the phototaxis experiment, tests/test_experiments.py); the rest of the
+cases are marked slow (``scripts/test -m slow -k phototaxis``)."""
 from __future__ import annotations
-
 
 import numpy as np
 import pytest
