@@ -42,7 +42,7 @@ from module_node.core import (
 from module_node.core.rules import DIRECTION_RULES, RULES
 from module_node.core.gait import CYCLE_SECONDS, HEADING_SCHEME, MAX_EXTENSION, step_heading_setpoints
 from module_node.faults import FaultSpecError, SensorFault, parse_fault
-from module_node.core.frames import FRAME_FIELDS, fresh_frame, relative_turn
+from module_node.core.frames import FRAME_FIELDS, face_turns, fresh_frame, swapped
 from module_node.rounds import (
     GAITS, PHASE_SCHEMES, SEED_LIMIT, arrival_lags, faulty_reading, field_count, initial_phase, initial_state,
     next_interval, phase_fields, round_update,
@@ -393,7 +393,7 @@ class ModuleProtocol:
         faces = tuple(int(f) for f in faces)
         turns = None
         if touching is not None:
-            q = np.where(np.array(faces) >= 0, relative_turn(np.arange(1, 5), np.asarray(touching, np.int64)), -1)
+            q = np.where(np.array(faces) >= 0, face_turns(touching), -1)
             turns = q[None, :] if (q > 0).any() else None
         self.turns = turns
         if faces == self.faces:
@@ -671,7 +671,7 @@ class ModuleProtocol:
         if self.resting or (self.cfg.gait == "heading" and heading is None):  # arrived, or no bearing told
             sp = np.zeros((tick.ticks, 8))
         elif self.cfg.gait == "heading":  # the robot's x and y fields, on this module's own links
-            own_x, own_y = (self.phase_y, self.phase) if self.frame[0, 1] % 2 else (self.phase, self.phase_y)
+            own_x, own_y = swapped([[self.phase, self.phase_y]], self.frame[:, 1] % 2 == 1)[0]
             sp = step_heading_setpoints(tick.time, tick.dt, tick.ticks, own_x, own_y, heading,
                                         self.cfg.cycle_seconds, self.cfg.gait_L, HEADING_SCHEME)
         else:

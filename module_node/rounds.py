@@ -71,6 +71,14 @@ def field_offsets(gait: str, field: int, walking, frame=0) -> np.ndarray:
         return desired_offsets(walking)
     travel = turn_face(np.full(walking.shape, FIELD_DIRECTIONS[field]), -np.broadcast_to(frame, walking.shape))
     return desired_offsets(travel)
+
+
+def world_field_offsets(gait: str, field: int, walking, robot_turn=0) -> np.ndarray:
+    """:func:`field_offsets` on the world's faces, as an observer (the judge, the record's
+    measures) sees them: ``walking`` in the world's frame, and under the heading gait each
+    module's robot frame turned ``robot_turn`` (B,) quarter turns from the world's (its own
+    turn less its turn from the robot's frame)."""
+    return field_offsets(gait, field, walking, -np.asarray(robot_turn, np.int64) % 4)
 #: Seeds are whole numbers 0 ≤ seed < SEED_LIMIT: a signed 64-bit int, which msgpack's and
 #: JSON's readers, numpy and typer all hold (2^64 would not fit a signed int64).
 SEED_LIMIT = 2**63
@@ -224,6 +232,6 @@ def arrival_lags(updated_at, arrived_at, interval):
 
 
 __all__ = ["SEED_LIMIT", "RESTART_SEED_STEP", "restart_seed", "PHASE_SCHEMES", "GAITS",
-           "FIELD_DIRECTIONS", "PHASE_KEYS", "STEP_KEYS", "phase_fields", "field_count", "field_offsets",
+           "FIELD_DIRECTIONS", "PHASE_KEYS", "STEP_KEYS", "phase_fields", "field_count", "field_offsets", "world_field_offsets",
            "INTERVAL_SMOOTHING", "initial_phase", "initial_state",
            "faulty_reading", "round_update", "async_ready", "next_interval", "arrival_lags"]

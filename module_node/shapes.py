@@ -618,10 +618,19 @@ def _turned(spec: str, parts: bool) -> Shape:
     if value >= 2**63:
         raise ShapeError(f"the +turns seed must be below 2**63, got {seed}", spec)
     shape = _resolve(base, parts)
-    turns = np.random.default_rng(value).integers(0, 4, size=shape.n)
-    out = Shape(f"{shape.name}{_TURNS}:{value}", shape.cells, tuple(turns.tolist()))
-    return out._cache(**{k: shape.__dict__[k] for k in ("neighbours", "positions", "part_of")
-                         if k in shape.__dict__})
+    return turned_at_random(shape, np.random.default_rng(value), f"{shape.name}{_TURNS}:{value}")
+
+
+def turned_at_random(shape: Shape, rng: np.random.Generator, name: str | None = None) -> Shape:
+    """``shape`` (named ``name``, default its own) with every module turned a random number
+    of quarter turns, ``rng.integers(0, 4, size=N)``; the graphs it has measured are kept,
+    as turning moves no cell."""
+    turns = rng.integers(0, 4, size=shape.n)
+    out = Shape(shape.name if name is None else name, shape.cells, tuple(turns.tolist()))
+    out._cache(**{k: shape.__dict__[k] for k in ("neighbours", "positions", "part_of") if k in shape.__dict__})
+    if "eccentricities" in shape.__dict__:  # as cache_graphs keeps them
+        out.__dict__.setdefault("eccentricities", shape.__dict__["eccentricities"])
+    return out
 
 
 def _resolve(spec: str, parts: bool) -> Shape:

@@ -15,7 +15,7 @@ def _fields(held: dict, k: int, n: int) -> list[tuple[np.ndarray, np.ndarray]]:
     of ``n`` modules, offsets (n, 4)): the paper's gait, φ with each module's offsets from
     its own direction; the heading gait (every module sent φy), φx and φy, each with its
     field's own offsets."""
-    from module_node.rounds import FIELD_DIRECTIONS, field_offsets
+    from module_node.rounds import FIELD_DIRECTIONS, world_field_offsets
 
     mods = held["modules"]
     phi, d = np.zeros(n), np.zeros(n, dtype=np.int64)
@@ -27,7 +27,7 @@ def _fields(held: dict, k: int, n: int) -> list[tuple[np.ndarray, np.ndarray]]:
     phi_y[mods] = phy[k]
     if "robot_turn" in held:
         robot[mods] = held["robot_turn"][k]
-    return [(f, field_offsets("heading", i, d, -robot % 4))  # on the world's faces
+    return [(f, world_field_offsets("heading", i, d, robot))
             for i, f in enumerate((phi, phi_y)[:len(FIELD_DIRECTIONS)])]
 
 
@@ -98,7 +98,7 @@ def field_errors(frames: dict) -> dict | None:
     """The heading gait's two phase fields over the run: at every recorded frame, ε of each
     field (its own fixed offsets) over the joints of that frame, and each over its value at
     the first frame; None unless every module sent φy throughout."""
-    from module_node.rounds import field_offsets
+    from module_node.rounds import world_field_offsets
 
     phy = frames.get("phase_y")
     if phy is None or not len(phy) or not np.isfinite(phy).all():
@@ -106,8 +106,7 @@ def field_errors(frames: dict) -> dict | None:
     n = phy.shape[1]
     robot = frames.get("robot_turn")
     robot = np.zeros((len(phy), n), np.int64) if robot is None or not len(robot) else np.asarray(robot)
-    # each module's fields are its robot frame's, on the world's faces turned as that frame is
-    eps = np.array([[phase_error(phi, nb, field_offsets("heading", f, np.zeros(n), -r % 4))
+    eps = np.array([[phase_error(phi, nb, world_field_offsets("heading", f, np.zeros(n), r))
                      for f, phi in enumerate((px, py))]
                     for px, py, nb, r in zip(frames["phase"], phy, frames["faces"], robot)])
     with np.errstate(invalid="ignore", divide="ignore"):

@@ -22,7 +22,7 @@ import numpy as np
 
 from module_node.core.compass import FACE_VECTORS
 from module_node.core.frames import turn_face
-from module_node.rounds import field_count, field_offsets
+from module_node.rounds import field_count, world_field_offsets
 from module_node.shapes import Shape, face_map
 from orchestrator.measure import mean_angle
 from orchestrator.output import write_json
@@ -440,7 +440,8 @@ def with_crawl(summary: Summary, cfg, sim: dict) -> Summary:
         late_ticks=sim["late_ticks"], body=body.to_dict(), arrived_s=arrived_at(history),
         light_distance_m=sim["light_distance_m"], direction_history=history,
         topology_events=sim.get("topology_events", []),
-        parts=parts_report(sim.get("parts", []), modules, cfg, body, sim["steps"], sim.get("robot_turns")), merges=sim.get("merges", []),
+        parts=parts_report(sim.get("parts", []), modules, cfg, body, sim["steps"], sim.get("robot_turns")),
+        merges=sim.get("merges", []),
         fields=fields_report(sim.get("fields")), turns=turns_report(history, sim["centroids"], body.cycle_seconds),
         stopped=stopped_reason(history))
     return Summary(**{f.name: getattr(summary, f.name) for f in fields(summary)} | {"crawl": crawl, "modules": modules})
@@ -460,8 +461,8 @@ def parts_report(parts: list[dict], modules: list[ModuleRecord], cfg, body, step
     nb = np.array([[-1 if j is None else j for _, j in sorted(m.faces.items())] for m in modules])
     gait = getattr(cfg, "gait", "paper")
     walking = [m.final.direction or 0 for m in modules]
-    world = 0 if robot_turns is None else -np.asarray(robot_turns, np.int64) % 4  # on the world's faces
-    offsets = [field_offsets(gait, f, walking, world) for f in range(field_count(gait))]
+    offsets = [world_field_offsets(gait, f, walking, 0 if robot_turns is None else robot_turns)
+               for f in range(field_count(gait))]
     keys = ("phase", "phase_y")
     T = body.cycle_seconds
 

@@ -195,7 +195,7 @@ class PhysicsTask:
             self._changed.update((a, b))
         merge = {"t": t, "joints": [list(j) for j in found],
                  "modules": sorted({x for a, _, b, _ in found for x in (a, b)}), "phase": [], "direction": [],
-                 "phase_y": []}
+                 "phase_y": [], "robot_turn": []}
         self.merges.append(merge)
         self._held(merge)  # as they latch: the phases of the step before anyone knew
 
@@ -205,7 +205,7 @@ class PhysicsTask:
         merge["phase"].append([float(self.phase[m]) for m in merge["modules"]])
         merge["phase_y"].append([float(self.phase_y[m]) if np.isfinite(self.phase_y[m]) else None
                                  for m in merge["modules"]])
-        merge.setdefault("robot_turn", []).append([int(self.robot_turn[m]) for m in merge["modules"]])
+        merge["robot_turn"].append([int(self.robot_turn[m]) for m in merge["modules"]])
         merge["direction"].append([int(self.direction[m]) for m in merge["modules"]])
 
     def sense(self, clock: bytes | None = None) -> list[bytes]:
@@ -334,7 +334,7 @@ class PhysicsTask:
         (``outlines``), ``faces``, ``phase``, ``phase_y`` and ``heading`` (NaN unless the
         heading gait) and ``direction``, ``robot_turn`` (the heading gait: how far each
         module's robot frame is turned from the world's), where the light was
-        (``light_xy``), and the module ``side``. Directions and headings are the world's.""" 
+        (``light_xy``), and the module ``side``. Directions and headings are the world's."""
         f = self._frames
         return {"t": np.array(f["t"]), "outlines": np.array(f["outlines"]), "faces": np.array(f["faces"]),
                 "phase": np.array(f["phase"]), "phase_y": np.array(f["phase_y"]), "heading": np.array(f["heading"]),

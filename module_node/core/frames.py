@@ -54,8 +54,16 @@ def relative_turn(own_face, their_face):
 
 def direction_from(direction, q):
     """A direction a neighbour of relative turn ``q`` sends (its own frame) in one's own
-    frame (arrays broadcast; 0 stays 0)."""
-    return turn_face(direction, q)
+    frame (arrays broadcast; 0 stays 0; q = −1, no face, leaves it as sent)."""
+    d, q = np.asarray(direction), np.asarray(q)
+    out = np.where(q > 0, TURNED[np.mod(q, 4), d], d)
+    return int(out) if out.ndim == 0 else out
+
+
+def face_turns(touching) -> np.ndarray:
+    """(..., 4): the relative turn of the neighbour on each of a module's faces 1–4, from
+    ``touching`` (..., 4), the neighbour's own face on each (−1 where free: −1)."""
+    return relative_turn(np.arange(1, 5), np.asarray(touching, np.int64))
 
 
 def bearing_from(bearing, q):
@@ -75,7 +83,7 @@ def turn_offers(offers, q):
     q = np.asarray(q)
     if not (q > 0).any():
         return offers
-    return dataclasses.replace(offers, direction=np.where(q > 0, turn_face(offers.direction, q), offers.direction),
+    return dataclasses.replace(offers, direction=direction_from(offers.direction, q),
                                bearing=bearing_from(offers.bearing, q))
 
 
@@ -179,5 +187,6 @@ def swapped(fields, swap) -> np.ndarray:
     return np.where(swap, fields[:, ::-1], fields)
 
 
-__all__ = ["FRAME_FIELDS", "fresh_frame", "frame_update", "frames_agree", "swapped", "faces_told", "world_actuators", "own_rows", "TURNED", "TURNS", "turn_face", "relative_turn", "direction_from", "bearing_from", "turn_offers",
-           "world_faces", "own_slots"]
+__all__ = ["TURNED", "TURNS", "turn_face", "relative_turn", "direction_from", "face_turns", "bearing_from",
+           "turn_offers", "world_faces", "own_slots", "own_rows", "faces_told", "world_actuators",
+           "FRAME_FIELDS", "fresh_frame", "frame_update", "frames_agree", "swapped"]

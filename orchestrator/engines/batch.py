@@ -24,7 +24,7 @@ from module_node.core import (
     module_errors,
 )
 from module_node.core.draws import lost
-from module_node.core.frames import FRAME_FIELDS, bearing_from, fresh_frame, own_rows, relative_turn, turn_face
+from module_node.core.frames import FRAME_FIELDS, bearing_from, face_turns, fresh_frame, own_rows, turn_face
 from module_node.protocol import MODES, STREAM_SCHEDULE
 from module_node.core.phase import TARGET_RATIO
 from module_node.core.rules import RULES, DirectionRule
@@ -67,8 +67,8 @@ class Fleet:
         if not turned:
             return Fleet(nb, robot, starts, sizes)
         turn = np.concatenate([s.turn for s in shapes]).astype(np.int64)
-        turns = np.concatenate([relative_turn(np.arange(1, 5)[None, :], s.neighbour_faces) for s in shapes])
-        return Fleet(nb, robot, starts, sizes, turn, np.asarray(turns, np.int64).reshape(-1, 4))
+        turns = np.concatenate([face_turns(s.neighbour_faces) for s in shapes])
+        return Fleet(nb, robot, starts, sizes, turn, turns)
 
     def own_reading(self, reading: Reading) -> Reading:
         """A reading of every module in the world's frame (direction, bearing) in each

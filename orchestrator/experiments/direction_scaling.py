@@ -20,7 +20,7 @@ import numpy as np
 from orchestrator.conformance import expected_directions
 from module_node.core import DirectionParams, Reading
 from module_node.sensing import Light, face_readings, grid_faces, perceive
-from module_node.shapes import Shape, cache_graphs, random_shapes
+from module_node.shapes import Shape, cache_graphs, random_shapes, turned_at_random
 from orchestrator.config import check_processes_fit, direction_iteration_cap
 from module_node.core.rules import RULES
 from module_node.protocol import MODES
@@ -111,8 +111,7 @@ def turned(made: list[Trial], seed: int) -> list[Trial]:
     """The same trials with every module of trial t turned at random from ``seed`` (the
     t-th child): the robots, lights and readings in the world are the same."""
     rngs = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(len(made))]
-    return [replace(t, shape=Shape(t.shape.name, t.shape.cells, tuple(int(x) for x in rng.integers(0, 4, t.shape.n))))
-            for t, rng in zip(made, rngs)]
+    return [replace(t, shape=turned_at_random(t.shape, rng)) for t, rng in zip(made, rngs)]
 
 
 def _batch_rows(made: list[Trial], modes, params, seed: int, progress, direction: str = "paper") -> list[dict]:

@@ -57,7 +57,7 @@ class Trial:
 
     @property
     def key(self) -> str:
-        walk = "" if (self.gait, self.phase_rule) == ("paper", "paper") else f"-{self.gait}-{self.phase_rule}"
+        walk = trials_common.walk_suffix(self.gait, self.phase_rule)
         return f"{self.layout}-s{self.seed}{walk}-{trials_common.body_fingerprint()}"
 
 

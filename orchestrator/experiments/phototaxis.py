@@ -71,7 +71,7 @@ class Trial:
 
     @property
     def key(self) -> str:
-        walk = "" if (self.gait, self.phase_rule) == ("paper", "paper") else f"-{self.gait}-{self.phase_rule}"
+        walk = trials_common.walk_suffix(self.gait, self.phase_rule)
         return (f"{self.shape}-{self.placement}-{self.fault}-s{self.seed}-c{self.cycles}{walk}"
                 f"-{trials_common.body_fingerprint()}")
 

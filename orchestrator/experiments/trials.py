@@ -120,6 +120,13 @@ def body_fingerprint() -> str:
     return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:8]
 
 
+def walk_suffix(gait: str, phase_rule: str) -> str:
+    """What a trial's key says of the gait and phase rule it walks: nothing for the paper's
+    (so the keys of trials made before the heading gait still match), else
+    ``-GAIT-RULE``."""
+    return "" if (gait, phase_rule) == ("paper", "paper") else f"-{gait}-{phase_rule}"
+
+
 def _import_pybullet_quietly() -> None:
     """A worker's first step: import PyBullet with its "pybullet build time" line (printed
     by its C code, once per worker, through the progress bar) silenced."""

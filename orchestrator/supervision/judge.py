@@ -8,7 +8,7 @@ import numpy as np
 
 from module_node.core import phase_error
 from module_node.core.frames import turn_face
-from module_node.rounds import PHASE_KEYS, field_count, field_offsets
+from module_node.rounds import PHASE_KEYS, field_count, world_field_offsets
 from module_node.core.phase import TARGET_RATIO
 from module_node.shapes import components, topology
 from module_node.wire.messages import StateMsg
@@ -120,11 +120,11 @@ class Judge:
         nb[[i for i in range(n) if i not in self.live]] = -1
         dirs = turn_face(np.array([msgs[i].heading if i in msgs else 0 for i in range(n)]), self.turn)
         worst = 0.0  # the heading gait's two fields: the one furthest from in step
-        # the heading gait's fields are the robot's frame's: on the world's faces, module i's
-        # are turned by its own turn less its turn from the robot's frame
+        # the heading gait's fields are the robot's frame's, turned from the world's by each
+        # module's own turn less its turn from that frame
         own = np.array([(msgs[i].frame or 0) if i in msgs else 0 for i in range(n)])
         for f in range(field_count(self.cfg.gait)):
-            offsets = field_offsets(self.cfg.gait, f, dirs, (own - self.turn) % 4)
+            offsets = world_field_offsets(self.cfg.gait, f, dirs, self.turn - own)
             key = PHASE_KEYS[f]
             phi = np.array([getattr(msgs[i], key) if i in msgs else 0.0 for i in range(n)])
             phi0 = np.array([getattr(obs.first[i], key) if i in obs.first else 0.0 for i in range(n)])
