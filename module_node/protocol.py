@@ -512,6 +512,15 @@ class ModuleProtocol:
         if self.cfg.phase_rule == "accelerated":
             self.estimate = DiameterEstimate.fresh([self.me])
         self._updated_at = now
+        for nb in self.neighbours.values():
+            # The grace for a neighbour not seen yet runs from this module's start, not from
+            # when it learnt its faces: module processes learn them when they are launched,
+            # and a robot whose processes took longer than the grace to come up would run
+            # its first rounds without neighbours that are there. A module that updated
+            # alone could not tell that its own reading is an outlier (§IV-B rule 1), and
+            # a neighbour would take its stuck value for one that persisted (rule 2).
+            if nb.alive is None and nb.latest is None:
+                nb.since = max(nb.since, now)
         heard = [nb.latest.seq for nb in self.neighbours.values() if nb.latest is not None]
         self.seq = max(heard, default=0)  # a module joining a running robot takes its round
         self.state = dataclasses.replace(self.state, seq=np.array([self.seq]))

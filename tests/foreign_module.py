@@ -1464,7 +1464,7 @@ class Module:
     def present(self, n: Neighbour, now) -> bool:
         if n.alive == "up":
             return True
-        if n.alive == "unknown":  # within the grace of t_open(n), never of the start (§5.4)
+        if n.alive == "unknown":  # within the grace of t_open(n), or of the start if later (§5.4)
             return now - n.since < self.grace
         return False
 
@@ -1603,6 +1603,9 @@ class Module:
             if self.gait == "heading":
                 self.phi_y = self.rng.uniform(0.0, 2 * math.pi)
         self.phi_prev, self.phi_y_prev = self.phi, self.phi_y  # no momentum at the start
+        for n in self.neigh.values():  # §5.4: an unknown neighbour's grace runs from here at the earliest
+            if n.alive == "unknown" and n.latest is None:
+                n.since = max(n.since, now)
         seqs = [n.latest["seq"] for n in self.neigh.values() if n.latest is not None]
         self.seq = max(seqs) if seqs else 0
         if self.phase_rule == "accelerated":

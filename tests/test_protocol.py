@@ -124,6 +124,31 @@ def test_never_seen_neighbour_is_waited_for_only_during_the_grace_period():
     assert [m.seq for m in published(p)] == [1]
 
 
+
+def test_the_grace_runs_from_the_start_when_the_inputs_come_late():
+    """A module process learns its faces when it is launched; its reading comes once the
+    orchestrator has seen every token, which on a loaded machine can be after the grace.
+    Its neighbours' tokens can reach it later still: it must wait for them as at any start.
+    Updated alone it could not see that its stuck reading is an outlier, and a neighbour
+    would take the unchanged stuck value of its next state for one that persisted."""
+    cfg = ProtocolConfig(module=1, mode="async", period=0.1, jitter=0.0,
+                         faults=(SensorFault(1, "stuck", 1.0, 3),))
+    p = ModuleProtocol(cfg, now=0.0)
+    p.receive("faces", FacesMsg(1, FACES).to_wire(), 0.0)
+    p.take()
+    late = cfg.neighbour_grace + 1.0
+    p.receive("sense", SenseMsg(1, (0.1, 0.1, 0.1, 0.1)).to_wire(), late)
+    p.advance(late)
+    (first,) = published(p)
+    assert (first.seq, first.direction, first.confidence) == (0, 3, 1.0)
+    p.advance(late + 0.3)
+    assert [m.seq for m in published(p)] == [0]  # its start state again; its neighbours are waited for
+    for nid in (0, 2):
+        p.receive("state", state(nid, 0, direction=2, confidence=0.1, sensed=0.1), late + 0.3, sender=nid)
+    p.advance(late + 0.31)
+    (msg,) = published(p)
+    assert msg.seq == 1 and msg.sensed == 1.0 and (msg.direction, msg.confidence) == (2, 0.1)
+
 def test_catch_up_after_a_restart_takes_the_robots_round():
     p = module()
     alive(p, 0, 2)
