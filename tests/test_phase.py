@@ -6,7 +6,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from module_node.core import (
-    AlphaError, check_alpha, default_alpha, desired_offsets, phase_error, phase_update, t_min,
+    AlphaError, accelerated_update, check_alpha, default_alpha, desired_offsets, phase_error, phase_update, t_min,
 )
 from module_node.shapes import random_shape, resolve_shape
 from orchestrator.engines.batch import Fleet, run_phase
@@ -103,3 +103,27 @@ def test_unwrapped_phases_escape_vortex_like_start():
                     np.full(shape.n, default_alpha(shape.max_degree)), "sync",
                     np.random.default_rng(0), 20_000)
     assert res.t_min[0] >= 0
+
+
+_angle = st.floats(-20.0, 20.0, allow_nan=False)
+
+
+@settings(max_examples=200)
+@given(st.lists(st.tuples(_angle, st.sampled_from([0.0, math.pi, -math.pi]), _angle, st.booleans()),
+                min_size=4, max_size=4),
+       _angle, _angle, st.permutations(range(4)))
+def test_an_update_is_the_same_to_the_bit_whichever_faces_hold_the_neighbours(slots, phi, prev, perm):
+    """A module turned a quarter turn holds the same neighbours on other faces: Alg. 1's
+    step and the accelerated rule's must not depend on the order of its faces, not even in
+    the last bit (in physics such a bit grows, by contact, to centimetres within a minute)."""
+    nphi, off, step, present = (np.array([[s[k] for s in slots]]) for k in range(4))
+    present = present.astype(bool)
+    p = list(perm)
+    assert phase_update([phi], nphi, off, present, 0.2)[0] == \
+        phase_update([phi], nphi[:, p], off[:, p], present[:, p], 0.2)[0]
+    lag = np.array([[0.5, -1.0, 2.5, 0.0]])
+    one = accelerated_update([phi], nphi, off, present, 0.2, [prev], [6], neighbour_step=step, lag=lag,
+                             step_clip=True)
+    other = accelerated_update([phi], nphi[:, p], off[:, p], present[:, p], 0.2, [prev], [6],
+                               neighbour_step=step[:, p], lag=lag[:, p], step_clip=True)
+    assert one[0] == other[0]

@@ -56,6 +56,15 @@ def desired_offsets(direction, slots: int = 4) -> np.ndarray:
     return np.where(front, math.pi, np.where(back, -math.pi, 0.0))
 
 
+def face_sum(terms, present) -> np.ndarray:
+    """Σ over a module's faces of ``terms`` (B, K) where ``present``, summed in the order of
+    the values, not of the faces: floating-point addition is not associative, and a module
+    turned a quarter turn holds the same terms on other faces, so summed face by face its
+    new phase would differ from the unturned module's in the last bits (which contact then
+    amplifies). Sorted, the same terms give the same sum to the bit."""
+    return np.sort(np.where(present, terms, 0.0), axis=1).sum(axis=1)
+
+
 def phase_update(phi, neighbour_phi, offsets, present, alpha: float) -> np.ndarray:
     """Alg. 1 line 11 for a batch: φ_i + α Σ_{j present} (φ_j − φ_i − φ*_ij).
 
@@ -63,7 +72,7 @@ def phase_update(phi, neighbour_phi, offsets, present, alpha: float) -> np.ndarr
     """
     phi = np.asarray(phi, float)
     diff = np.asarray(neighbour_phi, float) - phi[:, None] - offsets
-    return phi + alpha * np.where(present, diff, 0.0).sum(axis=1)
+    return phi + alpha * face_sum(diff, present)
 
 
 def module_errors(phi, neighbours, offsets) -> np.ndarray:
@@ -160,15 +169,15 @@ def accelerated_update(phi, neighbour_phi, offsets, present, alpha, phi_prev, di
     step = np.where(present, step, 0.0)
     v = phi - np.asarray(phi_prev, float)
     if step_clip:
-        g0 = alpha * np.where(present, target - phi[:, None], 0.0).sum(axis=1)
+        g0 = alpha * face_sum(target - phi[:, None], present)
         bound = (np.abs(v) + np.abs(g0))[:, None]
         step = np.clip(step, -bound, bound)
     aligned = target
     if lag is not None:
         lag = np.nan_to_num(np.asarray(lag, float), nan=0.0)
         aligned = target + np.clip(lag, -LAG_CAP, LAG_CAP) * step
-    g = alpha * np.where(present, aligned - phi[:, None], 0.0).sum(axis=1)
-    u = v + smoothing * np.where(present, step - v[:, None], 0.0).sum(axis=1)
+    g = alpha * face_sum(aligned - phi[:, None], present)
+    u = v + smoothing * face_sum(step - v[:, None], present)
     new = phi + g + momentum(diameter, gain) * u
     if clamp:
         lo = np.minimum(phi, np.where(present, target, np.inf).min(axis=1))
