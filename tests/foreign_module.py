@@ -679,12 +679,16 @@ def desired_offset(d: int, face: int) -> float:
 
 def phase_update(phi, d, slot_phases, alpha):
     """Alg. 1: slot_phases = list of 4, None for an absent slot."""
+    terms = [slot_phases[k] - phi - desired_offset(d, k + 1) for k in range(4) if slot_phases[k] is not None]
+    return phi + alpha * ordered_sum(terms)
+
+
+def ordered_sum(terms):
+    """§7.3: a sum over the faces is taken in ascending order of its terms."""
     acc = 0.0
-    for k in range(4):
-        if slot_phases[k] is None:
-            continue
-        acc += slot_phases[k] - phi - desired_offset(d, k + 1)
-    return phi + alpha * acc
+    for t in sorted(terms):
+        acc += t
+    return acc
 
 
 # --------------------------------------------------------------------------- the accelerated rule (§7.3)
@@ -707,7 +711,7 @@ def accelerated_update(phi, phi_prev, d, nbrs, alpha, dhat):
 
     lo, hi: the least and greatest of φ and the held targets φ_j − φ*_j (no lag shift)."""
     v = phi - phi_prev
-    g = smooth = 0.0
+    gs, smooths = [], []
     lo = hi = phi
     for k, n in enumerate(nbrs):
         if n is None:
@@ -716,12 +720,12 @@ def accelerated_update(phi, phi_prev, d, nbrs, alpha, dhat):
         if not (math.isfinite(pj) and math.isfinite(vj)):
             continue  # treated as absent
         target = pj - desired_offset(d, k + 1)
-        g += target + _clip(lag, -LAG_CAP, LAG_CAP) * vj - phi
-        smooth += vj - v
+        gs.append(target + _clip(lag, -LAG_CAP, LAG_CAP) * vj - phi)
+        smooths.append(vj - v)
         lo, hi = min(lo, target), max(hi, target)
     D = _clip(dhat, 0, DHAT_MAX)
     beta = (D / (D + 1)) ** 2
-    return _clip(phi + alpha * g + beta * (v + SMOOTH * smooth), lo, hi)
+    return _clip(phi + alpha * ordered_sum(gs) + beta * (v + SMOOTH * ordered_sum(smooths)), lo, hi)
 
 
 #: The diameter estimate (docs/phase_accelerated.md, "The learned parameter"): a follower
