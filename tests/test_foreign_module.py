@@ -1028,10 +1028,14 @@ def walk_args(shape, light, cycles, warmup):
 
 def walk_beside_all_amorph(tmp_path: Path, args, external: int):
     """:func:`run_external` of ``amorph ARGS`` with module ``external`` foreign, then the
-    same command all-amorph; returns (summary, run.json, logs, the all-amorph summary)."""
+    same command all-amorph; returns (summary, run.json, logs, the all-amorph summary).
+    The all-amorph robot walks in the in-process engine, whose path the module processes
+    walk to 1e-6 (tests/test_physics.py, tests/test_turned_robots.py)."""
     summary, run, logs = run_external(tmp_path, args, external)
     base = tmp_path / "all-amorph"
-    p = subprocess.run([*amorph_cmd(), *args, "--out", str(base)], cwd=ROOT, capture_output=True, text=True,
+    k = args.index("--robot")
+    inprocess = [*args[:k], *args[k + 2:], "--engine", "inprocess"]
+    p = subprocess.run([*amorph_cmd(), *inprocess, "--out", str(base)], cwd=ROOT, capture_output=True, text=True,
                        timeout=300)
     assert p.returncode == 0, p.stderr
     return summary, run, logs, json.loads((base / "summary.json").read_text())
