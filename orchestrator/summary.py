@@ -56,6 +56,7 @@ class ModuleRecord:
     alive: bool
     initial: Snapshot
     final: Snapshot
+    turn: int = 0  # quarter turns clockwise of the module's own north from the world's
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -68,7 +69,8 @@ class ModuleRecord:
     @classmethod
     def from_dict(cls, d: dict) -> "ModuleRecord":
         return cls(d["id"], d["row"], d["col"], {int(k): v for k, v in d["faces"].items()},
-                   d["faulty"], d.get("alive", True), Snapshot(**d["initial"]), Snapshot(**d["final"]))
+                   d["faulty"], d.get("alive", True), Snapshot(**d["initial"]), Snapshot(**d["final"]),
+                   d.get("turn", 0))
 
 
 @dataclass(frozen=True)
@@ -230,7 +232,7 @@ def finite_or_none(x) -> float | None:
 def module_records(shape: Shape, faulty: set[int], initial, final, alive=None) -> list[ModuleRecord]:
     """Records of every module of ``shape`` from its ``initial`` and ``final`` snapshots."""
     return [ModuleRecord(i, r, c, shape.faces(i), i in faulty, alive is None or i in alive,
-                         initial[i], final[i]) for i, (r, c) in enumerate(shape.cells)]
+                         initial[i], final[i], int(shape.turn[i])) for i, (r, c) in enumerate(shape.cells)]
 
 
 def observed_summary(config, obs, judge, engine: str, processes: ProcessReport | None = None,

@@ -31,12 +31,19 @@ def test_direction_scaling_small(tmp_path):
 @pytest.mark.e2e
 def test_direction_scaling_over_processes_runs_again_what_another_seed_changed(tmp_path):
     """Kept process trials are the robots of their own seed: with another --seed into the
-    same --out every trial runs again, on the robot the batch engine ran too."""
+    same --out every trial runs again, on the robot the batch engine ran too. Every module
+    of every trial is turned at random (--turn-modules): each process reads the light by its
+    own faces, a stuck sensor points its own way, and each robot agrees on a right direction
+    in the world."""
     def scaling(seed: int) -> dict:
         r = runner.invoke(app, ["experiment", "direction-scaling", "--engine", "processes", "--trials", "3",
-                                "--max-modules", "8", "--seed", str(seed), "--out", str(tmp_path)])
+                                "--max-modules", "8", "--seed", str(seed), "--turn-modules", "1",
+                                "--out", str(tmp_path)])
         assert r.exit_code == 0, r.output
-        rows = json.loads((tmp_path / "results.json").read_text())["rows"]
+        res = json.loads((tmp_path / "results.json").read_text())
+        rows = res["rows"]
+        assert res["turn_modules"] == 1 and res["correct_fraction"] == 1.0, res
+        assert all(row["correct"] for row in rows), rows
         assert {(row["engine"], row["rule"]) for row in rows} == {("batch", "paper"), ("processes", "paper")}
         batch = {row["trial"]: row["modules"] for row in rows if row["engine"] == "batch"}
         ran = {}

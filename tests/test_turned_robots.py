@@ -54,7 +54,9 @@ def test_a_turned_robot_reads_its_own_faces_and_agrees_and_coordinates_as_unturn
         cc = consensus_config(spec, mode=mode, light="7.3,2.1", seed=3, phase_rule=phase_rule)
         assert bool(cc.shape.turns) == ("+" in spec)
         out.append(run_batch(cc))
+        assert [m.turn for m in out[-1].modules] == cc.shape.turn.tolist()  # summary.json says how each is turned
     a, b = out
+    assert any(m.turn for m in b.modules)
     assert a.agreed and b.agreed and a.agreed_direction == b.agreed_direction in (1, 3)
     assert (a.direction_iterations, a.phase_t_min) == (b.direction_iterations, b.phase_t_min)
     np.testing.assert_allclose([m.final.phase for m in a.modules], [m.final.phase for m in b.modules], atol=1e-9)
@@ -75,15 +77,6 @@ def test_a_tie_between_neighbours_is_drawn_by_their_ids_whichever_faces_they_tou
               id_rank(ids[:, perm], np.ones((1, 4), bool), 2))[0]
     who = lambda col, order: "own" if col < 2 else int(ids[0, order[col - 2]])
     assert who(c, [0, 1, 2, 3]) == who(c2, perm)
-
-
-def test_fig10_over_module_processes_refuses_turned_modules(tmp_path):
-    """Fig. 10's trials give each module a reading in the world's frame; over module
-    processes they are not turned yet (the batch engine turns them)."""
-    r = CliRunner().invoke(app, ["experiment", "direction-scaling", "--engine", "processes", "--turn-modules", "1",
-                                 "--out", str(tmp_path / "x")])
-    assert r.exit_code == 2 and "--turn-modules" in r.output, r.output
-    assert not (tmp_path / "x").exists()
 
 
 @settings(max_examples=40, deadline=None)

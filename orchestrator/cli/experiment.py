@@ -93,7 +93,7 @@ def direction_scaling(
     period: Annotated[float, typer.Option(min=0.001, max=10.0, help="processes: seconds between a module's updates.")] = D.period,
     direction: Annotated[Direction, typer.Option(help=DIRECTION_HELP)] = Direction.paper,
     outlier_share: Annotated[float, typer.Option(min=0.0, max=1.0, help="Share of the trials given one sensor stuck at 1.0 where it is an outlier (0: none, 1: every trial that has such a module).")] = D.outlier_share,
-    turn_modules: Annotated[Optional[int], typer.Option(min=0, max=2**63 - 1, metavar="SEED", help="Turn every module of every trial a random number of quarter turns (drawn from SEED): each reads the light and its neighbours in its own frame, from the faces that touch. Batch engine only.")] = D.turn_modules,
+    turn_modules: Annotated[Optional[int], typer.Option(min=0, max=2**63 - 1, metavar="SEED", help="Turn every module of every trial a random number of quarter turns (drawn from SEED): each reads the light and its neighbours in its own frame, from the faces that touch.")] = D.turn_modules,
 ):
     """Fig. 10: iterations to agree on a direction against graph diameter, sync and async.
 
@@ -103,9 +103,6 @@ def direction_scaling(
     if engine is Engine.batch:
         refuse_given([("--period", period != D.period)],
                      "needs --engine processes (the batch engine updates in rounds)")
-    else:
-        refuse_given([("--turn-modules", turn_modules is not None)],
-                     "needs --engine batch (module processes take no turned shapes yet)")
     _run(DirectionScaling(trials, seed, outlier_margin, engine.value, max_modules, period, direction.value,
                           outlier_share, turn_modules), out)
 

@@ -152,6 +152,7 @@ def _process_rows(made: list[Trial], params, seed: int, out, period: float, prog
     """Each trial as real module processes (async), resumable: a trial whose summary is
     already in ``out/trials``, made by the same code from the same robot, light and options,
     is not run again."""
+    from module_node.core.frames import turn_face
     from module_node.faults import SensorFault
     from orchestrator.experiments.trials import kept_or_made
     from orchestrator.output import replacing
@@ -163,8 +164,9 @@ def _process_rows(made: list[Trial], params, seed: int, out, period: float, prog
     for t, trial in enumerate(made):
         tdir = out / "trials" / f"{t:05d}"
         faults = ()
-        if trial.outlier is not None:
-            faults = (SensorFault(trial.outlier, "stuck", 1.0, int(trial.direction[trial.outlier])),)
+        if trial.outlier is not None:  # stuck toward its brightest face, named in its own frame
+            own = turn_face(int(trial.direction[trial.outlier]), -int(trial.shape.turn[trial.outlier]))
+            faults = (SensorFault(trial.outlier, "stuck", 1.0, int(own)),)
         cfg = ConsensusConfig(shape=trial.shape, mode="async", light=trial.light, faults=faults,
                               seed=seed + t, params=params, direction=direction)
         opts = ProcessOptions(period=period, until="direction", timeout=60.0)
@@ -204,14 +206,12 @@ def run(trials: int, seed: int, params: DirectionParams | None = None,
     (asynchronous) and ``fits`` are theirs; the batch engine's fits on the same trials
     are in ``batch_fits``. With ``direction="adaptive"`` the trials run on the adaptive
     rule, and on the paper's too, for the extra rounds it takes (``extra_over_paper``).
-    With ``turn_modules`` (batch only) every trial's modules are turned at random from that
-    seed (:func:`turned`).
+    With ``turn_modules`` every trial's modules are turned at random from that seed
+    (:func:`turned`), for both engines.
     """
     params = params or DirectionParams()
     if not 0.0 <= outlier_share <= 1.0:
         raise ValueError(f"outlier_share must be in [0, 1], got {outlier_share!r}")
-    if turn_modules is not None and engine != "batch":
-        raise ValueError("turn_modules: the batch engine only (module processes take no turned shapes yet)")
     made = make_trials(trials, seed, params, sizes, progress, outlier_share)
     if turn_modules is not None:
         made = turned(made, turn_modules)
