@@ -10,7 +10,8 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, ImageDraw
 
-from module_node.core.compass import FACE_VECTORS
+from module_node.core.compass import FACE_VECTORS, NORTH
+from module_node.core.frames import turn_face
 from module_node.sensing import Light, LightPath
 from orchestrator.measure import mean_angle
 
@@ -77,8 +78,19 @@ def _arrow(view: _View, d: ImageDraw.ImageDraw, at, heading: float, length: floa
                fill=(200, 30, 30), width=3)
 
 
+def own_north_marks(outlines: np.ndarray, turn) -> np.ndarray:
+    """(N, 2, 2): for each module a short needle from near its centre toward the middle of
+    its own north face (the world's face ``turn_face(north, turn)``), in the outlines' units."""
+    face = np.atleast_1d(turn_face(np.full(len(outlines), NORTH), np.asarray(turn)))
+    corners = np.array(FACE_CORNERS)[face - 1]  # (N, 2)
+    rows = np.arange(len(outlines))
+    mid = (outlines[rows, corners[:, 0]] + outlines[rows, corners[:, 1]]) / 2
+    centre = outlines.mean(axis=1)
+    return np.stack([centre + 0.15 * (mid - centre), centre + 0.8 * (mid - centre)], axis=1)
+
+
 def _frame(view: _View, outlines: np.ndarray, phases, dirs, trail, light_xy, label: str,
-           faces: np.ndarray | None = None, heading: float | None = None) -> Image.Image:
+           faces: np.ndarray | None = None, heading: float | None = None, turn=None) -> Image.Image:
     img = Image.new("RGB", (SIZE, SIZE), (250, 250, 246))
     d = ImageDraw.Draw(img)
     view.draw_light(d, light_xy)
@@ -93,6 +105,11 @@ def _frame(view: _View, outlines: np.ndarray, phases, dirs, trail, light_xy, lab
                     a, b = (outlines[m][c] for c in FACE_CORNERS[k])
                     mid, half = (a + b) / 2, (b - a) / 4
                     d.line(view.px(np.array([mid - half, mid + half])), fill=(20, 20, 20), width=4)
+    if turn is not None:  # a turned robot: each module's own north, a needle to that face
+        for a, b in own_north_marks(outlines, turn):
+            (x0, y0), (x1, y1) = view.px(np.array([a, b]))
+            d.line([(x0, y0), (x1, y1)], fill=(20, 20, 20), width=2)
+            d.ellipse([x1 - 3, y1 - 3, x1 + 3, y1 + 3], fill=(20, 20, 20))
     if heading is not None:
         _arrow(view, d, np.asarray(trail)[-1], heading, 1.5 * view.side)
     d.text((12, 10), label, fill=(20, 20, 20))
@@ -102,7 +119,8 @@ def _frame(view: _View, outlines: np.ndarray, phases, dirs, trail, light_xy, lab
 def render_run(frames_path: Path, light: Light | LightPath, gif_path: Path, png_path: Path,
                title: str = "", max_frames: int = 240) -> None:
     """Write the GIF (every recorded frame, thinned to ``max_frames``; under the heading gait
-    a red arrow from the centroid along the modules' mean heading) and the final PNG."""
+    a red arrow from the centroid along the modules' mean heading; on a robot with turned
+    modules a black needle in each module toward its own north) and the final PNG."""
     import imageio.v2 as imageio
 
     f = np.load(frames_path)
@@ -113,29 +131,31 @@ def render_run(frames_path: Path, light: Light | LightPath, gif_path: Path, png_
     view = _View(outlines, light, track, side)
     centroid = outlines.mean(axis=(1, 2))
     step = max(1, int(math.ceil(len(t) / max_frames)))
+    turn = f["turn"] if "turn" in f and f["turn"].any() else None
     images = []
     for k in list(range(0, len(t), step)) + ([len(t) - 1] if (len(t) - 1) % step else []):
         heading = mean_angle(f["heading"][k]) if "heading" in f else None
         images.append(np.asarray(_frame(view, outlines[k], phase[k], direction[k], centroid[:k + 1],
                                         track[k], f"{title}  t = {t[k]:6.1f} s",
-                                        f["faces"][k] if "faces" in f else None, heading)))
+                                        f["faces"][k] if "faces" in f else None, heading, turn)))
     tmp = gif_path.with_name(f".{gif_path.name}.tmp")
     imageio.mimsave(tmp, images, format="GIF", duration=0.08, loop=0)
     tmp.replace(gif_path)
-    _final_png(outlines[-1], phase[-1], direction[-1], centroid, track, view, png_path, title, t[-1])
+    _final_png(outlines[-1], phase[-1], direction[-1], centroid, track, view, png_path, title, t[-1], turn)
 
 
-def _final_png(outline, phases, dirs, centroid, track, view: _View, path: Path, title: str, t_end) -> None:
+def _final_png(outline, phases, dirs, centroid, track, view: _View, path: Path, title: str, t_end,
+               turn=None) -> None:
     from orchestrator.output import pyplot, save_figure
 
-    fig = final_figure(outline, phases, dirs, centroid, track, view, title, t_end)
+    fig = final_figure(outline, phases, dirs, centroid, track, view, title, t_end, turn)
     save_figure(fig, path)
     pyplot().close(fig)
 
 
-def final_figure(outline, phases, dirs, centroid, track, view: _View, title: str, t_end):
-    """The final PNG's figure: the modules at the end coloured by phase, the centroid's path,
-    the light, a colour bar. The title is the figure's, above the axes and the colour bar
+def final_figure(outline, phases, dirs, centroid, track, view: _View, title: str, t_end, turn=None):
+    """The final PNG's figure: the modules at the end coloured by phase (``turn`` given: with
+    a needle toward each module's own north), the centroid's path, the light, a colour bar. The title is the figure's, above the axes and the colour bar
     (an axes title is centred on the axes alone and runs under the colour bar when the
     robot is wide), on two lines, wrapped to the figure's width if still too long."""
     from matplotlib.patches import Polygon
@@ -148,6 +168,10 @@ def final_figure(outline, phases, dirs, centroid, track, view: _View, title: str
     for quad, phi, di in zip(outline, phases, dirs):
         colour = (0.6, 0.6, 0.6) if di == 0 else cmap((phi % (2 * math.pi)) / (2 * math.pi))
         ax.add_patch(Polygon(quad, closed=True, facecolor=colour, edgecolor="k", lw=0.8, alpha=0.9))
+    if turn is not None:
+        for a, b in own_north_marks(np.asarray(outline), turn):
+            ax.plot([a[0], b[0]], [a[1], b[1]], "-", color="k", lw=1.2)
+            ax.plot(b[0], b[1], "o", color="k", ms=2.5)
     ax.plot(centroid[:, 0], centroid[:, 1], "-", color="tab:blue", lw=1.5, label="centroid path")
     if view.light.direction:
         u = FACE_VECTORS[view.light.direction]

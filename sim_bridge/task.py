@@ -334,9 +334,11 @@ class PhysicsTask:
         (``outlines``), ``faces``, ``phase``, ``phase_y`` and ``heading`` (NaN unless the
         heading gait) and ``direction``, ``robot_turn`` (the heading gait: how far each
         module's robot frame is turned from the world's), where the light was
-        (``light_xy``), and the module ``side``. Directions and headings are the world's."""
+        (``light_xy``), the module ``side`` and each module's ``turn`` (quarter turns clockwise
+        of its own north from the world's). Directions and headings are the world's."""
         f = self._frames
         return {"t": np.array(f["t"]), "outlines": np.array(f["outlines"]), "faces": np.array(f["faces"]),
+                "turn": np.asarray(self.turn, np.int64),
                 "phase": np.array(f["phase"]), "phase_y": np.array(f["phase_y"]), "heading": np.array(f["heading"]),
                 "direction": np.array(f["direction"]), "robot_turn": np.array(f["robot_turn"]),
                 "light_xy": np.array(f["light_xy"], float), "side": np.float64(self.P.side)}

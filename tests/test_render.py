@@ -47,3 +47,14 @@ def test_the_title_is_whole_inside_the_figure_and_under_nothing(shape, light):
             assert not box.overlaps(ax.get_window_extent(renderer)), (ax, box)
     finally:
         pyplot().close(fig)
+
+
+def test_a_turned_modules_needle_points_to_its_own_north():
+    """The GIF and the final PNG mark each module of a turned robot with a needle toward its
+    own north face: the world's north unturned, east a quarter turn clockwise, and so on."""
+    from orchestrator.render import own_north_marks
+
+    square = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], float)  # SW, SE, NE, NW
+    marks = own_north_marks(np.stack([square] * 4), [0, 1, 2, 3])
+    tips = marks[:, 1] - 0.5
+    np.testing.assert_allclose(tips / np.linalg.norm(tips, axis=1)[:, None], [[0, 1], [1, 0], [0, -1], [-1, 0]])
