@@ -155,9 +155,10 @@ def _final_png(outline, phases, dirs, centroid, track, view: _View, path: Path, 
 
 def final_figure(outline, phases, dirs, centroid, track, view: _View, title: str, t_end, turn=None):
     """The final PNG's figure: the modules at the end coloured by phase (``turn`` given: with
-    a needle toward each module's own north), the centroid's path, the light, a colour bar. The title is the figure's, above the axes and the colour bar
-    (an axes title is centred on the axes alone and runs under the colour bar when the
-    robot is wide), on two lines, wrapped to the figure's width if still too long."""
+    a needle toward each module's own north), the centroid's path, the light, a colour bar.
+    The title is the figure's, above the axes and the colour bar (an axes title is centred
+    on the axes alone and runs under the colour bar when the robot is wide), on two lines,
+    wrapped to the figure's width if still too long."""
     from matplotlib.patches import Polygon
 
     from orchestrator.output import pyplot
