@@ -3,7 +3,7 @@ what and when, never of how many draw at once or in which order."""
 import numpy as np
 from hypothesis import given, settings, strategies as st
 
-from module_node.core.draws import Draws, lost, normal_where, pick
+from module_node.core.draws import Draws, gauss_of, key_of, lost, pick, uniforms
 
 seeds = st.integers(0, 2**63 - 1)
 
@@ -48,16 +48,31 @@ def test_uniform_and_normal_have_their_moments():
     assert abs(z.mean()) < 0.01 and abs(z.std() - 1) < 0.01
 
 
-def test_pick_and_normal_where_match_a_full_draw_where_used():
+def test_pick_and_a_normal_of_some_rows_match_a_full_draw_where_used():
     top = np.random.default_rng(0).random((300, 6)) < 0.4
     top[:, 0] |= ~top.any(axis=1)
     full = Draws(7, 1, np.arange(300), 2)
     want = np.argmax(np.where(top, (full.normal(size=300), full.random((300, 6)))[1], -1.0), axis=1)
     lazy = Draws(7, 1, np.arange(300), 2)
     rows = np.flatnonzero(top.sum(axis=1) > 1)
-    z = normal_where(lazy, 0.0, 1.0, 300, rows)
+    z = lazy.normal(0.0, 1.0, size=300, rows=rows)
     np.testing.assert_array_equal(pick(lazy, top), want)
-    np.testing.assert_array_equal(z[rows], Draws(7, 1, np.arange(300), 2).normal(size=300)[rows])
+    np.testing.assert_array_equal(z, Draws(7, 1, np.arange(300), 2).normal(size=300)[rows])
+    np.testing.assert_array_equal(lazy.drawn, top.sum(axis=1) > 1)
+
+
+def test_a_value_keyed_one_at_a_time_is_the_vectorised_draw():
+    """What a compiled rule draws value by value (key_of, uniforms, gauss_of) is what
+    Draws draws for the same row, call and index; the normal to within numpy's log."""
+    d = Draws(11, 1, np.arange(50), 3)
+    u = d.random((50, 6))
+    z = d.normal(0.0, 2.0, size=50)
+    row, first = Draws(11, 1, np.arange(50), 3).claim(2)
+    with np.errstate(over="ignore"):
+        one = np.array([[uniforms(key_of(row[b], np.uint64(first), np.uint64(i))) for i in range(6)] for b in range(50)])
+        g = np.array([gauss_of(key_of(row[b], np.uint64(first + 1), np.uint64(0)), 0.0, 2.0) for b in range(50)])
+    np.testing.assert_array_equal(one, u)
+    np.testing.assert_allclose(g, z, rtol=1e-14)
 
 
 def test_pick_is_uniform_among_ties():

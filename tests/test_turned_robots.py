@@ -10,7 +10,8 @@ from hypothesis import strategies as st
 from typer.testing import CliRunner
 
 from module_node.core import DirectionParams, Reading
-from module_node.core.draws import Draws, id_rank, pick
+from module_node.core.draws import Draws
+from module_node.core.direction import NeighbourOffers, direction_update, initial_direction_state
 from module_node.core.rules import RULES
 from module_node.shapes import resolve_shape
 from orchestrator.cli import app
@@ -68,15 +69,18 @@ def test_a_turned_robot_reads_its_own_faces_and_agrees_and_coordinates_as_unturn
 def test_a_tie_between_neighbours_is_drawn_by_their_ids_whichever_faces_they_touch(perm, seed):
     """Which of several equally good neighbours' values a module takes depends on the
     neighbours, not on the faces they came in by."""
-    ids = np.array([[7, 3, 9, 5]])
-    top = np.array([[False, True, True, False, True, True]])  # own candidates, then faces
-    perm = list(perm)
-    draws = Draws(seed, 1, [0], [4])
-    c = pick(draws, top, id_rank(ids, np.ones((1, 4), bool), 2))[0]
-    c2 = pick(Draws(seed, 1, [0], [4]), top[:, [0, 1] + [2 + p for p in perm]],
-              id_rank(ids[:, perm], np.ones((1, 4), bool), 2))[0]
-    who = lambda col, order: "own" if col < 2 else int(ids[0, order[col - 2]])
-    assert who(c, [0, 1, 2, 3]) == who(c2, perm)
+    ids, dirs = np.array([7, 3, 9, 5]), np.array([1, 2, 3, 4])
+    reading = Reading.of([1], [0.2])
+
+    def taken(order):
+        offers = NeighbourOffers(np.ones((1, 4), bool), ids[None, order], dirs[None, order], np.full((1, 4), 0.8),
+                                 np.zeros((1, 4)), np.full((1, 4), 0.5), np.ones((1, 4), np.int64),
+                                 np.full((1, 4), np.nan))
+        new = direction_update(initial_direction_state(reading), reading, offers, DirectionParams(),
+                               Draws(seed, 1, [0], [4]))
+        return int(new.direction[0])
+
+    assert taken(list(perm)) == taken([0, 1, 2, 3])
 
 
 @settings(max_examples=40, deadline=None)

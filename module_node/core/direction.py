@@ -26,7 +26,8 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from module_node.core.compass import NONE
-from module_node.core.draws import id_rank, normal_where, pick
+from module_node.core.compiled import run
+from module_node.core.draws import Draws, gauss_of, key_of, uniforms
 
 #: Default "much higher" margin. Adjacent modules' readings of the light field
 #: (module_node.sensing) differ by at most 0.30, steps included; 0.4 leaves room.
@@ -213,82 +214,220 @@ def direction_update(state: DirectionState, reading: Reading, offers: NeighbourO
     ``rng``: keyed :class:`~module_node.core.draws.Draws` (what the engines pass: only the
     rows that tie draw), or a Generator, drawn from the same amount on every call (B normal
     + B·(K+2) uniform values), so a run is reproducible from its seed whatever the data.
+    The rule itself is :func:`_paper_rows`, one module at a time
+    (:mod:`module_node.core.compiled`: plain Python for a few modules, compiled for many).
     """
     b, k = offers.present.shape
-    margin = params.outlier_margin
+    keyed = isinstance(rng, Draws)
+    if keyed:
+        rowkey, call = rng.claim(2)  # the tie's perturbation, then the pick among equals
+        noise, ukeys = np.zeros(0), np.zeros((0, 0))
+    else:
+        rowkey, call = np.zeros(b, np.uint64), 0
+        noise = rng.normal(0.0, params.tie_noise, size=b)
+        ukeys = np.ascontiguousarray(rng.random((b, k + 2)).T)
+    out_i = np.empty((6, b), np.int64)  # direction, seq, pending id, seq, direction; from_sensor
+    out_f = np.empty((5, b))  # confidence, tie, pending confidence, tie; bearing
+    drawn = np.zeros(b, bool)
 
-    r_ok = reading.valid()
-    r_conf = np.where(r_ok, reading.confidence, np.nan)
-    offered = offers.present & (offers.direction != NONE)
-    nb_sensed = np.where(offers.present & np.isfinite(offers.sensed), offers.sensed, np.nan)
+    def faces(x, dtype):
+        return np.ascontiguousarray(np.asarray(x, dtype).T)
 
-    # Rule 1: is my own reading an outlier?
-    outlier = own_outlier(r_conf, nb_sensed, margin)
+    i64, f64 = (lambda x: np.ascontiguousarray(x, np.int64)), (lambda x: np.ascontiguousarray(x, float))
+    run(_paper_rows, b, i64(state.direction), f64(state.confidence), f64(state.tie),
+        np.ascontiguousarray(state.from_sensor, bool), i64(state.seq), i64(state.pending_id),
+        i64(state.pending_seq), i64(state.pending_direction), f64(state.pending_confidence),
+        f64(state.pending_tie), f64(state.bearing), np.asarray(reading.direction, np.int64),
+        np.asarray(reading.confidence, float), np.asarray(reading.bearing, float),
+        faces(offers.present, bool), faces(offers.id, np.int64), faces(offers.direction, np.int64),
+        faces(offers.confidence, float), faces(offers.tie, float), faces(offers.sensed, float),
+        faces(offers.seq, np.int64), faces(offers.bearing, float), float(params.outlier_margin),
+        float(params.tie_noise), keyed, rowkey, np.uint64(call), noise, ukeys, out_i, out_f, drawn)
+    if keyed:
+        rng.drawn |= drawn
+    return DirectionState(direction=out_i[0], confidence=out_f[0], tie=out_f[1], from_sensor=out_i[5] != 0,
+                          seq=out_i[1], pending_id=out_i[2], pending_seq=out_i[3], pending_direction=out_i[4],
+                          pending_confidence=out_f[2], pending_tie=out_f[3], bearing=out_f[4])
 
-    # Rule 2: exactly one neighbour reading far above mine (or, with no reading of my own,
-    # far above every other neighbour's) is suspect; its offer must persist to be adopted.
-    ref = suspect_reference(r_ok, r_conf, nb_sensed)
-    with np.errstate(invalid="ignore"):
-        suspect = offered & np.isfinite(nb_sensed) & np.isfinite(ref) & (nb_sensed > ref + margin)
-    gated = suspect.sum(axis=1) == 1
-    s = np.argmax(suspect, axis=1)
-    rows = np.arange(b)
-    s_id, s_seq = offers.id[rows, s], offers.seq[rows, s]
-    s_dir, s_conf, s_tie = offers.direction[rows, s], offers.confidence[rows, s], offers.tie[rows, s]
-    same = ((state.pending_id == s_id) & (state.pending_direction == s_dir)
-            & (state.pending_confidence == s_conf) & (state.pending_tie == s_tie))
-    persisted = same & (s_seq > state.pending_seq)
-    blocked = gated & ~persisted
-    renew = gated & ~same
 
-    # Candidates: 0 = held value, 1 = own reading, 2.. = neighbours' offers.
-    held_ok = (state.direction != NONE) & ~(outlier & state.from_sensor)
-    with np.errstate(invalid="ignore"):
-        read_ok = r_ok & ~outlier & ~(held_ok & (state.confidence >= r_conf))
-    nb_ok = offered & ~(blocked[:, None] & (np.arange(k)[None, :] == s[:, None]))
-    ok = np.concatenate([held_ok[:, None], read_ok[:, None], nb_ok], axis=1)
-    cdir = np.concatenate([state.direction[:, None], reading.direction[:, None], offers.direction], axis=1)
-    cconf = np.concatenate([state.confidence[:, None], np.nan_to_num(r_conf)[:, None], offers.confidence], axis=1)
-    ctie = np.concatenate([state.tie[:, None], np.zeros((b, 1)), offers.tie], axis=1)
-    cbear = np.concatenate([state.bearing[:, None], reading.bearing[:, None], offers.bearing], axis=1)
-    cconf = np.where(ok, cconf, -np.inf)
+def _paper_rows(s_dir, s_conf, s_tie, s_from, s_seq, p_id, p_seq, p_dir, p_conf, p_tie, s_bear,
+                r_dir, r_conf_in, r_bear, o_present, o_id, o_dir, o_conf, o_tie, o_sensed, o_seq, o_bear,
+                margin, tie_noise, keyed, rowkey, call, noise, ukeys, out_i, out_f, drawn):
+    """§IV-B for each row b: the module's state (``s_*``, ``p_*`` its pending offer), its
+    reading (``r_*``), its neighbours' offers (``o_*``, (K, B): face by face), then its new
+    state into ``out_i``/``out_f`` and whether it drew into ``drawn``. Draws: keyed (the
+    row's key ``rowkey``, calls ``call`` and ``call + 1`` of
+    :class:`~module_node.core.draws.Draws`) or given (``noise`` (B,), ``ukeys`` (K+2, B)).
 
-    top = best_candidates(ok, cconf, ctie)
-    first_dir = np.take_along_axis(cdir, np.argmax(top, axis=1)[:, None], 1)
-    differ = (top & (cdir != first_dir)).any(axis=1)
-    # A tie with a different direction that involves me: perturb my own tie value.
-    mine = differ[:, None] & top[:, :2]
-    noise = normal_where(rng, 0.0, params.tie_noise, b, np.flatnonzero(differ))
-    ctie[:, :2] = np.where(mine, ctie[:, :2] + noise[:, None], ctie[:, :2])
-    tied = np.flatnonzero(differ)  # only a perturbed tie can change the best
-    top[tied] = best_candidates(ok[tied], cconf[tied], ctie[tied])
-    # The best candidates share confidence and tie; where they share the direction and the
-    # bearing too and would leave the value equally the module's own reading or not, which
-    # one is taken changes nothing, so the first is taken and nothing is drawn.
-    own = np.concatenate([state.from_sensor[:, None], np.ones((b, 1), bool), np.zeros((b, k), bool)], axis=1)
-    first = np.argmax(top, axis=1)[:, None]
-    b0 = np.take_along_axis(cbear, first, 1)
-    alike = ~(top & ((cdir != np.take_along_axis(cdir, first, 1))
-                     | (own != np.take_along_axis(own, first, 1))
-                     | ((cbear != b0) & ~(np.isnan(cbear) & np.isnan(b0))))).any(axis=1)
-    c = pick(rng, top & ~(alike[:, None] & (np.arange(k + 2)[None, :] != first)),
-             id_rank(offers.id, offers.present, 2))  # by neighbour id: the same whichever face
-    any_ok = ok.any(axis=1)
+    Candidates: 0 = held value, 1 = own reading, 2.. = the neighbours' offers, each with an
+    ok, a direction, a confidence (−∞ when not ok), a tie and a bearing; the best by
+    (confidence, tie) wins, as in the module docstring, and a NaN among them, as numpy's
+    max has it, leaves no best."""
+    k = o_present.shape[0]
+    n = k + 2
+    inf = np.inf
+    last = np.iinfo(np.int64).max  # an absent face's id: after every neighbour
 
-    new_tie = np.where(mine[:, 0], ctie[:, 0], state.tie)  # my perturbation is kept
-    return DirectionState(
-        direction=np.where(any_ok, cdir[rows, c], NONE).astype(np.int64),
-        confidence=np.where(any_ok, cconf[rows, c], 0.0),
-        tie=np.where(any_ok, ctie[rows, c], new_tie),
-        from_sensor=any_ok & ((c == 1) | ((c == 0) & state.from_sensor)),
-        seq=state.seq + 1,
-        pending_id=np.where(gated, np.where(renew, s_id, state.pending_id), -1),
-        pending_seq=np.where(gated & renew, s_seq, np.where(gated, state.pending_seq, 0)),
-        pending_direction=np.where(gated & renew, s_dir, np.where(gated, state.pending_direction, 0)),
-        pending_confidence=np.where(gated & renew, s_conf, np.where(gated, state.pending_confidence, 0.0)),
-        pending_tie=np.where(gated & renew, s_tie, np.where(gated, state.pending_tie, 0.0)),
-        bearing=np.where(any_ok, cbear[rows, c], np.nan),
-    )
+    def best(ok, conf, tie, top):  # the best by (confidence, tie); a NaN leaves none, as numpy's max
+        mc, nan = -inf, False
+        for i in range(conf.shape[0]):
+            if conf[i] != conf[i]:
+                nan = True
+            elif conf[i] > mc:
+                mc = conf[i]
+        mt, nan_t = -inf, False
+        for i in range(conf.shape[0]):
+            at = ok[i] and not nan and conf[i] == mc
+            if at and tie[i] != tie[i]:
+                nan_t = True
+            elif at and tie[i] > mt:
+                mt = tie[i]
+        for i in range(conf.shape[0]):
+            top[i] = ok[i] and not nan and conf[i] == mc and not nan_t and tie[i] == mt
+
+    def first(top):  # numpy's argmax of a mask: its first True, else 0
+        for i in range(top.shape[0]):
+            if top[i]:
+                return i
+        return 0
+
+    ok = np.zeros(n, np.bool_)
+    cdir = np.zeros(n, np.int64)
+    cconf = np.zeros(n)
+    ctie = np.zeros(n)
+    cbear = np.zeros(n)
+    own = np.zeros(n, np.bool_)
+    top = np.zeros(n, np.bool_)
+    keys = np.zeros(n)
+    nbs = np.zeros(k)
+    for b in range(s_dir.shape[0]):
+        rc = r_conf_in[b]
+        r_ok = (rc == rc) and abs(rc) != inf and rc >= 0.0 and rc <= 1.0 and r_dir[b] >= 1 and r_dir[b] <= 4
+        # The neighbours' readings (NaN: unknown); rule 1: mine far above every known one.
+        known, nb_max = False, -inf
+        for j in range(k):
+            x = o_sensed[j, b]
+            nbs[j] = x if (o_present[j, b] and x == x and abs(x) != inf) else np.nan
+            if nbs[j] == nbs[j]:
+                known = True
+                if nbs[j] > nb_max:
+                    nb_max = nbs[j]
+        outlier = r_ok and known and rc > nb_max + margin
+        # Rule 2: exactly one offering neighbour far above my reading (or, with none of my
+        # own, above the best of the others).
+        first_hi, top1 = 0, -inf
+        for j in range(k):
+            x = nbs[j] if nbs[j] == nbs[j] else -inf
+            if x > top1:
+                first_hi, top1 = j, x
+        top2 = -inf
+        for j in range(k):
+            x = nbs[j] if nbs[j] == nbs[j] else -inf
+            if j != first_hi and x > top2:
+                top2 = x
+        count, s = 0, -1
+        for j in range(k):
+            ref = rc if r_ok else (top2 if j == first_hi else top1)
+            if (o_present[j, b] and o_dir[j, b] != NONE and nbs[j] == nbs[j] and abs(ref) != inf
+                    and nbs[j] > ref + margin):
+                count += 1
+                if s < 0:
+                    s = j
+        gated = count == 1
+        blocked, renew = False, False
+        if gated:
+            same = (p_id[b] == o_id[s, b] and p_dir[b] == o_dir[s, b] and p_conf[b] == o_conf[s, b]
+                    and p_tie[b] == o_tie[s, b])
+            blocked = not (same and o_seq[s, b] > p_seq[b])
+            renew = not same
+        # The candidates.
+        held_ok = s_dir[b] != NONE and not (outlier and s_from[b])
+        ok[0] = held_ok
+        ok[1] = r_ok and not outlier and not (held_ok and s_conf[b] >= rc)
+        cdir[0], cconf[0], ctie[0], cbear[0], own[0] = s_dir[b], s_conf[b], s_tie[b], s_bear[b], s_from[b]
+        cdir[1], cconf[1], ctie[1], cbear[1], own[1] = r_dir[b], rc if r_ok else 0.0, 0.0, r_bear[b], True
+        for j in range(k):
+            ok[2 + j] = o_present[j, b] and o_dir[j, b] != NONE and not (blocked and j == s)
+            cdir[2 + j], cconf[2 + j], ctie[2 + j] = o_dir[j, b], o_conf[j, b], o_tie[j, b]
+            cbear[2 + j], own[2 + j] = o_bear[j, b], False
+        any_ok = False
+        for i in range(n):
+            if not ok[i]:
+                cconf[i] = -inf
+            any_ok = any_ok or ok[i]
+        # The best by (confidence, tie); a tie with another direction that involves me:
+        # perturb my own tie value (only a perturbed tie can change the best).
+        best(ok, cconf, ctie, top)
+        f = first(top)
+        differ = False
+        for i in range(n):
+            differ = differ or (top[i] and cdir[i] != cdir[f])
+        mine0 = False
+        if differ:
+            drawn[b] = True
+            if keyed:
+                z = gauss_of(key_of(rowkey[b], call, np.uint64(0)), 0.0, tie_noise)
+            else:
+                z = noise[b]
+            mine0 = top[0]
+            for i in range(2):
+                if top[i]:
+                    ctie[i] = ctie[i] + z
+            best(ok, cconf, ctie, top)
+        # Equal best candidates alike in direction, bearing and whether the value is the
+        # module's own reading leave the same value: the first is taken, nothing drawn.
+        f = first(top)
+        b0 = cbear[f]
+        alike = True
+        for i in range(n):
+            if top[i] and (cdir[i] != cdir[f] or own[i] != own[f]
+                           or (cbear[i] != b0 and not (cbear[i] != cbear[i] and b0 != b0))):
+                alike = False
+        many = 0
+        for i in range(n):
+            if alike and i != f:
+                top[i] = False
+            if top[i]:
+                many += 1
+        c = f
+        if many > 1 or not keyed:
+            # One key per candidate, taken in the order of its neighbour's id (absent faces
+            # last, by face): the same pick whichever face a neighbour touches.
+            for i in range(n):
+                rank = i
+                if i >= 2:
+                    rank = 2
+                    ki = o_id[i - 2, b] if o_present[i - 2, b] else last
+                    for j in range(k):
+                        kj = o_id[j, b] if o_present[j, b] else last
+                        if kj < ki or (kj == ki and j < i - 2):
+                            rank += 1
+                if keyed:
+                    keys[i] = uniforms(key_of(rowkey[b], call + np.uint64(1), np.uint64(rank)))
+                else:
+                    keys[i] = ukeys[rank, b]
+            most = -1.0
+            for i in range(n):
+                if top[i] and keys[i] > most:
+                    c, most = i, keys[i]
+            if many > 1:
+                drawn[b] = True
+        new_tie = ctie[0] if mine0 else s_tie[b]
+        if any_ok:
+            out_i[0, b], out_f[0, b], out_f[1, b], out_f[4, b] = cdir[c], cconf[c], ctie[c], cbear[c]
+        else:
+            out_i[0, b], out_f[0, b], out_f[1, b], out_f[4, b] = NONE, 0.0, new_tie, np.nan
+        out_i[5, b] = 1 if any_ok and (c == 1 or (c == 0 and s_from[b])) else 0
+        out_i[1, b] = s_seq[b] + 1
+        if gated and renew:
+            out_i[2, b], out_i[3, b], out_i[4, b] = o_id[s, b], o_seq[s, b], o_dir[s, b]
+            out_f[2, b], out_f[3, b] = o_conf[s, b], o_tie[s, b]
+        elif gated:
+            out_i[2, b], out_i[3, b], out_i[4, b] = p_id[b], p_seq[b], p_dir[b]
+            out_f[2, b], out_f[3, b] = p_conf[b], p_tie[b]
+        else:
+            out_i[2, b], out_i[3, b], out_i[4, b] = -1, 0, 0
+            out_f[2, b], out_f[3, b] = 0.0, 0.0
 
 
 def direction_settled(old: DirectionState, new: DirectionState, drawn: np.ndarray) -> np.ndarray:

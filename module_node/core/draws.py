@@ -16,6 +16,8 @@ of one :class:`Draws` gets its own key, so two draws in one update never share v
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 #: What a module draws for. Each stream is keyed apart, so adding a draw to one never
@@ -39,11 +41,15 @@ def _mix(x: np.ndarray) -> np.ndarray:
     return x ^ (x >> _S31)
 
 
+_IV = np.uint64(0x6A09E667F3BCC908)
+_UNIT = 1.0 / 9007199254740992.0  # 2**-53
+
+
 def key(*parts) -> np.ndarray:
     """One uint64 key from integers or integer arrays (broadcast): each part is folded in
     with a mix, so (1, 2) and (2, 1) differ."""
     with np.errstate(over="ignore"):
-        h = np.uint64(0x6A09E667F3BCC908)
+        h = _IV
         for p in parts:
             p = np.asarray(p)
             if p.dtype.kind == "u":
@@ -54,9 +60,25 @@ def key(*parts) -> np.ndarray:
         return h
 
 
-def uniforms(k: np.ndarray) -> np.ndarray:
-    """Floats in [0, 1) from uint64 keys: their top 53 bits."""
-    return (k >> _S11).astype(np.float64) * (1.0 / 9007199254740992.0)
+def key_of(a, c, i):
+    """``key(a, c, i)`` of uint64 values (arrays broadcast): the key of draw ``i`` of call
+    ``c`` of a row keyed ``a``. Plain arithmetic, so a compiled rule calls it too."""
+    return _mix(_mix(_mix(_IV + _GOLDEN + a) + _GOLDEN + c) + _GOLDEN + i)
+
+
+def uniforms(k):
+    """Floats in [0, 1) from uint64 keys (arrays or one): their top 53 bits."""
+    return (k >> _S11) * _UNIT
+
+
+def gauss_of(k, loc: float, scale: float) -> float:
+    """One normal value from one key, by :meth:`Draws.normal`'s Box–Muller but with the C
+    library's ``log`` and ``cos``: a rule compiled by numba gets these, and the same rule
+    run as plain Python must get the same bits (numpy's vectorised ``log`` differs from
+    the C library's in the last bit of one value in a few hundred)."""
+    u1 = 1.0 - uniforms(k)
+    u2 = uniforms(_mix(k ^ _GOLDEN))
+    return loc + scale * math.sqrt(-2.0 * math.log(u1)) * math.cos(2.0 * math.pi * u2)
 
 
 class Draws:
@@ -87,10 +109,19 @@ class Draws:
         rest = int(np.prod(shape[1:], dtype=np.int64))
         idx = np.arange(rest, dtype=np.uint64)
         with np.errstate(over="ignore"):
-            k = key(row[:, None], self._calls, idx[None, :])
+            k = key_of(row[:, None], np.uint64(self._calls), idx[None, :])
         self._calls += 1
         k = k.reshape((row.shape[0],) + shape[1:])
         return k[0] if scalar else k
+
+    def claim(self, calls: int) -> tuple[np.ndarray, int]:
+        """For a rule that draws value by value (compiled): each row's key and the index of
+        the first of the ``calls`` calls it takes; draw ``i`` of call ``c`` of row ``b`` is
+        then keyed ``key_of(keys[b], c, i)``, as this class keys it. The caller marks
+        :attr:`drawn`."""
+        first = self._calls
+        self._calls += calls
+        return self._row, first
 
     def random(self, size=None, rows=None):
         """Uniform floats in [0, 1) of shape ``size``; ``rows``: only those rows of it (the
@@ -113,48 +144,17 @@ class Draws:
         return float(z) if size is None else z
 
 
-def normal_where(rng, loc: float, scale: float, b: int, rows: np.ndarray) -> np.ndarray:
-    """B normal values of which only ``rows`` are used: keyed draws compute just those (the
-    rest 0); a :class:`numpy.random.Generator` draws all B, as it always has."""
-    if isinstance(rng, Draws):
-        out = np.zeros(b)
-        out[rows] = rng.normal(loc, scale, size=b, rows=rows)
-        return out
-    return rng.normal(loc, scale, size=b)
-
-
-def pick(rng, top: np.ndarray, rank: np.ndarray | None = None) -> np.ndarray:
+def pick(rng, top: np.ndarray) -> np.ndarray:
     """For each row of ``top`` (B, n) bool, the index of one of its True entries, each as
     likely (one uniform key per entry, the largest wins). Keyed draws compute keys only for
-    rows with more than one True; a Generator draws B·n keys, as it always has. ``rank``
-    (B, n), a permutation of 0…n−1 per row: entry c takes the ``rank[:, c]``-th key, so the
-    pick follows the entries' ranks, not their columns (a module ranks its neighbours by id,
-    not by the face they touch: it has no compass)."""
+    rows with more than one True; a Generator draws B·n keys, as it always has."""
     if not isinstance(rng, Draws):
-        keys = rng.random(top.shape)
-        if rank is not None:
-            keys = np.take_along_axis(keys, rank, axis=1)
-        return np.argmax(np.where(top, keys, -1.0), axis=1)
+        return np.argmax(np.where(top, rng.random(top.shape), -1.0), axis=1)
     c = np.argmax(top, axis=1)
     multi = np.flatnonzero(top.sum(axis=1) > 1)
     keys = rng.random(top.shape, rows=multi)
-    if rank is not None:
-        keys = np.take_along_axis(keys, rank[multi], axis=1)
     c[multi] = np.argmax(np.where(top[multi], keys, -1.0), axis=1)
     return c
-
-
-def id_rank(ids: np.ndarray, present: np.ndarray, ahead: int = 0) -> np.ndarray:
-    """(B, ahead + K): a rank per candidate for :func:`pick`, the first ``ahead`` candidates
-    (a module's own) in their order, then its neighbours' by ascending id (``ids``,
-    ``present`` (B, K); absent faces last, by face)."""
-    ids = np.asarray(ids, np.int64)
-    key = np.where(present, ids, np.iinfo(np.int64).max)
-    order = np.argsort(key, axis=1, kind="stable")
-    rank = np.empty_like(order)
-    np.put_along_axis(rank, order, np.broadcast_to(np.arange(ids.shape[1]), ids.shape), axis=1)
-    head = np.broadcast_to(np.arange(ahead), (ids.shape[0], ahead))
-    return np.concatenate([head, ahead + rank], axis=1)
 
 
 def lost(seed: int, receiver, sender, seq, loss: float, sending: int = 0) -> np.ndarray:
@@ -166,5 +166,5 @@ def lost(seed: int, receiver, sender, seq, loss: float, sending: int = 0) -> np.
     return uniforms(key(seed, STREAM_LINK, receiver, sender, seq, sending)) < loss
 
 
-__all__ = ["id_rank", "STREAM_ROUND", "STREAM_START", "STREAM_PHASE", "STREAM_SENSOR", "STREAM_LINK",
-           "Draws", "key", "uniforms", "normal_where", "pick", "lost"]
+__all__ = ["STREAM_ROUND", "STREAM_START", "STREAM_PHASE", "STREAM_SENSOR", "STREAM_LINK",
+           "Draws", "key", "key_of", "uniforms", "gauss_of", "pick", "lost"]

@@ -206,6 +206,10 @@ class Rounds:
         m = fleet.modules
         self.nb = fleet.neighbours
         self.j = np.where(self.nb >= 0, self.nb, 0)
+        # The same face by face, (4, M): a round gathers its (B, 4) arrays through these, so
+        # they come out column by column (Fortran order), in which a rule's reductions over
+        # the four faces run along contiguous memory (an order of magnitude faster).
+        self.nb_t, self.j_t = np.ascontiguousarray(self.nb.T), np.ascontiguousarray(self.j.T)
         self.back = back_slots(self.nb)
         self.ids = np.arange(m) - fleet.starts[fleet.robot]
         self.robot_seed = np.broadcast_to(np.asarray(seeds, np.int64), (fleet.robots,))[fleet.robot]
@@ -266,11 +270,14 @@ class Rounds:
         self.fields = self.int_fields + self.float_fields
         self._empty_i = np.array([self._empty[f] for f in self.int_fields], np.int64)
         self._empty_f = np.array([self._empty[f] for f in self.float_fields], float)
-        # The last message each module sent. Without loss it is what every live neighbour
-        # holds of it, so a round reads it from here; with loss each module keeps a table
-        # of the last message that reached it from each face.
-        self.pub_i = np.zeros((m, len(self.int_fields)), np.int64)
-        self.pub_f = np.zeros((m, len(self.float_fields)))
+        # The last message each module sent, field by field: (fields, M + 1), whose last
+        # column is the empty message (what a module holds of a free face or a dead
+        # neighbour), so a round's gather needs no masking. Without loss it is what every
+        # live neighbour holds of it, so a round reads it from here; with loss each module
+        # keeps a table of the last message that reached it from each face.
+        self.pub_i = np.zeros((len(self.int_fields), m + 1), np.int64)
+        self.pub_f = np.zeros((len(self.float_fields), m + 1))
+        self.pub_i[:, m], self.pub_f[:, m] = self._empty_i, self._empty_f
         self.sent_at = np.zeros(m)
         if loss:
             self.held_i = np.broadcast_to(self._empty_i, (m, 4, len(self.int_fields))).copy()
@@ -324,14 +331,14 @@ class Rounds:
         if rows.size == 0:
             return
         if quiet:
-            self.pub_i[rows, self._seq_at] = self.seq[rows]
+            self.pub_i[self._seq_at, rows] = self.seq[rows]
         else:
             new_i = self._pack(self.int_fields, rows, np.int64)
             new_f = self._pack(self.float_fields, rows, float)
             if self.skip and not self.loss:  # what every live neighbour now holds of them
-                said = self._said(self.pub_i[rows], self.pub_f[rows], new_i, new_f)
+                said = self._said(self.pub_i[:, rows], self.pub_f[:, rows], new_i, new_f)
                 self._stir(self.nb[rows][said])
-            self.pub_i[rows], self.pub_f[rows] = new_i, new_f
+            self.pub_i[:, rows], self.pub_f[:, rows] = new_i, new_f
         self.sent_at[rows] = now
         if not self.loss:
             return
@@ -342,19 +349,19 @@ class Rounds:
         src, slot = np.nonzero(ok)
         q, t, sender = q[src, slot], t[src, slot], rows[src]
         repeat = self.heard[q, t] & (self.held_i[q, t, self._seq_at] == self.seq[sender])  # keeps its first arrival
+        sent_i, sent_f = self.pub_i[:, sender].T, self.pub_f[:, sender].T
         if self.skip:
-            said = ~self.heard[q, t] | self._said(self.held_i[q, t], self.held_f[q, t], self.pub_i[sender],
-                                                  self.pub_f[sender])
+            said = ~self.heard[q, t] | self._said(self.held_i[q, t].T, self.held_f[q, t].T, sent_i.T, sent_f.T)
             self._stir(q[said])
-        self.held_i[q, t] = self.pub_i[sender]
-        self.held_f[q, t] = self.pub_f[sender]
+        self.held_i[q, t] = sent_i
+        self.held_f[q, t] = sent_f
         self.heard[q, t] = True
         self.at[q, t] = np.where(repeat, self.at[q, t], self.sent_at[sender])
 
     def _said(self, old_i, old_f, new_i, new_f) -> np.ndarray:
-        """Rows of messages that say something new beside the count (NaN equals NaN)."""
+        """Which messages (fields, n) say something new beside the count (NaN equals NaN)."""
         f = (old_f != new_f) & ~(np.isnan(old_f) & np.isnan(new_f))
-        return (old_i[:, self._said_i] != new_i[:, self._said_i]).any(axis=1) | f.any(axis=1)
+        return (old_i[self._said_i] != new_i[self._said_i]).any(axis=0) | f.any(axis=0)
 
     def _stir(self, modules) -> None:
         """``modules`` (−1: none) hold something new: their next update is computed."""
@@ -362,9 +369,9 @@ class Rounds:
         self.dirty[modules[modules >= 0]] = True
 
     def _pack(self, fields, rows, dtype) -> np.ndarray:
-        out = np.empty((len(rows), len(fields)), dtype)
+        out = np.empty((len(fields), len(rows)), dtype)
         for k, f in enumerate(fields):
-            out[:, k] = self.published(f, rows)
+            out[k] = self.published(f, rows)
         return out
 
     # ---- one round of some modules ----------------------------------------------------
@@ -385,10 +392,10 @@ class Rounds:
                 self.updated_at[quiet] = now[idle]
                 self._publish(quiet, now[idle], quiet=True)
                 rows, now = rows[~idle], now[~idle]
-        jr = self.j[rows]
-        present = self.nb[rows] >= 0
+        jr = self.j_t.take(rows, axis=1).T
+        present = (self.nb_t.take(rows, axis=1) >= 0).T
         if not everyone:
-            present &= self.alive[jr]
+            present &= self.alive[jr.T].T
         if self.loss and self.mode == "async":
             ready = async_ready(present, self.heard[rows])
             rows, now, present, jr = rows[ready], now[ready], present[ready], jr[ready]
@@ -396,18 +403,21 @@ class Rounds:
             return
         if self.loss:
             use = present & self.heard[rows]
-            hi, hf, at = self.held_i[rows], self.held_f[rows], self.at[rows]
-        else:  # every live neighbour's last message is in
+            hi = np.moveaxis(np.where(use[..., None], self.held_i[rows], self._empty_i), -1, 0)
+            hf = np.moveaxis(np.where(use[..., None], self.held_f[rows], self._empty_f), -1, 0)
+            at = self.at[rows]
+        else:  # every live neighbour's last message is in (the empty one from a free face)
             use = present
-            hi, hf, at = self.pub_i[jr], self.pub_f[jr], self.sent_at[jr]
-        hi = np.where(use[..., None], hi, self._empty_i)
-        hf = np.where(use[..., None], hf, self._empty_f)
-        held = {f: hi[..., k] for k, f in enumerate(self.int_fields)}
-        held.update({f: hf[..., k] for k, f in enumerate(self.float_fields)})
+            sender = np.where(use, jr, self.fleet.modules).T
+            hi = [x[sender].T for x in self.pub_i]
+            hf = [x[sender].T for x in self.pub_f]
+            at = self.sent_at[jr.T].T
+        held = {f: hi[k] for k, f in enumerate(self.int_fields)}
+        held.update({f: hf[k] for k, f in enumerate(self.float_fields)})
         if self.still:
             offers = _Present(use)
         else:
-            offers = self.rule.offers(present=use, id=np.where(use, self.ids[jr], -1),
+            offers = self.rule.offers(present=use, id=np.where(use, self.ids[jr.T].T, -1),
                                       **{f: held[f] for f in self.rule.carried})
         lag = None
         if self.estimate is not None and self.mode == "async":
@@ -516,8 +526,8 @@ class Rounds:
             self.heard[g] = False
             src, slot = np.nonzero(live_nb)  # the neighbours' answers: their last state
             them = self.j[g][src, slot]
-            self.held_i[g[src], slot] = self.pub_i[them]
-            self.held_f[g[src], slot] = self.pub_f[them]
+            self.held_i[g[src], slot] = self.pub_i[:, them].T
+            self.held_f[g[src], slot] = self.pub_f[:, them].T
             self.heard[g[src], slot] = True
             self.at[g[src], slot] = now  # they arrive as it starts
         self._publish(g, np.full(g.size, now))
