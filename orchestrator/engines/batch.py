@@ -23,6 +23,7 @@ from module_node.core import (
     ESTIMATE_FIELDS, PHASE_RULES, DiameterEstimate, DirectionParams, Reading, default_alpha,
     module_errors,
 )
+from module_node.core.compiled import run
 from module_node.core.draws import lost
 from module_node.core.frames import FRAME_FIELDS, bearing_from, face_turns, fresh_frame, own_rows, turn_face
 from module_node.protocol import MODES, STREAM_SCHEDULE
@@ -99,9 +100,7 @@ class Fleet:
         is the same."""
         keys = rng.random(self.modules)
         pos = np.full(self.modules, -1, np.int64)
-        idx = np.arange(self.modules) if modules is None else modules
-        order = idx[np.lexsort((keys[idx], self.robot[idx]))]
-        pos[order] = np.arange(order.size) - np.searchsorted(self.robot[order], self.robot[order])
+        run(_sweep_positions, self.modules, keys, self.starts, self.sizes, _mask(self.modules, modules), pos)
         return pos
 
 
@@ -130,25 +129,74 @@ def levels(fleet: Fleet, pos: np.ndarray, modules: np.ndarray | None = None) -> 
     neighbour's new value is already out. The sweep's result does not depend on this
     grouping, since every draw is keyed by module and round. ``modules``: only these (whole
     robots), in groups of global indices."""
-    nb = fleet.neighbours
-    if modules is not None:  # the same on the robots taking part, renumbered
-        local = np.full(fleet.modules, -1, np.int64)
-        local[modules] = np.arange(modules.size)
-        nb = np.where(nb[modules] >= 0, local[nb[modules]], -1)
-        pos = pos[modules]
-    j = np.where(nb >= 0, nb, 0)
-    earlier = (nb >= 0) & (pos[j] < pos[:, None])
-    lvl = np.zeros(len(nb), np.int64)
-    # In sweep order every earlier neighbour's group is known: one pass per position.
-    by_pos = np.argsort(pos, kind="stable")
-    ends = np.searchsorted(pos[by_pos], np.arange(int(pos.max(initial=-1)) + 2))
-    for p in range(1, len(ends) - 1):
-        rows = by_pos[ends[p]:ends[p + 1]]
-        lvl[rows] = np.where(earlier[rows], lvl[j[rows]] + 1, 0).max(axis=1, initial=0)
-    order = np.argsort(lvl, kind="stable")
-    if modules is not None:
-        order = modules[order]
-    return np.split(order, np.cumsum(np.bincount(lvl, minlength=1))[:-1])
+    live = _mask(fleet.modules, modules)
+    lvl = np.full(fleet.modules, -1, np.int64)
+    run(_sweep_levels, fleet.modules, fleet.starts, fleet.sizes, fleet.neighbours, pos, live, lvl)
+    order = np.empty(int(live.sum()), np.int64)
+    counts = np.zeros(int(lvl.max(initial=0)) + 1, np.int64)
+    run(_by_level, fleet.modules, lvl, order, counts)
+    return np.split(order, np.cumsum(counts)[:-1])
+
+
+def _mask(m: int, modules: np.ndarray | None) -> np.ndarray:
+    if modules is None:
+        return np.ones(m, bool)
+    out = np.zeros(m, bool)
+    out[modules] = True
+    return out
+
+
+def _sweep_positions(keys, starts, sizes, live, pos):
+    """Each live module's position in its robot's sweep: the rank of its key among its
+    robot's live modules' (equal keys by index)."""
+    for t in range(starts.shape[0]):
+        idx = np.empty(sizes[t], np.int64)
+        c = 0
+        for m in range(starts[t], starts[t] + sizes[t]):
+            if live[m]:
+                idx[c] = m
+                c += 1
+        sub = np.empty(c)
+        for i in range(c):
+            sub[i] = keys[idx[i]]
+        order = np.argsort(sub, kind="mergesort")
+        for p in range(c):
+            pos[idx[order[p]]] = p
+
+
+def _sweep_levels(starts, sizes, nb, pos, live, lvl):
+    """Each live module's group (:func:`levels`), robot by robot in sweep order: one more
+    than its latest-updating earlier live neighbour's, 0 with none."""
+    for t in range(starts.shape[0]):
+        at = np.full(sizes[t], -1, np.int64)
+        for m in range(starts[t], starts[t] + sizes[t]):
+            if live[m]:
+                at[pos[m]] = m
+        for p in range(sizes[t]):
+            m = at[p]
+            if m < 0:
+                continue
+            g = 0
+            for f in range(nb.shape[1]):
+                q = nb[m, f]
+                if q >= 0 and live[q] and pos[q] < p and lvl[q] + 1 > g:
+                    g = lvl[q] + 1
+            lvl[m] = g
+
+
+def _by_level(lvl, order, counts):
+    """The modules with a group (``lvl`` ≥ 0) into ``order``, group by group, each by index;
+    ``counts`` their number per group."""
+    for m in range(lvl.shape[0]):
+        if lvl[m] >= 0:
+            counts[lvl[m]] += 1
+    start = np.zeros(counts.shape[0], np.int64)
+    for g in range(1, counts.shape[0]):
+        start[g] = start[g - 1] + counts[g - 1]
+    for m in range(lvl.shape[0]):
+        if lvl[m] >= 0:
+            order[start[lvl[m]]] = m
+            start[lvl[m]] += 1
 
 
 class Rounds:
