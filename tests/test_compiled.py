@@ -12,7 +12,7 @@ from module_node.core import compiled
 from module_node.core.direction import (
     DirectionParams, DirectionState, NeighbourOffers, Reading, direction_update,
 )
-from module_node.core.draws import Draws, gauss_of
+from module_node.core.draws import Draws, gauss_of, row_key
 
 B = 96  # at least compiled.COMPILE_FROM: the whole batch runs compiled
 assert B >= compiled.COMPILE_FROM
@@ -98,7 +98,8 @@ def _normals(keys, out):
 def test_a_normal_drawn_compiled_is_the_plain_one_to_the_bit():
     """The C library's log and cos, both ways (numpy's vectorised log differs from it in
     the last bit of about one value in three hundred)."""
-    keys = Draws(3, 1, np.arange(100_000), 0).claim(1)[0]
+    with np.errstate(over="ignore"):
+        keys = row_key(*Draws(3, 1, np.arange(100_000), 0).claim(1)[:4])
     got, want = np.empty(keys.size), np.empty(keys.size)
     compiled.compiled(_normals)(keys, got)
     with np.errstate(over="ignore"):

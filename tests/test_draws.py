@@ -3,7 +3,7 @@ what and when, never of how many draw at once or in which order."""
 import numpy as np
 from hypothesis import given, settings, strategies as st
 
-from module_node.core.draws import Draws, gauss_of, key_of, lost, pick, uniforms
+from module_node.core.draws import Draws, gauss_of, key_of, lost, pick, row_key, uniforms
 
 seeds = st.integers(0, 2**63 - 1)
 
@@ -67,8 +67,9 @@ def test_a_value_keyed_one_at_a_time_is_the_vectorised_draw():
     d = Draws(11, 1, np.arange(50), 3)
     u = d.random((50, 6))
     z = d.normal(0.0, 2.0, size=50)
-    row, first = Draws(11, 1, np.arange(50), 3).claim(2)
+    seed, stream, ids, rounds, first = Draws(11, 1, np.arange(50), 3).claim(2)
     with np.errstate(over="ignore"):
+        row = row_key(seed, stream, ids, rounds)
         one = np.array([[uniforms(key_of(row[b], np.uint64(first), np.uint64(i))) for i in range(6)] for b in range(50)])
         g = np.array([gauss_of(key_of(row[b], np.uint64(first + 1), np.uint64(0)), 0.0, 2.0) for b in range(50)])
     np.testing.assert_array_equal(one, u)

@@ -27,7 +27,7 @@ import numpy as np
 
 from module_node.core.compass import NONE
 from module_node.core.compiled import run
-from module_node.core.draws import Draws, gauss_of, key_of, uniforms
+from module_node.core.draws import Draws, gauss_of, key_of, row_key, uniforms
 
 #: Default "much higher" margin. Adjacent modules' readings of the light field
 #: (module_node.sensing) differ by at most 0.30, steps included; 0.4 leaves room.
@@ -220,10 +220,11 @@ def direction_update(state: DirectionState, reading: Reading, offers: NeighbourO
     b, k = offers.present.shape
     keyed = isinstance(rng, Draws)
     if keyed:
-        rowkey, call = rng.claim(2)  # the tie's perturbation, then the pick among equals
+        seed, stream, ids, rounds, call = rng.claim(2)  # the tie's perturbation, then the pick
         noise, ukeys = np.zeros(0), np.zeros((0, 0))
     else:
-        rowkey, call = np.zeros(b, np.uint64), 0
+        seed = ids = rounds = np.zeros(b, np.uint64)
+        stream, call = np.uint64(0), 0
         noise = rng.normal(0.0, params.tie_noise, size=b)
         ukeys = np.ascontiguousarray(rng.random((b, k + 2)).T)
     out_i = np.empty((6, b), np.int64)  # direction, seq, pending id, seq, direction; from_sensor
@@ -242,7 +243,8 @@ def direction_update(state: DirectionState, reading: Reading, offers: NeighbourO
         faces(offers.present, bool), faces(offers.id, np.int64), faces(offers.direction, np.int64),
         faces(offers.confidence, float), faces(offers.tie, float), faces(offers.sensed, float),
         faces(offers.seq, np.int64), faces(offers.bearing, float), float(params.outlier_margin),
-        float(params.tie_noise), keyed, rowkey, np.uint64(call), noise, ukeys, out_i, out_f, drawn)
+        float(params.tie_noise), keyed, np.ascontiguousarray(seed), stream, np.ascontiguousarray(ids),
+        np.ascontiguousarray(rounds), np.uint64(call), noise, ukeys, out_i, out_f, drawn)
     if keyed:
         rng.drawn |= drawn
     return DirectionState(direction=out_i[0], confidence=out_f[0], tie=out_f[1], from_sensor=out_i[5] != 0,
@@ -252,12 +254,12 @@ def direction_update(state: DirectionState, reading: Reading, offers: NeighbourO
 
 def _paper_rows(s_dir, s_conf, s_tie, s_from, s_seq, p_id, p_seq, p_dir, p_conf, p_tie, s_bear,
                 r_dir, r_conf_in, r_bear, o_present, o_id, o_dir, o_conf, o_tie, o_sensed, o_seq, o_bear,
-                margin, tie_noise, keyed, rowkey, call, noise, ukeys, out_i, out_f, drawn):
+                margin, tie_noise, keyed, seed, stream, ids, rounds, call, noise, ukeys, out_i, out_f, drawn):
     """§IV-B for each row b: the module's state (``s_*``, ``p_*`` its pending offer), its
     reading (``r_*``), its neighbours' offers (``o_*``, (K, B): face by face), then its new
     state into ``out_i``/``out_f`` and whether it drew into ``drawn``. Draws: keyed (the
-    row's key ``rowkey``, calls ``call`` and ``call + 1`` of
-    :class:`~module_node.core.draws.Draws`) or given (``noise`` (B,), ``ukeys`` (K+2, B)).
+    row's key from ``seed``, ``stream``, ``ids``, ``rounds``; calls ``call`` and ``call + 1``
+    of :class:`~module_node.core.draws.Draws`) or given (``noise`` (B,), ``ukeys`` (K+2, B)).
 
     Candidates: 0 = held value, 1 = own reading, 2.. = the neighbours' offers, each with an
     ok, a direction, a confidence (−∞ when not ok), a tie and a bearing; the best by
@@ -363,10 +365,13 @@ def _paper_rows(s_dir, s_conf, s_tie, s_from, s_seq, p_id, p_seq, p_dir, p_conf,
         for i in range(n):
             differ = differ or (top[i] and cdir[i] != cdir[f])
         mine0 = False
+        row = np.uint64(0)
+        if differ or not keyed:
+            row = row_key(seed[b], stream, ids[b], rounds[b])
         if differ:
             drawn[b] = True
             if keyed:
-                z = gauss_of(key_of(rowkey[b], call, np.uint64(0)), 0.0, tie_noise)
+                z = gauss_of(key_of(row, call, np.uint64(0)), 0.0, tie_noise)
             else:
                 z = noise[b]
             mine0 = top[0]
@@ -390,6 +395,8 @@ def _paper_rows(s_dir, s_conf, s_tie, s_from, s_seq, p_id, p_seq, p_dir, p_conf,
             if top[i]:
                 many += 1
         c = f
+        if many > 1 and keyed and not differ:
+            row = row_key(seed[b], stream, ids[b], rounds[b])
         if many > 1 or not keyed:
             # One key per candidate, taken in the order of its neighbour's id (absent faces
             # last, by face): the same pick whichever face a neighbour touches.
@@ -403,7 +410,7 @@ def _paper_rows(s_dir, s_conf, s_tie, s_from, s_seq, p_id, p_seq, p_dir, p_conf,
                         if kj < ki or (kj == ki and j < i - 2):
                             rank += 1
                 if keyed:
-                    keys[i] = uniforms(key_of(rowkey[b], call + np.uint64(1), np.uint64(rank)))
+                    keys[i] = uniforms(key_of(row, call + np.uint64(1), np.uint64(rank)))
                 else:
                     keys[i] = ukeys[rank, b]
             most = -1.0

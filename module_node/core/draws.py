@@ -60,6 +60,13 @@ def key(*parts) -> np.ndarray:
         return h
 
 
+def row_key(seed, stream, module, round_):
+    """``key(seed, stream, module, round_)`` of uint64 values (arrays broadcast): the key of
+    a :class:`Draws` row. Plain arithmetic, so a compiled rule calls it too."""
+    h = _mix(_mix(_IV + _GOLDEN + seed) + _GOLDEN + stream)
+    return _mix(_mix(h + _GOLDEN + module) + _GOLDEN + round_)
+
+
 def key_of(a, c, i):
     """``key(a, c, i)`` of uint64 values (arrays broadcast): the key of draw ``i`` of call
     ``c`` of a row keyed ``a``. Plain arithmetic, so a compiled rule calls it too."""
@@ -87,15 +94,23 @@ class Draws:
     many calls came before it. ``drawn`` (B,) marks the rows that have drawn anything: an
     update that drew nothing was a function of its inputs alone."""
 
-    __slots__ = ("_row", "_b", "_calls", "drawn")
+    __slots__ = ("_parts", "_key", "_b", "_calls", "drawn")
 
     def __init__(self, seed: int, stream: int, ids, rounds):
         ids = np.atleast_1d(np.asarray(ids, np.int64))
-        rounds = np.broadcast_to(np.asarray(rounds, np.int64), ids.shape)
-        self._row = key(seed, stream, ids, rounds)
+        u = lambda x: np.broadcast_to(np.asarray(x).astype(np.int64).astype(np.uint64), ids.shape)  # noqa: E731
+        self._parts = (u(seed), np.uint64(stream), u(ids), u(rounds))  # as key() takes them
+        self._key = None  # each row's key, made when first drawn from
         self._b = ids.shape[0]
         self._calls = 0
         self.drawn = np.zeros(self._b, bool)
+
+    @property
+    def _row(self) -> np.ndarray:
+        if self._key is None:
+            with np.errstate(over="ignore"):
+                self._key = row_key(*self._parts)
+        return self._key
 
     def _bits(self, size, rows=None) -> np.ndarray:
         scalar = size is None
@@ -114,14 +129,15 @@ class Draws:
         k = k.reshape((row.shape[0],) + shape[1:])
         return k[0] if scalar else k
 
-    def claim(self, calls: int) -> tuple[np.ndarray, int]:
-        """For a rule that draws value by value (compiled): each row's key and the index of
-        the first of the ``calls`` calls it takes; draw ``i`` of call ``c`` of row ``b`` is
-        then keyed ``key_of(keys[b], c, i)``, as this class keys it. The caller marks
-        :attr:`drawn`."""
+    def claim(self, calls: int) -> tuple:
+        """For a rule that draws value by value (compiled): what keys each row — seeds (B,),
+        the stream, ids (B,) and rounds (B,), as uint64, whose :func:`row_key` is row b's key —
+        and the index of the first of the ``calls`` calls it takes; draw ``i`` of call ``c``
+        of row ``b`` is then keyed ``key_of(row_key(...), c, i)``, as this class keys it.
+        The caller marks :attr:`drawn`."""
         first = self._calls
         self._calls += calls
-        return self._row, first
+        return (*self._parts, first)
 
     def random(self, size=None, rows=None):
         """Uniform floats in [0, 1) of shape ``size``; ``rows``: only those rows of it (the
@@ -167,4 +183,4 @@ def lost(seed: int, receiver, sender, seq, loss: float, sending: int = 0) -> np.
 
 
 __all__ = ["STREAM_ROUND", "STREAM_START", "STREAM_PHASE", "STREAM_SENSOR", "STREAM_LINK",
-           "Draws", "key", "key_of", "uniforms", "gauss_of", "pick", "lost"]
+           "Draws", "key", "row_key", "key_of", "uniforms", "gauss_of", "pick", "lost"]

@@ -271,7 +271,7 @@ class Rounds:
         self.phases = phases
         self.coordinated = phases == "coordinated"
         self.alpha = np.broadcast_to(np.asarray(default_alpha(4) if alpha is None else alpha, float), (m,)).copy()
-        self.sensed = np.full(m, np.nan)
+        self.sensed = np.where(reading.valid(), np.asarray(reading.confidence, float), np.nan)  # as sent
         self.start_reading = self._perceive(np.arange(m), np.zeros(m, np.int64))
         # The paper's rule on robots whose every module reads one direction at one confidence
         # (Fig. 11's phase runs): the direction update changes nothing a neighbour reads.
@@ -341,12 +341,15 @@ class Rounds:
         d = self.reading.direction[rows]
         c = self.reading.confidence[rows].astype(float)
         b = self.reading.bearing[rows]
-        for k in np.flatnonzero(self._faulty[rows]):
+        bad = np.flatnonzero(self._faulty[rows])
+        for k in bad:
             g = rows[k]
             d[k], c[k], b[k] = faulty_reading(int(d[k]), float(c[k]), self.faults[int(g)], int(self.seed[g]),
                                               int(self.ids[g]), int(rounds[k]), float(b[k]))
         out = Reading(d, c, b)
-        self.sensed[rows] = np.where(out.valid(), out.confidence, np.nan)
+        if bad.size:  # a sound sensor's reading never changes: only a faulty one's is sent anew
+            ok = out.valid()[bad]
+            self.sensed[rows[bad]] = np.where(ok, out.confidence[bad], np.nan)
         return out
 
     def published(self, f: str, rows=slice(None)) -> np.ndarray:
@@ -385,7 +388,7 @@ class Rounds:
             new_f = self._pack(self.float_fields, rows, float)
             if self.skip and not self.loss:  # what every live neighbour now holds of them
                 said = self._said(self.pub_i[:, rows], self.pub_f[:, rows], new_i, new_f)
-                self._stir(self.nb[rows][said])
+                self._stir(self.nb_t[:, rows[said]])
             self.pub_i[:, rows], self.pub_f[:, rows] = new_i, new_f
         self.sent_at[rows] = now
         if not self.loss:
