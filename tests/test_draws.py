@@ -3,7 +3,9 @@ what and when, never of how many draw at once or in which order."""
 import numpy as np
 from hypothesis import given, settings, strategies as st
 
-from module_node.core.draws import Draws, gauss_of, key_of, lost, pick, row_key, uniforms
+from module_node.core import compiled
+from module_node.core.direction import pick_of
+from module_node.core.draws import Draws, gauss_of, key_of, lost, row_key, uniforms
 
 seeds = st.integers(0, 2**63 - 1)
 
@@ -48,17 +50,12 @@ def test_uniform_and_normal_have_their_moments():
     assert abs(z.mean()) < 0.01 and abs(z.std() - 1) < 0.01
 
 
-def test_pick_and_a_normal_of_some_rows_match_a_full_draw_where_used():
-    top = np.random.default_rng(0).random((300, 6)) < 0.4
-    top[:, 0] |= ~top.any(axis=1)
-    full = Draws(7, 1, np.arange(300), 2)
-    want = np.argmax(np.where(top, (full.normal(size=300), full.random((300, 6)))[1], -1.0), axis=1)
+def test_a_normal_of_some_rows_matches_a_full_draw_there():
+    rows = np.flatnonzero(np.random.default_rng(0).random(300) < 0.4)
     lazy = Draws(7, 1, np.arange(300), 2)
-    rows = np.flatnonzero(top.sum(axis=1) > 1)
     z = lazy.normal(0.0, 1.0, size=300, rows=rows)
-    np.testing.assert_array_equal(pick(lazy, top), want)
     np.testing.assert_array_equal(z, Draws(7, 1, np.arange(300), 2).normal(size=300)[rows])
-    np.testing.assert_array_equal(lazy.drawn, top.sum(axis=1) > 1)
+    np.testing.assert_array_equal(np.flatnonzero(lazy.drawn), rows)
 
 
 def test_a_value_keyed_one_at_a_time_is_the_vectorised_draw():
@@ -76,11 +73,23 @@ def test_a_value_keyed_one_at_a_time_is_the_vectorised_draw():
     np.testing.assert_allclose(g, z, rtol=1e-14)
 
 
-def test_pick_is_uniform_among_ties():
+def _picks(top, row, out):
+    ranks = np.arange(top.shape[1])
+    for b in range(top.shape[0]):
+        out[b] = pick_of(top[b], ranks, True, row[b], np.uint64(0), np.zeros((0, 0)), b)
+
+
+def test_pick_is_uniform_among_ties_and_keyed_by_rank():
     top = np.zeros((60_000, 6), bool)
     top[:, [1, 3, 4]] = True
-    counts = np.bincount(pick(Draws(1, 1, np.arange(60_000), 0), top), minlength=6)
+    row = Draws(1, 1, np.arange(60_000), 0)._row
+    out = np.zeros(60_000, np.int64)
+    compiled.compiled(_picks)(top, row, out)
+    counts = np.bincount(out, minlength=6)
     assert counts[[0, 2, 5]].sum() == 0 and (abs(counts[[1, 3, 4]] - 20_000) < 600).all()
+    # entry i takes the ranks[i]-th key: the keys the vectorised draw gives that row
+    keys = Draws(1, 1, np.arange(60_000), 0).random((60_000, 6))
+    np.testing.assert_array_equal(out, np.argmax(np.where(top, keys, -1.0), axis=1))
 
 
 def test_loss_has_its_rate_and_repeats_are_drawn_anew():

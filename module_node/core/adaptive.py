@@ -120,9 +120,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from module_node.core.compass import NONE
-from module_node.core.draws import pick
+from module_node.core.compiled import run
+from module_node.core.draws import Draws, row_key
 from module_node.core.direction import (
-    GRID_EPS, BatchState, DirectionParams, Reading, best_candidates, own_outlier, suspect_reference,
+    GRID_EPS, BatchState, DirectionParams, Reading, best_of, first_of, pick_of, sensed_outlier,
+    suspect_faces, valid_reading,
 )
 
 #: K: updates without news before a held copy expires (see the module docstring).
@@ -292,11 +294,10 @@ def initial_adaptive_state(reading: Reading, ids, params: AdaptiveParams, rng: n
         bearing=np.where(ok, reading.bearing, np.nan))
 
 
-def _stamp_of(src, keys_src, keys_stamp, valid):
-    """For each ``src`` (B, n): the largest ``keys_stamp`` (B, m) whose ``keys_src`` matches
-    where ``valid`` (B, m), −1 if none; and whether any matched."""
-    hit = valid[:, None, :] & (src[:, :, None] == keys_src[:, None, :])
-    return np.where(hit, keys_stamp[:, None, :], -1).max(axis=2, initial=-1), hit.any(axis=2)
+#: The dtype of each state field, as the rule writes it.
+_KIND = {f: np.dtype(bool if f == "suspect" else float if f in (
+    "confidence", "tie", "key", "suspect_conf", "rep_confidence", "last_confidence", "pending_confidence",
+    "pending_tie", "bearing") else np.int64) for f in AdaptiveState.__dataclass_fields__}
 
 
 def adaptive_update(state: AdaptiveState, reading: Reading, offers: AdaptiveOffers,
@@ -306,185 +307,261 @@ def adaptive_update(state: AdaptiveState, reading: Reading, offers: AdaptiveOffe
     ``rng`` picks among candidates equal in every respect: keyed
     :class:`~module_node.core.draws.Draws` draw only for rows that have such a tie; a
     Generator is drawn from the same amount on every call (B·(slots + 2) uniform values),
-    so a run is reproducible from its seed whatever the data.
+    so a run is reproducible from its seed whatever the data. The rule itself is
+    :func:`_adaptive_rows`, one module at a time (:mod:`module_node.core.compiled`).
     """
     b, k = offers.present.shape
-    stale_limit, max_age, margin = params.stale_limit, params.max_age, params.outlier_margin
-    rows = np.arange(b)
-    me = state.id
+    keyed = isinstance(rng, Draws)
+    if keyed:
+        seed, stream, ids, rounds, call = rng.claim(1)  # the pick among equals
+        ukeys = np.zeros((0, 0))
+    else:
+        seed = ids = rounds = np.zeros(b, np.uint64)
+        stream, call = np.uint64(0), 0
+        ukeys = np.ascontiguousarray(rng.random((b, k + 2)).T)
+    i64, f64 = (lambda x: np.ascontiguousarray(x, np.int64)), (lambda x: np.ascontiguousarray(x, float))
 
-    r_ok = reading.valid()
-    r_conf = np.where(r_ok, reading.confidence, np.nan)
-    present = offers.present
-    nb_sensed = np.where(present & np.isfinite(offers.sensed), offers.sensed, np.nan)
+    def faces(x, dtype):
+        return np.ascontiguousarray(np.asarray(x, dtype).T)
 
-    # Rule 1 with memory: suspect while the confidence that made it suspect persists.
-    outlier = own_outlier(r_conf, nb_sensed, margin)
-    with np.errstate(invalid="ignore"):
-        still = state.suspect & r_ok & (r_conf == state.suspect_conf)
-    suspect = outlier | still
-    suspect_conf = np.where(outlier, r_conf, np.where(suspect, state.suspect_conf, np.nan))
+    kinds = {np.dtype(np.int64): i64, np.dtype(float): f64, np.dtype(bool): lambda x: np.ascontiguousarray(x, bool)}
+    old = [kinds[_KIND[f]](getattr(state, f)) for f in AdaptiveState.__dataclass_fields__]
+    new = {f: np.empty(x.shape, x.dtype) for f, x in zip(AdaptiveState.__dataclass_fields__, old)}
+    drawn = np.zeros(b, bool)
+    run(_adaptive_rows, b, *old,
+        np.asarray(reading.direction, np.int64), np.asarray(reading.confidence, float),
+        np.asarray(reading.bearing, float),
+        faces(offers.present, bool), faces(offers.id, np.int64), faces(offers.direction, np.int64),
+        faces(offers.confidence, float), faces(offers.tie, float), faces(offers.src, np.int64),
+        faces(offers.stamp, np.int64), faces(offers.stale, np.int64), faces(offers.age, np.int64),
+        faces(offers.gone_src, np.int64), faces(offers.gone_stamp, np.int64), faces(offers.sensed, float),
+        faces(offers.seq, np.int64), faces(offers.bearing, float),
+        int(params.stale_limit), int(params.max_age), float(params.outlier_margin), int(params.fresh_limit),
+        int(params.hold), float(params.band), int(params.dwell),
+        np.inf if params.prompt is None else float(params.prompt),
+        keyed, np.ascontiguousarray(seed), stream, np.ascontiguousarray(ids), np.ascontiguousarray(rounds),
+        np.uint64(call), ukeys, *new.values(), drawn)
+    if keyed:
+        rng.drawn |= drawn
+    return AdaptiveState(**new)
 
-    # Reading hysteresis (settle): offer a new reading at once if it moved by ≥ band, else
-    # once it has lasted ``dwell`` updates; so a reading hovering on a grid boundary, or a
-    # brightest face that spins while the light is under the module, is not re-offered at
-    # every update. A suspect's offered reading follows the raw one, so that the stuck
-    # value is not what it offers when it is trusted again.
-    rep_ok = np.isfinite(state.rep_confidence)
-    with np.errstate(invalid="ignore"):
-        moved = r_ok & rep_ok & ((reading.direction != state.rep_direction) | (r_conf != state.rep_confidence))
-        steady = (reading.direction == state.last_direction) & (r_conf == state.last_confidence)
-        big = np.abs(r_conf - state.rep_confidence) >= params.band - GRID_EPS
-        # A rise to ``prompt`` or above (where the robot rests) is offered at once.
-        top = (r_conf >= (np.inf if params.prompt is None else params.prompt) - GRID_EPS) & (
-            state.rep_confidence < r_conf - GRID_EPS)
-    dwelt = np.where(moved, np.where(steady, state.dwelt + 1, 1), 0)
-    take = r_ok & (~rep_ok | ~moved | big | top | (dwelt >= params.dwell) | suspect)
-    rep_dir = np.where(take, reading.direction, np.where(r_ok, state.rep_direction, NONE)).astype(np.int64)
-    rep_conf = np.where(take, r_conf, np.where(r_ok, state.rep_confidence, np.nan))
-    dwelt = np.where(take, 0, dwelt)
 
-    # Echoes of my own readings are never candidates; one I have not reached means I
-    # restarted, so count on from above it.
-    echo = present & (offers.src == me[:, None])
-    seq = np.maximum(state.seq + 1, np.where(echo, offers.stamp, -1).max(axis=1, initial=-1) + 1)
-
-    # Rule 2 (paper): exactly one neighbour reading far above mine (or, with no reading of
-    # my own, far above every other neighbour's) is suspect; its offer must persist.
-    offered = present & (offers.direction != NONE) & (offers.src >= 0) & ~echo
-    ref = suspect_reference(r_ok, r_conf, nb_sensed)
-    with np.errstate(invalid="ignore"):
-        sus_nb = offered & np.isfinite(nb_sensed) & np.isfinite(ref) & (nb_sensed > ref + margin)
-    gated = sus_nb.sum(axis=1) == 1
-    s = np.argmax(sus_nb, axis=1)
-    s_id, s_seq, s_src = offers.id[rows, s], offers.seq[rows, s], offers.src[rows, s]
-    s_dir, s_conf, s_tie = offers.direction[rows, s], offers.confidence[rows, s], offers.tie[rows, s]
-    same = ((state.pending_id == s_id) & (state.pending_src == s_src) & (state.pending_direction == s_dir)
-            & (state.pending_confidence == s_conf) & (state.pending_tie == s_tie))
-    persisted = same & (s_seq > state.pending_seq)
-    blocked = gated & ~persisted
-    renew = gated & ~same
-    # The wait survives a lost message: it ends only when the waited-for neighbour is heard
-    # and is no longer the one suspect (the paper's core, which forgets it whenever the
-    # suspect is not heard, starves modules behind it under loss).
-    keep = gated | ~(present & (offers.id == state.pending_id[:, None])).any(axis=1)
-    fresh = gated & renew
-    listened = present & ~(blocked[:, None] & (np.arange(k)[None, :] == s[:, None]))
-    usable = offered & listened
-
-    # What I know of each source: the stamp I hold, the one I recorded, tombstones heard.
-    tomb_ok = listened & (offers.gone_src >= 0) & (offers.gone_src != me[:, None])
-    held_has = (state.src >= 0) & (state.direction != NONE)
-    rec_stamp, recorded = _stamp_of(offers.src, state.rec_src, state.rec_stamp, state.rec_src >= 0)
-    tomb_stamp, tombed = _stamp_of(offers.src, offers.gone_src, offers.gone_stamp, tomb_ok)
-    as_held = held_has[:, None] & (offers.src == state.src[:, None])
-    known = np.maximum(np.where(as_held, state.stamp[:, None], -1), np.maximum(rec_stamp, tomb_stamp))
-    is_known = as_held | recorded | tombed
-    news = offers.stamp > known
-    # News resets q only from a fresh copy (q_n < ⌈K/2⌉): a stamp new to me but long stale
-    # where it comes from (I gave the source up before it reached me) must not start anew.
-    off_q = np.where(is_known, np.where(news & (offers.stale < params.fresh_limit), 0, offers.stale + 1),
-                     np.where(offers.stale == 0, 0, offers.stale + 1))
-    off_age = offers.age + 1
-    # A source I know is a candidate only with news of it — an old copy of a value I hold,
-    # gave up or let expire must not come back — or as a copy of the very stamp I hold (a
-    # neighbour that saw it arrive later vouches for it across a lost message).
-    same_copy = (as_held & (offers.stamp == state.stamp[:, None])
-                 & (offers.stamp > np.maximum(rec_stamp, tomb_stamp)))
-    off_ok = (usable & (~is_known | news | same_copy) & (offers.stale < stale_limit)
-              & (off_q < stale_limit) & (off_age <= max_age))
-
-    # The held copy ages by one for each update that brings evidence and no news: a message
-    # I had not seen yet from a neighbour that is not downstream of me for this source (one
-    # holding an older stamp of it says nothing). A lost message, or a neighbour that has
-    # not updated since, is no evidence, so loss does not make live values expire; a module
-    # that hears nobody at all for K updates is cut off and lets its copy go.
-    new_msg = present & ((offers.id != state.heard_id) | (offers.seq != state.heard_seq))
-    downstream = as_held & (offers.stamp < state.stamp[:, None])
-    evidence = (new_msg & ~downstream).any(axis=1)
-    silent = np.where(present.any(axis=1), 0, state.silent + 1)
-    h_q, h_age = state.stale + evidence, state.age + 1
-    held_tomb, _ = _stamp_of(state.src[:, None], offers.gone_src, offers.gone_stamp, tomb_ok)
-    held_tomb = held_tomb[:, 0]
-    expired = (h_q >= stale_limit) | (silent >= stale_limit) | (h_age > max_age)
-    # My own value is my reading alone: a held copy of me is never kept.
-    held_ok = held_has & (state.src != me) & ~expired & (state.stamp > held_tomb)
-    own_ok = r_ok & ~suspect
-
-    # Candidates: 0 = held value, 1 = own reading, 2.. = neighbours' offers.
-    c_ok = np.concatenate([held_ok[:, None], own_ok[:, None], off_ok], axis=1)
-    c_src = np.concatenate([state.src[:, None], me[:, None], offers.src], axis=1)
-    c_stamp = np.concatenate([state.stamp[:, None], seq[:, None], offers.stamp], axis=1)
-    c_q = np.concatenate([h_q[:, None], np.zeros((b, 1), np.int64), off_q], axis=1)
-    c_age = np.concatenate([h_age[:, None], np.zeros((b, 1), np.int64), off_age], axis=1)
-    c_dir = np.concatenate([state.direction[:, None], rep_dir[:, None], offers.direction], axis=1)
-    c_conf = np.concatenate([state.confidence[:, None], np.nan_to_num(rep_conf)[:, None], offers.confidence],
-                            axis=1)
-    c_tie = np.concatenate([state.tie[:, None], state.key[:, None], offers.tie], axis=1)
-    # The own reading's bearing is the latest: it is stamped anew every update.
-    c_bear = np.concatenate([state.bearing[:, None], reading.bearing[:, None], offers.bearing], axis=1)
-
-    # Newest news of each source only: order its copies by (stamp ↓, q ↑, age ↑, slot ↑).
-    n = c_ok.shape[1]
-    si, sj = c_stamp[:, :, None], c_stamp[:, None, :]
-    qi, qj = c_q[:, :, None], c_q[:, None, :]
-    ai, aj = c_age[:, :, None], c_age[:, None, :]
-    earlier = (np.arange(n)[None, :] < np.arange(n)[:, None])[None]
-    fresher = (sj > si) | ((sj == si) & ((qj < qi) | ((qj == qi) & ((aj < ai) | ((aj == ai) & earlier)))))
-    beaten = ((c_src[:, :, None] == c_src[:, None, :]) & c_ok[:, None, :] & fresher).any(axis=2)
-    c_ok = c_ok & ~beaten
-
-    top = best_candidates(c_ok, np.where(c_ok, c_conf, -np.inf), c_tie)
-    c = pick(rng, top)
-    any_ok = c_ok.any(axis=1)
-    new_src = np.where(any_ok, c_src[rows, c], -1)
-    new_dir = np.where(any_ok, c_dir[rows, c], NONE).astype(np.int64)
-
-    # The source I stop holding: record it (the newest stamp seen) and, unless it merely
-    # expired, tombstone it.
-    prev = state.src
-    lost = held_has & (new_src != prev)
-    seen = usable & (offers.src == prev[:, None])
-    prev_stamp = np.maximum.reduce([state.stamp, held_tomb,
-                                    np.where(seen, offers.stamp, -1).max(axis=1, initial=-1)])
-    other = lost & (prev != me)
-    rec_src, rec_stamp_new, rec_next = state.rec_src.copy(), state.rec_stamp.copy(), state.rec_next.copy()
-    r = rec_src.shape[1]
-    if r:
-        hit = (rec_src >= 0) & (rec_src == prev[:, None])
-        again = hit.any(axis=1)
-        slot = np.where(again, np.argmax(hit, axis=1), rec_next)
-        w = np.flatnonzero(other)
-        rec_src[w, slot[w]] = prev[w]
-        rec_stamp_new[w, slot[w]] = np.maximum(prev_stamp[w], np.where(again[w], rec_stamp_new[w, slot[w]], -1))
-        rec_next = np.where(other & ~again, (rec_next + 1) % r, rec_next)
-    tomb = lost & ((prev == me) | ~expired)
-    gone_src = np.where(tomb, prev, state.gone_src)
-    gone_stamp = np.where(tomb, np.where(prev == me, state.stamp, prev_stamp), state.gone_stamp)
-
-    run = np.where(new_dir == state.direction, state.run + 1, 1)
-    heading = np.where(run >= params.hold, new_dir, state.heading)
-
-    def chosen(a, fill):
-        return np.where(any_ok, a[rows, c], fill)
-
-    return AdaptiveState(
-        id=me.copy(), direction=new_dir, confidence=chosen(c_conf, 0.0), tie=chosen(c_tie, 0.0),
-        src=new_src, stamp=chosen(c_stamp, 0), stale=chosen(c_q, 0), age=chosen(c_age, 0), seq=seq,
-        key=state.key.copy(), suspect=suspect, suspect_conf=suspect_conf, rep_direction=rep_dir,
-        rep_confidence=rep_conf, last_direction=np.where(r_ok, reading.direction, NONE).astype(np.int64),
-        last_confidence=r_conf, dwelt=dwelt, rec_src=rec_src,
-        rec_stamp=rec_stamp_new, rec_next=rec_next, gone_src=gone_src, gone_stamp=gone_stamp,
-        heard_id=np.where(present, offers.id, state.heard_id),
-        heard_seq=np.where(present, offers.seq, state.heard_seq), silent=silent,
-        pending_id=np.where(fresh, s_id, np.where(keep, state.pending_id, -1)),
-        pending_seq=np.where(fresh, s_seq, np.where(keep, state.pending_seq, 0)),
-        pending_src=np.where(fresh, s_src, np.where(keep, state.pending_src, -1)),
-        pending_direction=np.where(fresh, s_dir, np.where(keep, state.pending_direction, 0)),
-        pending_confidence=np.where(fresh, s_conf, np.where(keep, state.pending_confidence, 0.0)),
-        pending_tie=np.where(fresh, s_tie, np.where(keep, state.pending_tie, 0.0)),
-        heading=heading, run=run, bearing=chosen(c_bear, np.nan),
-    )
+def _adaptive_rows(
+        s_id, s_dir, s_conf, s_tie, s_src, s_stamp, s_stale, s_age, s_seq, s_key, s_suspect, s_suspect_conf,
+        s_rep_dir, s_rep_conf, s_last_dir, s_last_conf, s_dwelt, s_rec_src, s_rec_stamp, s_rec_next,
+        s_gone_src, s_gone_stamp, s_heard_id, s_heard_seq, s_silent, p_id, p_seq, p_src, p_dir, p_conf,
+        p_tie, s_heading, s_run, s_bear,
+        r_dir, r_conf_in, r_bear,
+        o_present, o_id, o_dir, o_conf, o_tie, o_src, o_stamp, o_stale, o_age, o_gone_src, o_gone_stamp,
+        o_sensed, o_seq, o_bear,
+        stale_limit, max_age, margin, fresh_limit, hold, band, dwell, prompt,
+        keyed, seed, stream, ids, rounds, call, ukeys,
+        n_id, n_dir, n_conf, n_tie, n_src, n_stamp, n_stale, n_age, n_seq, n_key, n_suspect, n_suspect_conf,
+        n_rep_dir, n_rep_conf, n_last_dir, n_last_conf, n_dwelt, n_rec_src, n_rec_stamp, n_rec_next,
+        n_gone_src, n_gone_stamp, n_heard_id, n_heard_seq, n_silent, np_id, np_seq, np_src, np_dir, np_conf,
+        np_tie, n_heading, n_run, n_bear, drawn):
+    """The rule of the module docstring for each row b: its state (``s_*``, ``p_*`` its
+    pending offer), its reading (``r_*``) and its neighbours' offers (``o_*``, (K, B): face
+    by face) in; its new state (``n_*``, ``np_*``) and whether it drew (``drawn``) out.
+    Draws as :func:`module_node.core.direction._paper_rows`' (one call: the pick among
+    candidates equal in every respect, by face)."""
+    k = o_present.shape[0]
+    n = k + 2
+    r = s_rec_src.shape[1]
+    nbs = np.zeros(k)
+    offered = np.zeros(k, np.bool_)
+    usable = np.zeros(k, np.bool_)
+    listened = np.zeros(k, np.bool_)
+    tomb_ok = np.zeros(k, np.bool_)
+    c_ok = np.zeros(n, np.bool_)
+    beaten = np.zeros(n, np.bool_)
+    top = np.zeros(n, np.bool_)
+    c_src = np.zeros(n, np.int64)
+    c_stamp = np.zeros(n, np.int64)
+    c_q = np.zeros(n, np.int64)
+    c_age = np.zeros(n, np.int64)
+    c_dir = np.zeros(n, np.int64)
+    c_conf = np.zeros(n)
+    c_tie = np.zeros(n)
+    c_bear = np.zeros(n)
+    c_cmp = np.zeros(n)
+    by_slot = np.arange(n)
+    for b in range(s_id.shape[0]):
+        me = s_id[b]
+        rc = r_conf_in[b]
+        r_ok = valid_reading(r_dir[b], rc)
+        if not r_ok:
+            rc = np.nan
+        # Rule 1 with memory: suspect while the confidence that made it suspect persists.
+        outlier = sensed_outlier(o_present, o_sensed, b, r_ok, rc, margin, nbs)
+        suspect = outlier or (s_suspect[b] and r_ok and rc == s_suspect_conf[b])
+        n_suspect[b] = suspect
+        n_suspect_conf[b] = rc if outlier else (s_suspect_conf[b] if suspect else np.nan)
+        # Reading hysteresis.
+        rep_conf0 = s_rep_conf[b]
+        rep_ok = rep_conf0 == rep_conf0 and abs(rep_conf0) != np.inf
+        moved = r_ok and rep_ok and (r_dir[b] != s_rep_dir[b] or rc != rep_conf0)
+        steady = r_dir[b] == s_last_dir[b] and rc == s_last_conf[b]
+        big = abs(rc - rep_conf0) >= band - GRID_EPS
+        rise = rc >= prompt - GRID_EPS and rep_conf0 < rc - GRID_EPS
+        dwelt = (s_dwelt[b] + 1 if steady else 1) if moved else 0
+        take = r_ok and (not rep_ok or not moved or big or rise or dwelt >= dwell or suspect)
+        rep_dir = r_dir[b] if take else (s_rep_dir[b] if r_ok else NONE)
+        rep_conf = rc if take else (rep_conf0 if r_ok else np.nan)
+        n_rep_dir[b], n_rep_conf[b], n_dwelt[b] = rep_dir, rep_conf, 0 if take else dwelt
+        n_last_dir[b], n_last_conf[b] = r_dir[b] if r_ok else NONE, rc
+        # Echoes of my own readings are never candidates; one I have not reached means I
+        # restarted, so count on from above it.
+        echo_top = -1
+        for j in range(k):
+            if o_present[j, b] and o_src[j, b] == me:
+                echo_top = max(echo_top, o_stamp[j, b])
+        seq = max(s_seq[b] + 1, echo_top + 1)
+        # Rule 2 (paper): one neighbour reading far above mine; its offer must persist.
+        for j in range(k):
+            offered[j] = (o_present[j, b] and o_dir[j, b] != NONE and o_src[j, b] >= 0
+                          and o_src[j, b] != me)
+        count, s = suspect_faces(nbs, offered, r_ok, rc, margin)
+        gated = count == 1
+        blocked, fresh = False, False
+        if gated:
+            same = (p_id[b] == o_id[s, b] and p_src[b] == o_src[s, b] and p_dir[b] == o_dir[s, b]
+                    and p_conf[b] == o_conf[s, b] and p_tie[b] == o_tie[s, b])
+            blocked = not (same and o_seq[s, b] > p_seq[b])
+            fresh = not same
+        # The wait survives a lost message: it ends only when the waited-for neighbour is
+        # heard and is no longer the one suspect.
+        keep = gated
+        if not gated:
+            keep = True
+            for j in range(k):
+                if o_present[j, b] and o_id[j, b] == p_id[b]:
+                    keep = False
+        for j in range(k):
+            listened[j] = o_present[j, b] and not (blocked and j == s)
+            usable[j] = offered[j] and listened[j]
+            tomb_ok[j] = listened[j] and o_gone_src[j, b] >= 0 and o_gone_src[j, b] != me
+        # What I know of each source: the stamp I hold, the one I recorded, tombstones heard.
+        held_has = s_src[b] >= 0 and s_dir[b] != NONE
+        held_tomb = -1
+        for i in range(k):
+            if tomb_ok[i] and o_gone_src[i, b] == s_src[b]:
+                held_tomb = max(held_tomb, o_gone_stamp[i, b])
+        for j in range(k):
+            src = o_src[j, b]
+            rec_stamp, recorded = -1, False
+            for q in range(r):
+                if s_rec_src[b, q] >= 0 and s_rec_src[b, q] == src:
+                    rec_stamp, recorded = max(rec_stamp, s_rec_stamp[b, q]), True
+            tomb_stamp, tombed = -1, False
+            for i in range(k):
+                if tomb_ok[i] and o_gone_src[i, b] == src:
+                    tomb_stamp, tombed = max(tomb_stamp, o_gone_stamp[i, b]), True
+            as_held = held_has and src == s_src[b]
+            known = max(s_stamp[b] if as_held else -1, max(rec_stamp, tomb_stamp))
+            is_known = as_held or recorded or tombed
+            news = o_stamp[j, b] > known
+            # News resets q only from a fresh copy (q_n < ⌈K/2⌉).
+            if is_known:
+                q_off = 0 if (news and o_stale[j, b] < fresh_limit) else o_stale[j, b] + 1
+            else:
+                q_off = 0 if o_stale[j, b] == 0 else o_stale[j, b] + 1
+            same_copy = (as_held and o_stamp[j, b] == s_stamp[b]
+                         and o_stamp[j, b] > max(rec_stamp, tomb_stamp))
+            c_ok[2 + j] = (usable[j] and (not is_known or news or same_copy) and o_stale[j, b] < stale_limit
+                           and q_off < stale_limit and o_age[j, b] + 1 <= max_age)
+            c_src[2 + j], c_stamp[2 + j], c_q[2 + j], c_age[2 + j] = src, o_stamp[j, b], q_off, o_age[j, b] + 1
+            c_dir[2 + j], c_conf[2 + j], c_tie[2 + j], c_bear[2 + j] = o_dir[j, b], o_conf[j, b], o_tie[j, b], o_bear[j, b]
+        # The held copy ages by one for each update that brings evidence and no news.
+        evidence, heard = False, False
+        for j in range(k):
+            if o_present[j, b]:
+                heard = True
+                new_msg = o_id[j, b] != s_heard_id[b, j] or o_seq[j, b] != s_heard_seq[b, j]
+                downstream = held_has and o_src[j, b] == s_src[b] and o_stamp[j, b] < s_stamp[b]
+                evidence = evidence or (new_msg and not downstream)
+                n_heard_id[b, j], n_heard_seq[b, j] = o_id[j, b], o_seq[j, b]
+            else:
+                n_heard_id[b, j], n_heard_seq[b, j] = s_heard_id[b, j], s_heard_seq[b, j]
+        silent = 0 if heard else s_silent[b] + 1
+        n_silent[b] = silent
+        h_q, h_age = s_stale[b] + (1 if evidence else 0), s_age[b] + 1
+        expired = h_q >= stale_limit or silent >= stale_limit or h_age > max_age
+        # Candidates: 0 = held value, 1 = own reading, 2.. = neighbours' offers.
+        c_ok[0] = held_has and s_src[b] != me and not expired and s_stamp[b] > held_tomb
+        c_ok[1] = r_ok and not suspect
+        c_src[0], c_stamp[0], c_q[0], c_age[0] = s_src[b], s_stamp[b], h_q, h_age
+        c_dir[0], c_conf[0], c_tie[0], c_bear[0] = s_dir[b], s_conf[b], s_tie[b], s_bear[b]
+        c_src[1], c_stamp[1], c_q[1], c_age[1] = me, seq, 0, 0
+        c_dir[1], c_conf[1], c_tie[1], c_bear[1] = rep_dir, rep_conf if rep_conf == rep_conf else 0.0, s_key[b], r_bear[b]
+        # Newest news of each source only: order its copies by (stamp ↓, q ↑, age ↑, slot ↑).
+        for i in range(n):
+            beaten[i] = False
+            for j in range(n):
+                if c_ok[j] and c_src[i] == c_src[j] and (
+                        c_stamp[j] > c_stamp[i] or (c_stamp[j] == c_stamp[i] and (
+                            c_q[j] < c_q[i] or (c_q[j] == c_q[i] and (
+                                c_age[j] < c_age[i] or (c_age[j] == c_age[i] and j < i)))))):
+                    beaten[i] = True
+        any_ok = False
+        for i in range(n):
+            c_ok[i] = c_ok[i] and not beaten[i]
+            any_ok = any_ok or c_ok[i]
+            c_cmp[i] = c_conf[i] if c_ok[i] else -np.inf
+        best_of(c_ok, c_cmp, c_tie, top)
+        c = first_of(top)
+        many = 0
+        for i in range(n):
+            if top[i]:
+                many += 1
+        if many > 1 or not keyed:
+            c = pick_of(top, by_slot, keyed, row_key(seed[b], stream, ids[b], rounds[b]), call, ukeys, b)
+            if many > 1:
+                drawn[b] = True
+        new_src = c_src[c] if any_ok else -1
+        new_dir = c_dir[c] if any_ok else NONE
+        # The source I stop holding: record it (the newest stamp seen) and, unless it merely
+        # expired, tombstone it.
+        prev = s_src[b]
+        lost = held_has and new_src != prev
+        prev_stamp = max(s_stamp[b], held_tomb)
+        for j in range(k):
+            if usable[j] and o_src[j, b] == prev:
+                prev_stamp = max(prev_stamp, o_stamp[j, b])
+        for q in range(r):
+            n_rec_src[b, q], n_rec_stamp[b, q] = s_rec_src[b, q], s_rec_stamp[b, q]
+        n_rec_next[b] = s_rec_next[b]
+        if r and lost and prev != me:
+            slot = -1
+            for q in range(r):
+                if slot < 0 and s_rec_src[b, q] >= 0 and s_rec_src[b, q] == prev:
+                    slot = q
+            again = slot >= 0
+            if not again:
+                slot = s_rec_next[b]
+                n_rec_next[b] = (s_rec_next[b] + 1) % r
+            n_rec_src[b, slot] = prev
+            n_rec_stamp[b, slot] = max(prev_stamp, s_rec_stamp[b, slot] if again else -1)
+        tomb = lost and (prev == me or not expired)
+        n_gone_src[b] = prev if tomb else s_gone_src[b]
+        n_gone_stamp[b] = (s_stamp[b] if prev == me else prev_stamp) if tomb else s_gone_stamp[b]
+        run_ = s_run[b] + 1 if new_dir == s_dir[b] else 1
+        n_run[b] = run_
+        n_heading[b] = new_dir if run_ >= hold else s_heading[b]
+        n_id[b], n_dir[b], n_src[b], n_seq[b], n_key[b] = me, new_dir, new_src, seq, s_key[b]
+        if any_ok:
+            n_conf[b], n_tie[b], n_stamp[b] = c_conf[c], c_tie[c], c_stamp[c]
+            n_stale[b], n_age[b], n_bear[b] = c_q[c], c_age[c], c_bear[c]
+        else:
+            n_conf[b], n_tie[b], n_stamp[b], n_stale[b], n_age[b], n_bear[b] = 0.0, 0.0, 0, 0, 0, np.nan
+        if fresh:
+            np_id[b], np_seq[b], np_src[b] = o_id[s, b], o_seq[s, b], o_src[s, b]
+            np_dir[b], np_conf[b], np_tie[b] = o_dir[s, b], o_conf[s, b], o_tie[s, b]
+        elif keep:
+            np_id[b], np_seq[b], np_src[b] = p_id[b], p_seq[b], p_src[b]
+            np_dir[b], np_conf[b], np_tie[b] = p_dir[b], p_conf[b], p_tie[b]
+        else:
+            np_id[b], np_seq[b], np_src[b], np_dir[b], np_conf[b], np_tie[b] = -1, 0, -1, 0, 0.0, 0.0
 
 
 __all__ = ["DEFAULT_STALE_LIMIT", "DEFAULT_MAX_AGE", "DEFAULT_HOLD", "DEFAULT_RECORDS",

@@ -173,38 +173,22 @@ def initial_direction_state(reading: Reading) -> DirectionState:
 
 
 def own_outlier(sensed, neighbour_sensed, margin: float) -> np.ndarray:
-    """Rule 1: own reading more than ``margin`` above every neighbour's known reading.
-
-    ``sensed`` (B,), ``neighbour_sensed`` (B, K) with NaN where unknown. A module that knows
-    no neighbour's reading is never an outlier.
-    """
-    sensed = np.asarray(sensed, float)
-    nb = np.asarray(neighbour_sensed, float)
-    known = np.isfinite(nb)
-    nb_max = np.where(known, nb, -np.inf).max(axis=1, initial=-np.inf)
-    with np.errstate(invalid="ignore"):
-        return np.isfinite(sensed) & known.any(axis=1) & (sensed > nb_max + margin)
+    """Rule 1 over a batch (:func:`sensed_outlier`, one module at a time): own reading more
+    than ``margin`` above every neighbour's known reading. ``sensed`` (B,),
+    ``neighbour_sensed`` (B, K) with NaN where unknown. A module that knows no neighbour's
+    reading is never an outlier."""
+    sensed = np.ascontiguousarray(sensed, float)
+    nb = np.ascontiguousarray(np.asarray(neighbour_sensed, float).T)
+    out = np.zeros(sensed.shape[0], bool)
+    run(_outliers, sensed.shape[0], sensed, nb, np.ones(nb.shape, bool), float(margin), out)
+    return out
 
 
-def max_of_others(x: np.ndarray) -> np.ndarray:
-    """For each slot, the max over the other slots of its row (-inf if none)."""
-    x = np.where(np.isfinite(x), x, -np.inf)
-    if x.shape[1] < 2:
-        return np.full_like(x, -np.inf)
-    first = np.argmax(x, axis=1)[:, None]  # the largest; another as large makes top2 = top1
-    is_top = np.arange(x.shape[1])[None, :] == first
-    top1 = np.take_along_axis(x, first, 1)
-    top2 = np.where(is_top, -np.inf, x).max(axis=1, keepdims=True)
-    return np.where(is_top, top2, top1)
-
-
-def suspect_reference(r_ok, r_conf, nb_sensed) -> np.ndarray:
-    """Rule 2's yardstick per face (B, K): the module's own reading, or where it has none,
-    the best reading among its other neighbours (computed for those rows alone)."""
-    ref = np.repeat(np.asarray(r_conf, float)[:, None], nb_sensed.shape[1], axis=1)
-    blind = np.flatnonzero(~np.asarray(r_ok, bool))
-    ref[blind] = max_of_others(nb_sensed[blind])
-    return ref
+def _outliers(sensed, nb, present, margin, out):
+    nbs = np.zeros(nb.shape[0])
+    for b in range(sensed.shape[0]):
+        x = sensed[b]
+        out[b] = sensed_outlier(present, nb, b, x == x and abs(x) != np.inf, x, margin, nbs)
 
 
 def direction_update(state: DirectionState, reading: Reading, offers: NeighbourOffers,
@@ -252,6 +236,89 @@ def direction_update(state: DirectionState, reading: Reading, offers: NeighbourO
                           pending_confidence=out_f[2], pending_tie=out_f[3], bearing=out_f[4])
 
 
+def valid_reading(d, c) -> bool:
+    """:meth:`Reading.valid` of one reading (for a rule written per module)."""
+    return c == c and abs(c) != np.inf and c >= 0.0 and c <= 1.0 and d >= 1 and d <= 4
+
+
+def sensed_outlier(present, sensed, b, r_ok, rc, margin, nbs) -> bool:
+    """Rule 1 for row ``b`` of offers (K, B): its reading ``rc`` more than ``margin`` above
+    every neighbour reading it knows; each face's known reading (NaN: none) into ``nbs``."""
+    known, most = False, -np.inf
+    for j in range(nbs.shape[0]):
+        x = sensed[j, b]
+        nbs[j] = x if (present[j, b] and x == x and abs(x) != np.inf) else np.nan
+        if nbs[j] == nbs[j]:
+            known = True
+            most = max(most, nbs[j])
+    return r_ok and known and rc > most + margin
+
+
+def suspect_faces(nbs, offered, r_ok, rc, margin):
+    """Rule 2's suspects among the faces whose neighbour ``offered`` a value: readings more
+    than ``margin`` above the module's own ``rc`` or, with none of its own, above the best
+    of the other faces'. Returns how many, and the first (−1: none)."""
+    first, top1 = 0, -np.inf
+    for j in range(nbs.shape[0]):
+        x = nbs[j] if nbs[j] == nbs[j] else -np.inf
+        if x > top1:
+            first, top1 = j, x
+    top2 = -np.inf
+    for j in range(nbs.shape[0]):
+        x = nbs[j] if nbs[j] == nbs[j] else -np.inf
+        if j != first and x > top2:
+            top2 = x
+    count, s = 0, -1
+    for j in range(nbs.shape[0]):
+        ref = rc if r_ok else (top2 if j == first else top1)
+        if offered[j] and nbs[j] == nbs[j] and abs(ref) != np.inf and nbs[j] > ref + margin:
+            count += 1
+            if s < 0:
+                s = j
+    return count, s
+
+
+def best_of(ok, conf, tie, top) -> None:
+    """The best candidates by (confidence, tie) into ``top``, one module's: ``best_candidates``
+    with a NaN leaving none, as numpy's max has it."""
+    mc, nan = -np.inf, False
+    for i in range(conf.shape[0]):
+        if conf[i] != conf[i]:
+            nan = True
+        elif conf[i] > mc:
+            mc = conf[i]
+    mt, nan_t = -np.inf, False
+    for i in range(conf.shape[0]):
+        at = ok[i] and not nan and conf[i] == mc
+        if at and tie[i] != tie[i]:
+            nan_t = True
+        elif at and tie[i] > mt:
+            mt = tie[i]
+    for i in range(conf.shape[0]):
+        top[i] = ok[i] and not nan and conf[i] == mc and not nan_t and tie[i] == mt
+
+
+def first_of(top) -> int:
+    """numpy's argmax of a mask: its first True, else 0."""
+    for i in range(top.shape[0]):
+        if top[i]:
+            return i
+    return 0
+
+
+def pick_of(top, ranks, keyed, row, call, ukeys, b) -> int:
+    """One of the True entries of ``top`` (n,), each as likely: the one whose key is the
+    largest, entry i taking the ``ranks[i]``-th key — keyed (``key_of(row, call, ·)``,
+    as :class:`~module_node.core.draws.Draws` keys call ``call`` of the row) or given
+    (``ukeys[·, b]``, a Generator's (n, B) draw)."""
+    c, most = first_of(top), -1.0
+    for i in range(top.shape[0]):
+        u = uniforms(key_of(row, call, np.uint64(ranks[i]))) if keyed else ukeys[ranks[i], b]
+        if top[i] and u > most:
+            c, most = i, u
+    return c
+
+
 def _paper_rows(s_dir, s_conf, s_tie, s_from, s_seq, p_id, p_seq, p_dir, p_conf, p_tie, s_bear,
                 r_dir, r_conf_in, r_bear, o_present, o_id, o_dir, o_conf, o_tie, o_sensed, o_seq, o_bear,
                 margin, tie_noise, keyed, seed, stream, ids, rounds, call, noise, ukeys, out_i, out_f, drawn):
@@ -270,29 +337,6 @@ def _paper_rows(s_dir, s_conf, s_tie, s_from, s_seq, p_id, p_seq, p_dir, p_conf,
     inf = np.inf
     last = np.iinfo(np.int64).max  # an absent face's id: after every neighbour
 
-    def best(ok, conf, tie, top):  # the best by (confidence, tie); a NaN leaves none, as numpy's max
-        mc, nan = -inf, False
-        for i in range(conf.shape[0]):
-            if conf[i] != conf[i]:
-                nan = True
-            elif conf[i] > mc:
-                mc = conf[i]
-        mt, nan_t = -inf, False
-        for i in range(conf.shape[0]):
-            at = ok[i] and not nan and conf[i] == mc
-            if at and tie[i] != tie[i]:
-                nan_t = True
-            elif at and tie[i] > mt:
-                mt = tie[i]
-        for i in range(conf.shape[0]):
-            top[i] = ok[i] and not nan and conf[i] == mc and not nan_t and tie[i] == mt
-
-    def first(top):  # numpy's argmax of a mask: its first True, else 0
-        for i in range(top.shape[0]):
-            if top[i]:
-                return i
-        return 0
-
     ok = np.zeros(n, np.bool_)
     cdir = np.zeros(n, np.int64)
     cconf = np.zeros(n)
@@ -300,41 +344,16 @@ def _paper_rows(s_dir, s_conf, s_tie, s_from, s_seq, p_id, p_seq, p_dir, p_conf,
     cbear = np.zeros(n)
     own = np.zeros(n, np.bool_)
     top = np.zeros(n, np.bool_)
-    keys = np.zeros(n)
+    ranks = np.zeros(n, np.int64)
     nbs = np.zeros(k)
+    offered = np.zeros(k, np.bool_)
     for b in range(s_dir.shape[0]):
         rc = r_conf_in[b]
-        r_ok = (rc == rc) and abs(rc) != inf and rc >= 0.0 and rc <= 1.0 and r_dir[b] >= 1 and r_dir[b] <= 4
-        # The neighbours' readings (NaN: unknown); rule 1: mine far above every known one.
-        known, nb_max = False, -inf
+        r_ok = valid_reading(r_dir[b], rc)
+        outlier = sensed_outlier(o_present, o_sensed, b, r_ok, rc, margin, nbs)
         for j in range(k):
-            x = o_sensed[j, b]
-            nbs[j] = x if (o_present[j, b] and x == x and abs(x) != inf) else np.nan
-            if nbs[j] == nbs[j]:
-                known = True
-                if nbs[j] > nb_max:
-                    nb_max = nbs[j]
-        outlier = r_ok and known and rc > nb_max + margin
-        # Rule 2: exactly one offering neighbour far above my reading (or, with none of my
-        # own, above the best of the others).
-        first_hi, top1 = 0, -inf
-        for j in range(k):
-            x = nbs[j] if nbs[j] == nbs[j] else -inf
-            if x > top1:
-                first_hi, top1 = j, x
-        top2 = -inf
-        for j in range(k):
-            x = nbs[j] if nbs[j] == nbs[j] else -inf
-            if j != first_hi and x > top2:
-                top2 = x
-        count, s = 0, -1
-        for j in range(k):
-            ref = rc if r_ok else (top2 if j == first_hi else top1)
-            if (o_present[j, b] and o_dir[j, b] != NONE and nbs[j] == nbs[j] and abs(ref) != inf
-                    and nbs[j] > ref + margin):
-                count += 1
-                if s < 0:
-                    s = j
+            offered[j] = o_present[j, b] and o_dir[j, b] != NONE
+        count, s = suspect_faces(nbs, offered, r_ok, rc, margin)
         gated = count == 1
         blocked, renew = False, False
         if gated:
@@ -359,8 +378,8 @@ def _paper_rows(s_dir, s_conf, s_tie, s_from, s_seq, p_id, p_seq, p_dir, p_conf,
             any_ok = any_ok or ok[i]
         # The best by (confidence, tie); a tie with another direction that involves me:
         # perturb my own tie value (only a perturbed tie can change the best).
-        best(ok, cconf, ctie, top)
-        f = first(top)
+        best_of(ok, cconf, ctie, top)
+        f = first_of(top)
         differ = False
         for i in range(n):
             differ = differ or (top[i] and cdir[i] != cdir[f])
@@ -378,10 +397,10 @@ def _paper_rows(s_dir, s_conf, s_tie, s_from, s_seq, p_id, p_seq, p_dir, p_conf,
             for i in range(2):
                 if top[i]:
                     ctie[i] = ctie[i] + z
-            best(ok, cconf, ctie, top)
+            best_of(ok, cconf, ctie, top)
         # Equal best candidates alike in direction, bearing and whether the value is the
         # module's own reading leave the same value: the first is taken, nothing drawn.
-        f = first(top)
+        f = first_of(top)
         b0 = cbear[f]
         alike = True
         for i in range(n):
@@ -401,22 +420,15 @@ def _paper_rows(s_dir, s_conf, s_tie, s_from, s_seq, p_id, p_seq, p_dir, p_conf,
             # One key per candidate, taken in the order of its neighbour's id (absent faces
             # last, by face): the same pick whichever face a neighbour touches.
             for i in range(n):
-                rank = i
+                ranks[i] = i
                 if i >= 2:
-                    rank = 2
+                    ranks[i] = 2
                     ki = o_id[i - 2, b] if o_present[i - 2, b] else last
                     for j in range(k):
                         kj = o_id[j, b] if o_present[j, b] else last
                         if kj < ki or (kj == ki and j < i - 2):
-                            rank += 1
-                if keyed:
-                    keys[i] = uniforms(key_of(row, call + np.uint64(1), np.uint64(rank)))
-                else:
-                    keys[i] = ukeys[rank, b]
-            most = -1.0
-            for i in range(n):
-                if top[i] and keys[i] > most:
-                    c, most = i, keys[i]
+                            ranks[i] += 1
+            c = pick_of(top, ranks, keyed, row, call + np.uint64(1), ukeys, b)
             if many > 1:
                 drawn[b] = True
         new_tie = ctie[0] if mine0 else s_tie[b]
@@ -446,14 +458,6 @@ def direction_settled(old: DirectionState, new: DirectionState, drawn: np.ndarra
     return old.unchanged(new) & ~np.asarray(drawn, bool) & (new.pending_id < 0)
 
 
-def best_candidates(ok, conf, tie):
-    """Mask of the candidates that are best by (confidence, tie)."""
-    mc = conf.max(axis=1, keepdims=True)
-    at = ok & (conf == mc)
-    mt = np.where(at, tie, -np.inf).max(axis=1, keepdims=True)
-    return at & (tie == mt)
-
-
 __all__ = ["DEFAULT_OUTLIER_MARGIN", "DirectionParams", "Reading", "BatchState", "DirectionState",
-           "NeighbourOffers", "initial_direction_state", "own_outlier", "max_of_others", "suspect_reference",
-           "best_candidates", "direction_update", "direction_settled"]
+           "NeighbourOffers", "initial_direction_state", "own_outlier", "valid_reading", "sensed_outlier",
+           "suspect_faces", "best_of", "first_of", "pick_of", "direction_update", "direction_settled"]

@@ -160,19 +160,6 @@ class Draws:
         return float(z) if size is None else z
 
 
-def pick(rng, top: np.ndarray) -> np.ndarray:
-    """For each row of ``top`` (B, n) bool, the index of one of its True entries, each as
-    likely (one uniform key per entry, the largest wins). Keyed draws compute keys only for
-    rows with more than one True; a Generator draws B·n keys, as it always has."""
-    if not isinstance(rng, Draws):
-        return np.argmax(np.where(top, rng.random(top.shape), -1.0), axis=1)
-    c = np.argmax(top, axis=1)
-    multi = np.flatnonzero(top.sum(axis=1) > 1)
-    keys = rng.random(top.shape, rows=multi)
-    c[multi] = np.argmax(np.where(top[multi], keys, -1.0), axis=1)
-    return c
-
-
 def lost(seed: int, receiver, sender, seq, loss: float, sending: int = 0) -> np.ndarray:
     """Whether the message ``sender`` sent as its round ``seq`` is lost on its way to
     ``receiver`` (arrays broadcast), each with probability ``loss`` on its own; ``sending``
@@ -183,4 +170,4 @@ def lost(seed: int, receiver, sender, seq, loss: float, sending: int = 0) -> np.
 
 
 __all__ = ["STREAM_ROUND", "STREAM_START", "STREAM_PHASE", "STREAM_SENSOR", "STREAM_LINK",
-           "Draws", "key", "row_key", "key_of", "uniforms", "gauss_of", "pick", "lost"]
+           "Draws", "key", "row_key", "key_of", "uniforms", "gauss_of", "lost"]
