@@ -24,9 +24,14 @@ def winning_modules(confidence, neighbours, margin: float) -> np.ndarray:
     ``confidence`` holds NaN for a module with no valid reading; ``neighbours`` (N, 4).
     """
     conf = np.asarray(confidence, float)
-    nb = np.asarray(neighbours)
-    nb_sensed = np.where(nb >= 0, conf[np.where(nb >= 0, nb, 0)], np.nan)
-    ok = np.isfinite(conf) & ~own_outlier(conf, nb_sensed, margin)
+    return _winners(conf, np.isfinite(conf) & ~_outliers(conf, np.asarray(neighbours), margin))
+
+
+def _outliers(conf: np.ndarray, nb: np.ndarray, margin: float) -> np.ndarray:
+    return own_outlier(conf, np.where(nb >= 0, conf[np.where(nb >= 0, nb, 0)], np.nan), margin)
+
+
+def _winners(conf: np.ndarray, ok: np.ndarray) -> np.ndarray:
     if not ok.any():
         return np.zeros(0, np.int64)
     return np.flatnonzero(ok & (conf == conf[ok].max()))
@@ -35,6 +40,18 @@ def winning_modules(confidence, neighbours, margin: float) -> np.ndarray:
 def expected_directions(direction, confidence, neighbours, margin: float) -> set[int]:
     """Directions of the highest non-outlier readings (several only on an exact tie)."""
     return {int(np.asarray(direction)[m]) for m in winning_modules(confidence, neighbours, margin)}
+
+
+def expected_directions_of(robots, margin: float) -> list[set[int]]:
+    """:func:`expected_directions` of each robot of ``robots`` — (direction, confidence,
+    neighbours) triples — with rule 1 judged over all their modules at once."""
+    confs = [np.asarray(c, float) for _, c, _ in robots]
+    starts = np.cumsum([0] + [c.size for c in confs])
+    conf = np.concatenate(confs)
+    nb = np.concatenate([np.where(np.asarray(n) >= 0, np.asarray(n) + a, -1) for (_, _, n), a in zip(robots, starts)])
+    ok = np.isfinite(conf) & ~_outliers(conf, nb, margin)
+    return [{int(np.asarray(d)[m]) for m in _winners(conf[a:b], ok[a:b])}
+            for (d, _, _), a, b in zip(robots, starts[:-1], starts[1:])]
 
 
 def unique_winner_light(shape) -> Light:

@@ -1,9 +1,10 @@
 """The conformance checker catches each kind of failure."""
 import copy
 
+import numpy as np
 import pytest
 
-from orchestrator.conformance import check_summary
+from orchestrator.conformance import check_summary, expected_directions
 from module_node.shapes import resolve_shape
 from module_node.sensing import parse_light
 from orchestrator.config import ConsensusConfig
@@ -43,3 +44,20 @@ def test_unsatisfied_phases_are_caught(good):
         m["final"]["phase"] = m["initial"]["phase"]
     r = check_summary(bad)
     assert not r.phase_ok and not r.ok
+
+
+def test_the_expected_directions_of_many_robots_are_each_robots_own():
+    """Rule 1 judged over many robots at once gives each robot what it gives alone."""
+    from orchestrator.conformance import expected_directions_of
+
+    rng = np.random.default_rng(3)
+    robots = []
+    for k in range(40):
+        shape = resolve_shape(f"random-{rng.integers(1, 30)}:{k}")
+        conf = rng.integers(0, 6, shape.n) / 5.0
+        conf[rng.random(shape.n) < 0.1] = np.nan
+        conf[rng.integers(shape.n)] = 1.0  # now and then an outlier
+        robots.append((rng.integers(1, 5, shape.n), conf, shape.neighbours))
+    want = [expected_directions(d, c, nb, 0.4) for d, c, nb in robots]
+    assert expected_directions_of(robots, 0.4) == want
+    assert sum(len(w) > 1 for w in want) and sum(not w for w in want) == 0

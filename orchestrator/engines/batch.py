@@ -107,10 +107,21 @@ class Fleet:
 def back_slots(neighbours: np.ndarray) -> np.ndarray:
     """(M, 4): for module p's face s with neighbour q, the face of q that touches p (−1 for
     a free face). A message p publishes lands in that slot of q's table."""
-    nb = np.asarray(neighbours)
-    j = np.where(nb >= 0, nb, 0)
-    match = nb[j] == np.arange(len(nb))[:, None, None]
-    return np.where((nb >= 0) & match.any(axis=2), np.argmax(match, axis=2), -1)
+    nb = np.ascontiguousarray(neighbours, np.int64)
+    out = np.full(nb.shape, -1, np.int64)
+    run(_back_slots, nb.shape[0], nb, out)
+    return out
+
+
+def _back_slots(nb, out):
+    for p in range(nb.shape[0]):
+        for s in range(nb.shape[1]):
+            q = nb[p, s]
+            if q >= 0:
+                for t in range(nb.shape[1]):
+                    if nb[q, t] == p:
+                        out[p, s] = t
+                        break
 
 
 def agreement(fleet: Fleet, direction: np.ndarray) -> np.ndarray:

@@ -17,7 +17,7 @@ from typing import Callable
 
 import numpy as np
 
-from orchestrator.conformance import expected_directions
+from orchestrator.conformance import expected_directions, expected_directions_of
 from module_node.core import DirectionParams, Reading
 from module_node.sensing import Light, face_readings, grid_faces, perceive
 from module_node.shapes import Shape, cache_graphs, random_shapes, turned_at_random
@@ -118,7 +118,8 @@ def _batch_rows(made: list[Trial], modes, params, seed: int, progress, direction
     fleet = Fleet.of([t.shape for t in made])
     reading = fleet.own_reading(Reading.of(np.concatenate([t.direction for t in made]),
                                            np.concatenate([t.confidence for t in made])))
-    expected = [_expected(t, params) for t in made]
+    expected = expected_directions_of([(t.direction, t.confidence, t.shape.neighbours) for t in made],
+                                      params.outlier_margin)
     max_iter = direction_iteration_cap(int(fleet.sizes.max()))
     rngs = np.random.SeedSequence([seed, 1]).spawn(len(modes))
     rows = []
