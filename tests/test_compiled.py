@@ -105,3 +105,23 @@ def test_a_normal_drawn_compiled_is_the_plain_one_to_the_bit():
     with np.errstate(over="ignore"):
         _normals(keys, want)
     np.testing.assert_array_equal(got, want)
+
+
+def test_a_compiled_rule_is_cached_under_what_it_calls_and_reads(monkeypatch):
+    """numba checks a cache entry against its function's own file only: the entry's name
+    follows the helpers' code and the constants read too, so a change to them compiles anew."""
+    from module_node.core import adaptive, direction
+
+    paper, adapt = compiled.fingerprint(direction._paper_rows), compiled.fingerprint(adaptive._adaptive_rows)
+
+    def other(ok, conf, tie, top):
+        top[:] = ok
+
+    with monkeypatch.context() as m:
+        m.setattr(direction.best_of, "__code__", other.__code__)  # a helper another file calls
+        assert compiled.fingerprint(direction._paper_rows) != paper
+        assert compiled.fingerprint(adaptive._adaptive_rows) != adapt
+    with monkeypatch.context() as m:
+        m.setattr(adaptive, "GRID_EPS", 1e-8)
+        assert compiled.fingerprint(adaptive._adaptive_rows) != adapt
+    assert compiled.fingerprint(direction._paper_rows) == paper

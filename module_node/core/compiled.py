@@ -10,6 +10,7 @@ the same IEEE operations in the same order, and the same C library's ``log`` and
 """
 from __future__ import annotations
 
+import hashlib
 import types
 
 import numpy as np
@@ -22,7 +23,11 @@ _compiled: dict = {}
 def compiled(fn):
     """``fn`` compiled by numba, with the plain functions of this package that it calls by
     name compiled too (once per process; the machine code is cached on disk beside the
-    source, so a later process loads it)."""
+    source, so a later process loads it).
+
+    numba checks a cached function against its own source file only, not against the
+    functions it calls, nor the globals it read as constants; so the cache entry is named by
+    a fingerprint of all of them (:func:`fingerprint`), and a change to any makes a new one."""
     got = _compiled.get(fn)
     if got is None:
         import numba
@@ -30,12 +35,45 @@ def compiled(fn):
         names = dict(fn.__globals__)
         for name in fn.__code__.co_names:
             f = names.get(name)
-            if isinstance(f, types.FunctionType) and f.__module__.split(".")[0] == __name__.split(".")[0]:
+            if _ours(f):
                 names[name] = compiled(f)
         clone = types.FunctionType(fn.__code__, names, fn.__name__, fn.__defaults__, fn.__closure__)
-        clone.__qualname__, clone.__module__ = fn.__qualname__, fn.__module__
+        clone.__qualname__ = f"{fn.__qualname__}_{fingerprint(fn)}"
+        clone.__module__ = fn.__module__
         got = _compiled[fn] = numba.njit(cache=True, nogil=True)(clone)
     return got
+
+
+def _ours(f) -> bool:
+    return isinstance(f, types.FunctionType) and f.__module__.split(".")[0] == __name__.split(".")[0]
+
+
+def fingerprint(fn) -> str:
+    """A digest of ``fn``'s code, of the constants it reads by name, and of the same of every
+    function of this package it calls, recursively."""
+    h = hashlib.sha256()
+    seen: set = set()
+
+    def add(f):
+        if f in seen:
+            return
+        seen.add(f)
+        codes = [f.__code__]
+        while codes:  # its inner functions' code too
+            c = codes.pop()
+            h.update(c.co_code)
+            h.update(repr([k for k in c.co_consts if not isinstance(k, types.CodeType)]).encode())
+            h.update(repr(c.co_names).encode())
+            codes += [k for k in c.co_consts if isinstance(k, types.CodeType)]
+        for name in f.__code__.co_names:
+            g = f.__globals__.get(name)
+            if _ours(g):
+                add(g)
+            elif isinstance(g, (int, float, np.generic)):
+                h.update(f"{name}={g!r}".encode())
+
+    add(fn)
+    return h.hexdigest()[:12]
 
 
 def run(fn, batch: int, *args):
@@ -46,4 +84,4 @@ def run(fn, batch: int, *args):
         return fn(*args)
 
 
-__all__ = ["COMPILE_FROM", "compiled", "run"]
+__all__ = ["COMPILE_FROM", "compiled", "fingerprint", "run"]

@@ -45,6 +45,11 @@ _IV = np.uint64(0x6A09E667F3BCC908)
 _UNIT = 1.0 / 9007199254740992.0  # 2**-53
 
 
+def _fold(h, p):
+    """A key ``h`` with one more part ``p`` (uint64 values) folded in."""
+    return _mix(h + _GOLDEN + p)
+
+
 def key(*parts) -> np.ndarray:
     """One uint64 key from integers or integer arrays (broadcast): each part is folded in
     with a mix, so (1, 2) and (2, 1) differ."""
@@ -56,21 +61,20 @@ def key(*parts) -> np.ndarray:
                 p = p.astype(np.uint64)
             else:
                 p = p.astype(np.int64).astype(np.uint64)  # two's complement: −1 is a key too
-            h = _mix(h + _GOLDEN + p)
+            h = _fold(h, p)
         return h
 
 
 def row_key(seed, stream, module, round_):
     """``key(seed, stream, module, round_)`` of uint64 values (arrays broadcast): the key of
     a :class:`Draws` row. Plain arithmetic, so a compiled rule calls it too."""
-    h = _mix(_mix(_IV + _GOLDEN + seed) + _GOLDEN + stream)
-    return _mix(_mix(h + _GOLDEN + module) + _GOLDEN + round_)
+    return _fold(_fold(_fold(_fold(_IV, seed), stream), module), round_)
 
 
 def key_of(a, c, i):
     """``key(a, c, i)`` of uint64 values (arrays broadcast): the key of draw ``i`` of call
     ``c`` of a row keyed ``a``. Plain arithmetic, so a compiled rule calls it too."""
-    return _mix(_mix(_mix(_IV + _GOLDEN + a) + _GOLDEN + c) + _GOLDEN + i)
+    return _fold(_fold(_fold(_IV, a), c), i)
 
 
 def uniforms(k):
