@@ -123,8 +123,8 @@ from module_node.core.compass import NONE
 from module_node.core.compiled import run
 from module_node.core.draws import Draws, row_key
 from module_node.core.direction import (
-    GRID_EPS, BatchState, DirectionParams, Reading, best_of, first_of, pick_of, sensed_outlier,
-    suspect_faces, valid_reading,
+    GRID_EPS, BatchState, DirectionParams, Reading, best_of, faces_of, first_of, pick_of, rule_draws,
+    sensed_outlier, suspect_faces, valid_reading,
 )
 
 #: K: updates without news before a held copy expires (see the module docstring).
@@ -294,10 +294,9 @@ def initial_adaptive_state(reading: Reading, ids, params: AdaptiveParams, rng: n
         bearing=np.where(ok, reading.bearing, np.nan))
 
 
-#: The dtype of each state field, as the rule writes it.
-_KIND = {f: np.dtype(bool if f == "suspect" else float if f in (
-    "confidence", "tie", "key", "suspect_conf", "rep_confidence", "last_confidence", "pending_confidence",
-    "pending_tie", "bearing") else np.int64) for f in AdaptiveState.__dataclass_fields__}
+#: Each state field's dtype, as the initial state has it (what the rule is compiled for).
+_DTYPES = {f: x.dtype for f, x in vars(initial_adaptive_state(
+    Reading.of([1], [0.5]), [0], AdaptiveParams(), np.random.default_rng(0))).items()}
 
 
 def adaptive_update(state: AdaptiveState, reading: Reading, offers: AdaptiveOffers,
@@ -311,37 +310,18 @@ def adaptive_update(state: AdaptiveState, reading: Reading, offers: AdaptiveOffe
     :func:`_adaptive_rows`, one module at a time (:mod:`module_node.core.compiled`).
     """
     b, k = offers.present.shape
-    keyed = isinstance(rng, Draws)
-    if keyed:
-        seed, stream, ids, rounds, call = rng.claim(1)  # the pick among equals
-        ukeys = np.zeros((0, 0))
-    else:
-        seed = ids = rounds = np.zeros(b, np.uint64)
-        stream, call = np.uint64(0), 0
-        ukeys = np.ascontiguousarray(rng.random((b, k + 2)).T)
-    i64, f64 = (lambda x: np.ascontiguousarray(x, np.int64)), (lambda x: np.ascontiguousarray(x, float))
-
-    def faces(x, dtype):
-        return np.ascontiguousarray(np.asarray(x, dtype).T)
-
-    kinds = {np.dtype(np.int64): i64, np.dtype(float): f64, np.dtype(bool): lambda x: np.ascontiguousarray(x, bool)}
-    old = [kinds[_KIND[f]](getattr(state, f)) for f in AdaptiveState.__dataclass_fields__]
+    draws, _, ukeys = rule_draws(rng, b, k + 2)  # the pick among equals
+    old = [np.ascontiguousarray(getattr(state, f), _DTYPES[f]) for f in AdaptiveState.__dataclass_fields__]
     new = {f: np.empty(x.shape, x.dtype) for f, x in zip(AdaptiveState.__dataclass_fields__, old)}
     drawn = np.zeros(b, bool)
     run(_adaptive_rows, b, *old,
         np.asarray(reading.direction, np.int64), np.asarray(reading.confidence, float),
-        np.asarray(reading.bearing, float),
-        faces(offers.present, bool), faces(offers.id, np.int64), faces(offers.direction, np.int64),
-        faces(offers.confidence, float), faces(offers.tie, float), faces(offers.src, np.int64),
-        faces(offers.stamp, np.int64), faces(offers.stale, np.int64), faces(offers.age, np.int64),
-        faces(offers.gone_src, np.int64), faces(offers.gone_stamp, np.int64), faces(offers.sensed, float),
-        faces(offers.seq, np.int64), faces(offers.bearing, float),
+        np.asarray(reading.bearing, float), *faces_of(offers, AdaptiveOffers),
         int(params.stale_limit), int(params.max_age), float(params.outlier_margin), int(params.fresh_limit),
         int(params.hold), float(params.band), int(params.dwell),
         np.inf if params.prompt is None else float(params.prompt),
-        keyed, np.ascontiguousarray(seed), stream, np.ascontiguousarray(ids), np.ascontiguousarray(rounds),
-        np.uint64(call), ukeys, *new.values(), drawn)
-    if keyed:
+        *draws, ukeys, *new.values(), drawn)
+    if isinstance(rng, Draws):
         rng.drawn |= drawn
     return AdaptiveState(**new)
 
@@ -514,10 +494,10 @@ def _adaptive_rows(
         for i in range(n):
             if top[i]:
                 many += 1
-        if many > 1 or not keyed:
-            c = pick_of(top, by_slot, keyed, row_key(seed[b], stream, ids[b], rounds[b]), call, ukeys, b)
-            if many > 1:
-                drawn[b] = True
+        if many > 1:
+            row = row_key(seed[b], stream, ids[b], rounds[b]) if keyed else np.uint64(0)
+            c = pick_of(top, by_slot, keyed, row, call, ukeys, b)
+            drawn[b] = True
         new_src = c_src[c] if any_ok else -1
         new_dir = c_dir[c] if any_ok else NONE
         # The source I stop holding: record it (the newest stamp seen) and, unless it merely

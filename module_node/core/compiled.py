@@ -44,8 +44,12 @@ def compiled(fn):
     return got
 
 
+#: The packages whose plain functions a compiled function may call (compiled along with it).
+PACKAGES = ("module_node", "orchestrator")
+
+
 def _ours(f) -> bool:
-    return isinstance(f, types.FunctionType) and f.__module__.split(".")[0] == __name__.split(".")[0]
+    return isinstance(f, types.FunctionType) and f.__module__.split(".")[0] in PACKAGES
 
 
 def fingerprint(fn) -> str:

@@ -202,38 +202,47 @@ def direction_update(state: DirectionState, reading: Reading, offers: NeighbourO
     (:mod:`module_node.core.compiled`: plain Python for a few modules, compiled for many).
     """
     b, k = offers.present.shape
-    keyed = isinstance(rng, Draws)
-    if keyed:
-        seed, stream, ids, rounds, call = rng.claim(2)  # the tie's perturbation, then the pick
-        noise, ukeys = np.zeros(0), np.zeros((0, 0))
-    else:
-        seed = ids = rounds = np.zeros(b, np.uint64)
-        stream, call = np.uint64(0), 0
-        noise = rng.normal(0.0, params.tie_noise, size=b)
-        ukeys = np.ascontiguousarray(rng.random((b, k + 2)).T)
+    # the tie's perturbation, then the pick among equals
+    draws, noise, ukeys = rule_draws(rng, b, k + 2, params.tie_noise)
     out_i = np.empty((6, b), np.int64)  # direction, seq, pending id, seq, direction; from_sensor
     out_f = np.empty((5, b))  # confidence, tie, pending confidence, tie; bearing
     drawn = np.zeros(b, bool)
-
-    def faces(x, dtype):
-        return np.ascontiguousarray(np.asarray(x, dtype).T)
-
     i64, f64 = (lambda x: np.ascontiguousarray(x, np.int64)), (lambda x: np.ascontiguousarray(x, float))
     run(_paper_rows, b, i64(state.direction), f64(state.confidence), f64(state.tie),
         np.ascontiguousarray(state.from_sensor, bool), i64(state.seq), i64(state.pending_id),
         i64(state.pending_seq), i64(state.pending_direction), f64(state.pending_confidence),
         f64(state.pending_tie), f64(state.bearing), np.asarray(reading.direction, np.int64),
         np.asarray(reading.confidence, float), np.asarray(reading.bearing, float),
-        faces(offers.present, bool), faces(offers.id, np.int64), faces(offers.direction, np.int64),
-        faces(offers.confidence, float), faces(offers.tie, float), faces(offers.sensed, float),
-        faces(offers.seq, np.int64), faces(offers.bearing, float), float(params.outlier_margin),
-        float(params.tie_noise), keyed, np.ascontiguousarray(seed), stream, np.ascontiguousarray(ids),
-        np.ascontiguousarray(rounds), np.uint64(call), noise, ukeys, out_i, out_f, drawn)
-    if keyed:
+        *faces_of(offers, NeighbourOffers), float(params.outlier_margin), float(params.tie_noise),
+        *draws, noise, ukeys, out_i, out_f, drawn)
+    if isinstance(rng, Draws):
         rng.drawn |= drawn
     return DirectionState(direction=out_i[0], confidence=out_f[0], tie=out_f[1], from_sensor=out_i[5] != 0,
                           seq=out_i[1], pending_id=out_i[2], pending_seq=out_i[3], pending_direction=out_i[4],
                           pending_confidence=out_f[2], pending_tie=out_f[3], bearing=out_f[4])
+
+
+def rule_draws(rng, b: int, n: int, tie_noise: float | None = None):
+    """What a rule written per module draws from, for ``b`` modules of ``n`` candidates:
+    keyed :class:`~module_node.core.draws.Draws` — whether keyed, then the rows' key parts
+    and the first of the calls it takes (the tie's normal if ``tie_noise`` is given, then
+    the pick) — or a Generator's draws made beforehand, the same amount every call: a
+    normal per row (if ``tie_noise``) and a uniform per candidate, (n, B)."""
+    if isinstance(rng, Draws):
+        seed, stream, ids, rounds, call = rng.claim(1 if tie_noise is None else 2)
+        c = np.ascontiguousarray
+        return (True, c(seed), stream, c(ids), c(rounds), np.uint64(call)), np.zeros(0), np.zeros((0, 0))
+    zero = np.zeros(b, np.uint64)
+    noise = np.zeros(0) if tie_noise is None else rng.normal(0.0, tie_noise, size=b)
+    return (False, zero, np.uint64(0), zero, zero, np.uint64(0)), noise, np.ascontiguousarray(rng.random((b, n)).T)
+
+
+def faces_of(offers, kind) -> list[np.ndarray]:
+    """The fields of ``offers`` (a ``kind``), ``present`` first, each (K, B): face by face,
+    as a rule written per module reads them, in the dtypes of ``kind``'s empty offers."""
+    empty = kind.empty(1)
+    return [np.ascontiguousarray(np.asarray(getattr(offers, f), getattr(empty, f).dtype).T)
+            for f in kind.__dataclass_fields__]
 
 
 def valid_reading(d, c) -> bool:
@@ -384,13 +393,10 @@ def _paper_rows(s_dir, s_conf, s_tie, s_from, s_seq, p_id, p_seq, p_dir, p_conf,
         for i in range(n):
             differ = differ or (top[i] and cdir[i] != cdir[f])
         mine0 = False
-        row = np.uint64(0)
-        if differ or not keyed:
-            row = row_key(seed[b], stream, ids[b], rounds[b])
         if differ:
             drawn[b] = True
             if keyed:
-                z = gauss_of(key_of(row, call, np.uint64(0)), 0.0, tie_noise)
+                z = gauss_of(key_of(row_key(seed[b], stream, ids[b], rounds[b]), call, np.uint64(0)), 0.0, tie_noise)
             else:
                 z = noise[b]
             mine0 = top[0]
@@ -414,9 +420,7 @@ def _paper_rows(s_dir, s_conf, s_tie, s_from, s_seq, p_id, p_seq, p_dir, p_conf,
             if top[i]:
                 many += 1
         c = f
-        if many > 1 and keyed and not differ:
-            row = row_key(seed[b], stream, ids[b], rounds[b])
-        if many > 1 or not keyed:
+        if many > 1:
             # One key per candidate, taken in the order of its neighbour's id (absent faces
             # last, by face): the same pick whichever face a neighbour touches.
             for i in range(n):
@@ -428,9 +432,9 @@ def _paper_rows(s_dir, s_conf, s_tie, s_from, s_seq, p_id, p_seq, p_dir, p_conf,
                         kj = o_id[j, b] if o_present[j, b] else last
                         if kj < ki or (kj == ki and j < i - 2):
                             ranks[i] += 1
+            row = row_key(seed[b], stream, ids[b], rounds[b]) if keyed else np.uint64(0)
             c = pick_of(top, ranks, keyed, row, call + np.uint64(1), ukeys, b)
-            if many > 1:
-                drawn[b] = True
+            drawn[b] = True
         new_tie = ctie[0] if mine0 else s_tie[b]
         if any_ok:
             out_i[0, b], out_f[0, b], out_f[1, b], out_f[4, b] = cdir[c], cconf[c], ctie[c], cbear[c]

@@ -266,8 +266,9 @@ class Rounds:
         self.nb = fleet.neighbours
         self.j = np.where(self.nb >= 0, self.nb, 0)
         # The same face by face, (4, M): a round gathers its (B, 4) arrays through these, so
-        # they come out column by column (Fortran order), in which a rule's reductions over
-        # the four faces run along contiguous memory (an order of magnitude faster).
+        # they come out column by column (Fortran order), which a direction rule written per
+        # module reads face by face without a copy, and in which the phase rules' numpy
+        # reductions over the four faces run along contiguous memory.
         self.nb_t, self.j_t = np.ascontiguousarray(self.nb.T), np.ascontiguousarray(self.j.T)
         self.back = back_slots(self.nb)
         self.ids = np.arange(m) - fleet.starts[fleet.robot]
@@ -411,12 +412,12 @@ class Rounds:
         src, slot = np.nonzero(ok)
         q, t, sender = q[src, slot], t[src, slot], rows[src]
         repeat = self.heard[q, t] & (self.held_i[q, t, self._seq_at] == self.seq[sender])  # keeps its first arrival
-        sent_i, sent_f = self.pub_i[:, sender].T, self.pub_f[:, sender].T
+        sent_i, sent_f = self.pub_i[:, sender], self.pub_f[:, sender]
         if self.skip:
-            said = ~self.heard[q, t] | self._said(self.held_i[q, t].T, self.held_f[q, t].T, sent_i.T, sent_f.T)
+            said = ~self.heard[q, t] | self._said(self.held_i[q, t].T, self.held_f[q, t].T, sent_i, sent_f)
             self._stir(q[said])
-        self.held_i[q, t] = sent_i
-        self.held_f[q, t] = sent_f
+        self.held_i[q, t] = sent_i.T
+        self.held_f[q, t] = sent_f.T
         self.heard[q, t] = True
         self.at[q, t] = np.where(repeat, self.at[q, t], self.sent_at[sender])
 
