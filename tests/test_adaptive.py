@@ -427,10 +427,11 @@ def test_static_field_agrees_on_the_paper_direction_and_stays(sc):
     assert rounds - first >= 2 * K  # and it held through 2K rounds, long enough to expire anything
     assert not np.isin(state.src, outliers).any()
     if mode == "sync":
-        # No per-hop delay: the winner's eccentricity, +1 for a wait of rule 2, +H−1 the hold.
+        # No per-hop delay: the winner's eccentricity, +1 for each stuck sensor whose
+        # neighbours' wait of rule 2 its value may pass through, +H−1 the hold.
         best = conformance.winning_modules(reading.confidence, shape.neighbours, P.outlier_margin)
         ecc = max(shape.eccentricities[w] for w in best)
-        assert first <= ecc + 1 + (P.hold - 1)
+        assert first <= ecc + len(outliers) + (P.hold - 1)
 
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
