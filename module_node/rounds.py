@@ -129,7 +129,7 @@ def faulty_reading(direction: int, confidence: float, fault, seed: int, module: 
 def round_update(rule: DirectionRule, params, phase_rule: str, alpha, coordinated, state,
                  reading: Reading, offers, held: dict, phase, phase_prev,
                  estimate: DiameterEstimate | None, ids, rounds, seed: int, lag=None, still: bool = False,
-                 walking=None, settled: list | None = None, turns=None, frame=None):
+                 walking=None, settled: list | None = None, turns=None, frame=None, rows=None):
     """One round of modules ``ids`` (B,), computing their round ``rounds`` (B,).
 
     ``offers``: the direction rule's offers of each face's neighbour (its dataclass, (B, 4)
@@ -153,23 +153,35 @@ def round_update(rule: DirectionRule, params, phase_rule: str, alpha, coordinate
     two fields are the robot's x and y, exchanged where a module's turn from the robot's
     frame changes by an odd number of quarter turns, and a field is coordinated only across
     faces whose neighbour holds the same frame.
-    Returns (state, phase, phase_prev, estimate, frame), the inputs untouched.
+    ``rows`` (B,): the batch engine's form, where ``state`` holds every module and the
+    direction update writes rows ``rows`` of it in place (``rule.update_rows``); the state
+    returned is then ``state`` itself.
+    Returns (state, phase, phase_prev, estimate, frame), the inputs untouched (but ``state``
+    with ``rows``).
     """
+    walks = None
     if still:
         state = None if state is None else dataclasses.replace(state, seq=state.seq + 1)
     else:
         draws = Draws(seed, STREAM_ROUND, ids, rounds)
         if turns is not None:
             offers = turn_offers(offers, turns)
-        old, state = state, rule.update(state, reading, offers, params, draws)
-        if settled is not None:
-            settled.append(None if rule.settled is None else rule.settled(old, state, draws.drawn))
+        if rows is None:
+            state = rule.update(state, reading, offers, params, draws)
+            if settled is not None:
+                raise ValueError("settled: only with rows (the batch engine's form)")
+        else:
+            moved = rule.update_rows(state, rows, reading, offers, params, draws)
+            walks = getattr(state, rule.walks)[rows]
+            if settled is not None:
+                settled.append(None if rule.settled is None else rule.settled(state, rows, moved, draws.drawn))
     coordinated = np.broadcast_to(np.asarray(coordinated, bool), np.shape(phase)[:1])
     if not coordinated.any():
         return state, phase, phase_prev, estimate, frame
     present = offers.present
     if np.ndim(phase) == 1:  # the paper's gait: offsets of the direction walked
-        offsets = [desired_offsets(getattr(state, rule.walks) if walking is None else walking)]
+        offsets = [desired_offsets(walking if walking is not None else
+                                   walks if walks is not None else getattr(state, rule.walks))]
         phi, prev = np.asarray(phase, float)[:, None], np.asarray(phase_prev, float)[:, None]
     else:  # the heading gait: each field's own in the robot's frame, whichever way it walks
         phi, prev = np.asarray(phase, float), np.asarray(phase_prev, float)

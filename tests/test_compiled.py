@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from module_node.core import compiled
 from module_node.core.direction import (
-    DirectionParams, DirectionState, NeighbourOffers, Reading, direction_update,
+    DirectionParams, DirectionState, NeighbourOffers, Reading, direction_update, direction_update_rows, in_dtypes,
 )
 from module_node.core.draws import Draws, gauss_of, row_key
 
@@ -88,6 +88,28 @@ def test_the_paper_rule_with_a_generator_is_the_same_compiled_or_not(seed):
     with plain():
         want = direction_update(state, reading, offers, DirectionParams(), np.random.default_rng(seed))
     assert_same(got, want)
+
+
+@settings(max_examples=10, deadline=None)
+@given(st.integers(0, 2**31))
+def test_the_paper_rule_in_place_on_some_rows_is_their_own_update(seed):
+    """The batch engine's form: rows (in any order) of a state that holds every module are
+    updated in place, as each alone would be; the others are left as they are, and
+    ``moved`` says whose state changed beyond its count."""
+    state, reading, offers = batch(seed)
+    some = np.random.default_rng(seed).permutation(B)[:compiled.COMPILE_FROM + 6]
+    sub = lambda x: type(x)(*(getattr(x, f)[some] for f in x.__dataclass_fields__))  # noqa: E731
+    full = in_dtypes(state, {f: getattr(state, f).dtype for f in state.__dataclass_fields__}, copy=True)
+    draws = Draws(seed, 1, some, np.full(some.size, 5))
+    moved = direction_update_rows(full, some, sub(reading), sub(offers), DirectionParams(), draws)
+    want = direction_update(sub(state), sub(reading), sub(offers), DirectionParams(),
+                            Draws(seed, 1, some, np.full(some.size, 5)))
+    assert_same(sub(full), want)
+    rest = np.setdiff1d(np.arange(B), some)
+    assert_same(type(state)(*(getattr(full, f)[rest] for f in state.__dataclass_fields__)),
+                type(state)(*(getattr(state, f)[rest] for f in state.__dataclass_fields__)))
+    np.testing.assert_array_equal(moved, ~sub(state).unchanged(want))
+    assert moved.any() and not moved.all()
 
 
 def _normals(keys, out):

@@ -70,7 +70,8 @@ Static field. Every trusted reading is re-offered with a fresh stamp every updat
 nothing expires, and every module ends on the best (confidence, tie) of the trusted
 readings: the paper's answer. A front of new values is news everywhere (q = 0), so there is
 no per-hop delay: sync agreement of ``direction`` takes at most the winner's eccentricity
-(+1 when rule 2 makes a neighbour of a stuck sensor wait), like the paper's rule.
+(+1 for each stuck sensor the winning value passes through, whose next neighbour waits on it
+by rule 2), like the paper's rule.
 
 Ties. ``tie`` is the *source's* persistent key, N(0, ``tie_noise``²), drawn once, so equal
 confidences (common on the 0.05 grid, and everywhere under a far light) are decided the
@@ -123,8 +124,8 @@ from module_node.core.compass import NONE
 from module_node.core.compiled import run
 from module_node.core.draws import Draws, row_key
 from module_node.core.direction import (
-    GRID_EPS, BatchState, DirectionParams, Reading, best_of, faces_of, first_of, pick_of, rule_draws,
-    sensed_outlier, suspect_faces, valid_reading,
+    GRID_EPS, BatchState, DirectionParams, Reading, best_of, faces_of, first_of, in_dtypes, pick_of, rule_draws,
+    sensed_outlier, state_arrays, suspect_faces, valid_reading,
 )
 
 #: K: updates without news before a held copy expires (see the module docstring).
@@ -301,7 +302,18 @@ _DTYPES = {f: x.dtype for f, x in vars(initial_adaptive_state(
 
 def adaptive_update(state: AdaptiveState, reading: Reading, offers: AdaptiveOffers,
                     params: AdaptiveParams, rng: np.random.Generator) -> AdaptiveState:
-    """One update of every module in the batch; returns the new state.
+    """One update of every module in the batch; returns the new state (``state`` is left as
+    it is): :func:`adaptive_update_rows` on a copy."""
+    new = in_dtypes(state, _DTYPES, copy=True)
+    adaptive_update_rows(new, np.arange(len(new.seq)), reading, offers, params, rng)
+    return new
+
+
+def adaptive_update_rows(state: AdaptiveState, rows: np.ndarray, reading: Reading, offers: AdaptiveOffers,
+                         params: AdaptiveParams, rng: np.random.Generator) -> None:
+    """One update of modules ``rows`` of ``state``, in place (as
+    :func:`~module_node.core.direction.direction_update_rows`); ``reading``, ``offers`` and
+    the draws are the rows', in their order.
 
     ``rng`` picks among candidates equal in every respect: keyed
     :class:`~module_node.core.draws.Draws` draw only for rows that have such a tie; a
@@ -311,23 +323,21 @@ def adaptive_update(state: AdaptiveState, reading: Reading, offers: AdaptiveOffe
     """
     b, k = offers.present.shape
     draws, _, ukeys = rule_draws(rng, b, k + 2)  # the pick among equals
-    old = [np.ascontiguousarray(getattr(state, f), _DTYPES[f]) for f in AdaptiveState.__dataclass_fields__]
-    new = {f: np.empty(x.shape, x.dtype) for f, x in zip(AdaptiveState.__dataclass_fields__, old)}
     drawn = np.zeros(b, bool)
-    run(_adaptive_rows, b, *old,
+    run(_adaptive_rows, b, np.ascontiguousarray(rows, np.int64), *state_arrays(state, _DTYPES),
         np.asarray(reading.direction, np.int64), np.asarray(reading.confidence, float),
         np.asarray(reading.bearing, float), *faces_of(offers, AdaptiveOffers),
         int(params.stale_limit), int(params.max_age), float(params.outlier_margin), int(params.fresh_limit),
         int(params.hold), float(params.band), int(params.dwell),
         np.inf if params.prompt is None else float(params.prompt),
-        *draws, ukeys, *new.values(), drawn)
+        *draws, ukeys, drawn)
     if isinstance(rng, Draws):
         rng.drawn |= drawn
-    return AdaptiveState(**new)
+    return None  # which rows moved: only a rule that settles says
 
 
 def _adaptive_rows(
-        s_id, s_dir, s_conf, s_tie, s_src, s_stamp, s_stale, s_age, s_seq, s_key, s_suspect, s_suspect_conf,
+        rows, s_id, s_dir, s_conf, s_tie, s_src, s_stamp, s_stale, s_age, s_seq, s_key, s_suspect, s_suspect_conf,
         s_rep_dir, s_rep_conf, s_last_dir, s_last_conf, s_dwelt, s_rec_src, s_rec_stamp, s_rec_next,
         s_gone_src, s_gone_stamp, s_heard_id, s_heard_seq, s_silent, p_id, p_seq, p_src, p_dir, p_conf,
         p_tie, s_heading, s_run, s_bear,
@@ -335,16 +345,13 @@ def _adaptive_rows(
         o_present, o_id, o_dir, o_conf, o_tie, o_src, o_stamp, o_stale, o_age, o_gone_src, o_gone_stamp,
         o_sensed, o_seq, o_bear,
         stale_limit, max_age, margin, fresh_limit, hold, band, dwell, prompt,
-        keyed, seed, stream, ids, rounds, call, ukeys,
-        n_id, n_dir, n_conf, n_tie, n_src, n_stamp, n_stale, n_age, n_seq, n_key, n_suspect, n_suspect_conf,
-        n_rep_dir, n_rep_conf, n_last_dir, n_last_conf, n_dwelt, n_rec_src, n_rec_stamp, n_rec_next,
-        n_gone_src, n_gone_stamp, n_heard_id, n_heard_seq, n_silent, np_id, np_seq, np_src, np_dir, np_conf,
-        np_tie, n_heading, n_run, n_bear, drawn):
-    """The rule of the module docstring for each row b: its state (``s_*``, ``p_*`` its
-    pending offer), its reading (``r_*``) and its neighbours' offers (``o_*``, (K, B): face
-    by face) in; its new state (``n_*``, ``np_*``) and whether it drew (``drawn``) out.
-    Draws as :func:`module_node.core.direction._paper_rows`' (one call: the pick among
-    candidates equal in every respect, by face)."""
+        keyed, seed, stream, ids, rounds, call, ukeys, drawn):
+    """The rule of the module docstring for the module at position ``pos`` of the batch:
+    row b = ``rows[pos]`` of its state (``s_*``, ``p_*`` its pending offer; updated in
+    place, each field after the last read of it), and, at ``pos``, its reading (``r_*``),
+    its neighbours' offers (``o_*``, (K, B): face by face) and whether it drew (``drawn``,
+    out). Draws as :func:`module_node.core.direction._paper_rows`' (one call: the pick
+    among candidates equal in every respect, by face)."""
     k = o_present.shape[0]
     n = k + 2
     r = s_rec_src.shape[1]
@@ -366,48 +373,49 @@ def _adaptive_rows(
     c_bear = np.zeros(n)
     c_cmp = np.zeros(n)
     by_slot = np.arange(n)
-    for b in range(s_id.shape[0]):
+    for pos in range(rows.shape[0]):
+        b = rows[pos]
         me = s_id[b]
-        rc = r_conf_in[b]
-        r_ok = valid_reading(r_dir[b], rc)
+        rc = r_conf_in[pos]
+        r_ok = valid_reading(r_dir[pos], rc)
         if not r_ok:
             rc = np.nan
         # Rule 1 with memory: suspect while the confidence that made it suspect persists.
-        outlier = sensed_outlier(o_present, o_sensed, b, r_ok, rc, margin, nbs)
+        outlier = sensed_outlier(o_present, o_sensed, pos, r_ok, rc, margin, nbs)
         suspect = outlier or (s_suspect[b] and r_ok and rc == s_suspect_conf[b])
-        n_suspect[b] = suspect
-        n_suspect_conf[b] = rc if outlier else (s_suspect_conf[b] if suspect else np.nan)
+        s_suspect[b] = suspect
+        s_suspect_conf[b] = rc if outlier else (s_suspect_conf[b] if suspect else np.nan)
         # Reading hysteresis.
         rep_conf0 = s_rep_conf[b]
         rep_ok = rep_conf0 == rep_conf0 and abs(rep_conf0) != np.inf
-        moved = r_ok and rep_ok and (r_dir[b] != s_rep_dir[b] or rc != rep_conf0)
-        steady = r_dir[b] == s_last_dir[b] and rc == s_last_conf[b]
+        moved = r_ok and rep_ok and (r_dir[pos] != s_rep_dir[b] or rc != rep_conf0)
+        steady = r_dir[pos] == s_last_dir[b] and rc == s_last_conf[b]
         big = abs(rc - rep_conf0) >= band - GRID_EPS
         rise = rc >= prompt - GRID_EPS and rep_conf0 < rc - GRID_EPS
         dwelt = (s_dwelt[b] + 1 if steady else 1) if moved else 0
         take = r_ok and (not rep_ok or not moved or big or rise or dwelt >= dwell or suspect)
-        rep_dir = r_dir[b] if take else (s_rep_dir[b] if r_ok else NONE)
+        rep_dir = r_dir[pos] if take else (s_rep_dir[b] if r_ok else NONE)
         rep_conf = rc if take else (rep_conf0 if r_ok else np.nan)
-        n_rep_dir[b], n_rep_conf[b], n_dwelt[b] = rep_dir, rep_conf, 0 if take else dwelt
-        n_last_dir[b], n_last_conf[b] = r_dir[b] if r_ok else NONE, rc
+        s_rep_dir[b], s_rep_conf[b], s_dwelt[b] = rep_dir, rep_conf, 0 if take else dwelt
+        s_last_dir[b], s_last_conf[b] = r_dir[pos] if r_ok else NONE, rc
         # Echoes of my own readings are never candidates; one I have not reached means I
         # restarted, so count on from above it.
         echo_top = -1
         for j in range(k):
-            if o_present[j, b] and o_src[j, b] == me:
-                echo_top = max(echo_top, o_stamp[j, b])
+            if o_present[j, pos] and o_src[j, pos] == me:
+                echo_top = max(echo_top, o_stamp[j, pos])
         seq = max(s_seq[b] + 1, echo_top + 1)
         # Rule 2 (paper): one neighbour reading far above mine; its offer must persist.
         for j in range(k):
-            offered[j] = (o_present[j, b] and o_dir[j, b] != NONE and o_src[j, b] >= 0
-                          and o_src[j, b] != me)
+            offered[j] = (o_present[j, pos] and o_dir[j, pos] != NONE and o_src[j, pos] >= 0
+                          and o_src[j, pos] != me)
         count, s = suspect_faces(nbs, offered, r_ok, rc, margin)
         gated = count == 1
         blocked, fresh = False, False
         if gated:
-            same = (p_id[b] == o_id[s, b] and p_src[b] == o_src[s, b] and p_dir[b] == o_dir[s, b]
-                    and p_conf[b] == o_conf[s, b] and p_tie[b] == o_tie[s, b])
-            blocked = not (same and o_seq[s, b] > p_seq[b])
+            same = (p_id[b] == o_id[s, pos] and p_src[b] == o_src[s, pos] and p_dir[b] == o_dir[s, pos]
+                    and p_conf[b] == o_conf[s, pos] and p_tie[b] == o_tie[s, pos])
+            blocked = not (same and o_seq[s, pos] > p_seq[b])
             fresh = not same
         # The wait survives a lost message: it ends only when the waited-for neighbour is
         # heard and is no longer the one suspect.
@@ -415,56 +423,54 @@ def _adaptive_rows(
         if not gated:
             keep = True
             for j in range(k):
-                if o_present[j, b] and o_id[j, b] == p_id[b]:
+                if o_present[j, pos] and o_id[j, pos] == p_id[b]:
                     keep = False
         for j in range(k):
-            listened[j] = o_present[j, b] and not (blocked and j == s)
+            listened[j] = o_present[j, pos] and not (blocked and j == s)
             usable[j] = offered[j] and listened[j]
-            tomb_ok[j] = listened[j] and o_gone_src[j, b] >= 0 and o_gone_src[j, b] != me
+            tomb_ok[j] = listened[j] and o_gone_src[j, pos] >= 0 and o_gone_src[j, pos] != me
         # What I know of each source: the stamp I hold, the one I recorded, tombstones heard.
         held_has = s_src[b] >= 0 and s_dir[b] != NONE
         held_tomb = -1
         for i in range(k):
-            if tomb_ok[i] and o_gone_src[i, b] == s_src[b]:
-                held_tomb = max(held_tomb, o_gone_stamp[i, b])
+            if tomb_ok[i] and o_gone_src[i, pos] == s_src[b]:
+                held_tomb = max(held_tomb, o_gone_stamp[i, pos])
         for j in range(k):
-            src = o_src[j, b]
+            src = o_src[j, pos]
             rec_stamp, recorded = -1, False
             for q in range(r):
                 if s_rec_src[b, q] >= 0 and s_rec_src[b, q] == src:
                     rec_stamp, recorded = max(rec_stamp, s_rec_stamp[b, q]), True
             tomb_stamp, tombed = -1, False
             for i in range(k):
-                if tomb_ok[i] and o_gone_src[i, b] == src:
-                    tomb_stamp, tombed = max(tomb_stamp, o_gone_stamp[i, b]), True
+                if tomb_ok[i] and o_gone_src[i, pos] == src:
+                    tomb_stamp, tombed = max(tomb_stamp, o_gone_stamp[i, pos]), True
             as_held = held_has and src == s_src[b]
             known = max(s_stamp[b] if as_held else -1, max(rec_stamp, tomb_stamp))
             is_known = as_held or recorded or tombed
-            news = o_stamp[j, b] > known
+            news = o_stamp[j, pos] > known
             # News resets q only from a fresh copy (q_n < ⌈K/2⌉).
             if is_known:
-                q_off = 0 if (news and o_stale[j, b] < fresh_limit) else o_stale[j, b] + 1
+                q_off = 0 if (news and o_stale[j, pos] < fresh_limit) else o_stale[j, pos] + 1
             else:
-                q_off = 0 if o_stale[j, b] == 0 else o_stale[j, b] + 1
-            same_copy = (as_held and o_stamp[j, b] == s_stamp[b]
-                         and o_stamp[j, b] > max(rec_stamp, tomb_stamp))
-            c_ok[2 + j] = (usable[j] and (not is_known or news or same_copy) and o_stale[j, b] < stale_limit
-                           and q_off < stale_limit and o_age[j, b] + 1 <= max_age)
-            c_src[2 + j], c_stamp[2 + j], c_q[2 + j], c_age[2 + j] = src, o_stamp[j, b], q_off, o_age[j, b] + 1
-            c_dir[2 + j], c_conf[2 + j], c_tie[2 + j], c_bear[2 + j] = o_dir[j, b], o_conf[j, b], o_tie[j, b], o_bear[j, b]
+                q_off = 0 if o_stale[j, pos] == 0 else o_stale[j, pos] + 1
+            same_copy = (as_held and o_stamp[j, pos] == s_stamp[b]
+                         and o_stamp[j, pos] > max(rec_stamp, tomb_stamp))
+            c_ok[2 + j] = (usable[j] and (not is_known or news or same_copy) and o_stale[j, pos] < stale_limit
+                           and q_off < stale_limit and o_age[j, pos] + 1 <= max_age)
+            c_src[2 + j], c_stamp[2 + j], c_q[2 + j], c_age[2 + j] = src, o_stamp[j, pos], q_off, o_age[j, pos] + 1
+            c_dir[2 + j], c_conf[2 + j], c_tie[2 + j], c_bear[2 + j] = o_dir[j, pos], o_conf[j, pos], o_tie[j, pos], o_bear[j, pos]
         # The held copy ages by one for each update that brings evidence and no news.
         evidence, heard = False, False
         for j in range(k):
-            if o_present[j, b]:
+            if o_present[j, pos]:
                 heard = True
-                new_msg = o_id[j, b] != s_heard_id[b, j] or o_seq[j, b] != s_heard_seq[b, j]
-                downstream = held_has and o_src[j, b] == s_src[b] and o_stamp[j, b] < s_stamp[b]
+                new_msg = o_id[j, pos] != s_heard_id[b, j] or o_seq[j, pos] != s_heard_seq[b, j]
+                downstream = held_has and o_src[j, pos] == s_src[b] and o_stamp[j, pos] < s_stamp[b]
                 evidence = evidence or (new_msg and not downstream)
-                n_heard_id[b, j], n_heard_seq[b, j] = o_id[j, b], o_seq[j, b]
-            else:
-                n_heard_id[b, j], n_heard_seq[b, j] = s_heard_id[b, j], s_heard_seq[b, j]
+                s_heard_id[b, j], s_heard_seq[b, j] = o_id[j, pos], o_seq[j, pos]
         silent = 0 if heard else s_silent[b] + 1
-        n_silent[b] = silent
+        s_silent[b] = silent
         h_q, h_age = s_stale[b] + (1 if evidence else 0), s_age[b] + 1
         expired = h_q >= stale_limit or silent >= stale_limit or h_age > max_age
         # Candidates: 0 = held value, 1 = own reading, 2.. = neighbours' offers.
@@ -473,7 +479,7 @@ def _adaptive_rows(
         c_src[0], c_stamp[0], c_q[0], c_age[0] = s_src[b], s_stamp[b], h_q, h_age
         c_dir[0], c_conf[0], c_tie[0], c_bear[0] = s_dir[b], s_conf[b], s_tie[b], s_bear[b]
         c_src[1], c_stamp[1], c_q[1], c_age[1] = me, seq, 0, 0
-        c_dir[1], c_conf[1], c_tie[1], c_bear[1] = rep_dir, rep_conf if rep_conf == rep_conf else 0.0, s_key[b], r_bear[b]
+        c_dir[1], c_conf[1], c_tie[1], c_bear[1] = rep_dir, rep_conf if rep_conf == rep_conf else 0.0, s_key[b], r_bear[pos]
         # Newest news of each source only: order its copies by (stamp ↓, q ↑, age ↑, slot ↑).
         for i in range(n):
             beaten[i] = False
@@ -495,9 +501,9 @@ def _adaptive_rows(
             if top[i]:
                 many += 1
         if many > 1:
-            row = row_key(seed[b], stream, ids[b], rounds[b]) if keyed else np.uint64(0)
-            c = pick_of(top, by_slot, keyed, row, call, ukeys, b)
-            drawn[b] = True
+            row = row_key(seed[pos], stream, ids[pos], rounds[pos]) if keyed else np.uint64(0)
+            c = pick_of(top, by_slot, keyed, row, call, ukeys, pos)
+            drawn[pos] = True
         new_src = c_src[c] if any_ok else -1
         new_dir = c_dir[c] if any_ok else NONE
         # The source I stop holding: record it (the newest stamp seen) and, unless it merely
@@ -506,11 +512,8 @@ def _adaptive_rows(
         lost = held_has and new_src != prev
         prev_stamp = max(s_stamp[b], held_tomb)
         for j in range(k):
-            if usable[j] and o_src[j, b] == prev:
-                prev_stamp = max(prev_stamp, o_stamp[j, b])
-        for q in range(r):
-            n_rec_src[b, q], n_rec_stamp[b, q] = s_rec_src[b, q], s_rec_stamp[b, q]
-        n_rec_next[b] = s_rec_next[b]
+            if usable[j] and o_src[j, pos] == prev:
+                prev_stamp = max(prev_stamp, o_stamp[j, pos])
         if r and lost and prev != me:
             slot = -1
             for q in range(r):
@@ -519,31 +522,28 @@ def _adaptive_rows(
             again = slot >= 0
             if not again:
                 slot = s_rec_next[b]
-                n_rec_next[b] = (s_rec_next[b] + 1) % r
-            n_rec_src[b, slot] = prev
-            n_rec_stamp[b, slot] = max(prev_stamp, s_rec_stamp[b, slot] if again else -1)
+                s_rec_next[b] = (s_rec_next[b] + 1) % r
+            s_rec_src[b, slot] = prev
+            s_rec_stamp[b, slot] = max(prev_stamp, s_rec_stamp[b, slot] if again else -1)
         tomb = lost and (prev == me or not expired)
-        n_gone_src[b] = prev if tomb else s_gone_src[b]
-        n_gone_stamp[b] = (s_stamp[b] if prev == me else prev_stamp) if tomb else s_gone_stamp[b]
+        s_gone_src[b] = prev if tomb else s_gone_src[b]
+        s_gone_stamp[b] = (s_stamp[b] if prev == me else prev_stamp) if tomb else s_gone_stamp[b]
         run_ = s_run[b] + 1 if new_dir == s_dir[b] else 1
-        n_run[b] = run_
-        n_heading[b] = new_dir if run_ >= hold else s_heading[b]
-        n_id[b], n_dir[b], n_src[b], n_seq[b], n_key[b] = me, new_dir, new_src, seq, s_key[b]
+        s_run[b] = run_
+        s_heading[b] = new_dir if run_ >= hold else s_heading[b]
+        s_dir[b], s_src[b], s_seq[b] = new_dir, new_src, seq
         if any_ok:
-            n_conf[b], n_tie[b], n_stamp[b] = c_conf[c], c_tie[c], c_stamp[c]
-            n_stale[b], n_age[b], n_bear[b] = c_q[c], c_age[c], c_bear[c]
+            s_conf[b], s_tie[b], s_stamp[b] = c_conf[c], c_tie[c], c_stamp[c]
+            s_stale[b], s_age[b], s_bear[b] = c_q[c], c_age[c], c_bear[c]
         else:
-            n_conf[b], n_tie[b], n_stamp[b], n_stale[b], n_age[b], n_bear[b] = 0.0, 0.0, 0, 0, 0, np.nan
+            s_conf[b], s_tie[b], s_stamp[b], s_stale[b], s_age[b], s_bear[b] = 0.0, 0.0, 0, 0, 0, np.nan
         if fresh:
-            np_id[b], np_seq[b], np_src[b] = o_id[s, b], o_seq[s, b], o_src[s, b]
-            np_dir[b], np_conf[b], np_tie[b] = o_dir[s, b], o_conf[s, b], o_tie[s, b]
-        elif keep:
-            np_id[b], np_seq[b], np_src[b] = p_id[b], p_seq[b], p_src[b]
-            np_dir[b], np_conf[b], np_tie[b] = p_dir[b], p_conf[b], p_tie[b]
-        else:
-            np_id[b], np_seq[b], np_src[b], np_dir[b], np_conf[b], np_tie[b] = -1, 0, -1, 0, 0.0, 0.0
+            p_id[b], p_seq[b], p_src[b] = o_id[s, pos], o_seq[s, pos], o_src[s, pos]
+            p_dir[b], p_conf[b], p_tie[b] = o_dir[s, pos], o_conf[s, pos], o_tie[s, pos]
+        elif not keep:
+            p_id[b], p_seq[b], p_src[b], p_dir[b], p_conf[b], p_tie[b] = -1, 0, -1, 0, 0.0, 0.0
 
 
 __all__ = ["DEFAULT_STALE_LIMIT", "DEFAULT_MAX_AGE", "DEFAULT_HOLD", "DEFAULT_RECORDS",
            "AdaptiveParams", "AdaptiveState", "AdaptiveOffers", "initial_adaptive_state",
-           "adaptive_update"]
+           "adaptive_update", "adaptive_update_rows"]

@@ -79,8 +79,9 @@ class Reading:
 
 
 class BatchState:
-    """A rule's per-module state as a dataclass of arrays with one row per module: the
-    batch engine gathers rows with :meth:`take` and scatters them back with :meth:`put`."""
+    """A rule's per-module state as a dataclass of arrays with one row per module. The batch
+    engine keeps every module's in one, which a round updates in place on the rows it runs;
+    :meth:`take` copies rows out (a snapshot) and :meth:`put` writes rows (a restart)."""
 
     def take(self, idx):
         """The sub-batch at ``idx`` (copies, even for a slice)."""
@@ -191,9 +192,25 @@ def _outliers(sensed, nb, present, margin, out):
         out[b] = sensed_outlier(present, nb, b, x == x and abs(x) != np.inf, x, margin, nbs)
 
 
+#: Each state field's dtype, as the initial state has it (what the rule is compiled for).
+_STATE_DTYPES = {f: x.dtype for f, x in vars(initial_direction_state(Reading.of([1], [0.5]))).items()}
+
+
 def direction_update(state: DirectionState, reading: Reading, offers: NeighbourOffers,
                      params: DirectionParams, rng: np.random.Generator) -> DirectionState:
-    """One update of §IV-B for a batch of modules; returns the new state.
+    """One update of §IV-B for a batch of modules; returns the new state (``state`` is left
+    as it is): :func:`direction_update_rows` on a copy."""
+    new = in_dtypes(state, _STATE_DTYPES, copy=True)
+    direction_update_rows(new, np.arange(len(new.seq)), reading, offers, params, rng)
+    return new
+
+
+def direction_update_rows(state: DirectionState, rows: np.ndarray, reading: Reading, offers: NeighbourOffers,
+                          params: DirectionParams, rng: np.random.Generator) -> np.ndarray:
+    """One update of §IV-B of modules ``rows`` of ``state``, in place: the batch engine's
+    form, which keeps every module's state in one set of arrays (in the rule's dtypes,
+    :func:`in_dtypes`). ``reading``, ``offers`` and the draws are the rows', in their order.
+    Returns which rows' state changed in any field but ``seq`` (B,).
 
     ``rng``: keyed :class:`~module_node.core.draws.Draws` (what the engines pass: only the
     rows that tie draw), or a Generator, drawn from the same amount on every call (B normal
@@ -202,24 +219,37 @@ def direction_update(state: DirectionState, reading: Reading, offers: NeighbourO
     (:mod:`module_node.core.compiled`: plain Python for a few modules, compiled for many).
     """
     b, k = offers.present.shape
+    rows = np.ascontiguousarray(rows, np.int64)
     # the tie's perturbation, then the pick among equals
     draws, noise, ukeys = rule_draws(rng, b, k + 2, params.tie_noise)
-    out_i = np.empty((6, b), np.int64)  # direction, seq, pending id, seq, direction; from_sensor
-    out_f = np.empty((5, b))  # confidence, tie, pending confidence, tie; bearing
-    drawn = np.zeros(b, bool)
-    i64, f64 = (lambda x: np.ascontiguousarray(x, np.int64)), (lambda x: np.ascontiguousarray(x, float))
-    run(_paper_rows, b, i64(state.direction), f64(state.confidence), f64(state.tie),
-        np.ascontiguousarray(state.from_sensor, bool), i64(state.seq), i64(state.pending_id),
-        i64(state.pending_seq), i64(state.pending_direction), f64(state.pending_confidence),
-        f64(state.pending_tie), f64(state.bearing), np.asarray(reading.direction, np.int64),
+    drawn, moved = np.zeros(b, bool), np.zeros(b, bool)
+    run(_paper_rows, b, rows, *state_arrays(state, _STATE_DTYPES), np.asarray(reading.direction, np.int64),
         np.asarray(reading.confidence, float), np.asarray(reading.bearing, float),
         *faces_of(offers, NeighbourOffers), float(params.outlier_margin), float(params.tie_noise),
-        *draws, noise, ukeys, out_i, out_f, drawn)
+        *draws, noise, ukeys, drawn, moved)
     if isinstance(rng, Draws):
         rng.drawn |= drawn
-    return DirectionState(direction=out_i[0], confidence=out_f[0], tie=out_f[1], from_sensor=out_i[5] != 0,
-                          seq=out_i[1], pending_id=out_i[2], pending_seq=out_i[3], pending_direction=out_i[4],
-                          pending_confidence=out_f[2], pending_tie=out_f[3], bearing=out_f[4])
+    return moved
+
+
+def in_dtypes(state, dtypes: dict, copy: bool = False):
+    """``state`` with every field a contiguous array of its dtype in ``dtypes`` (copies if
+    ``copy``, else only where a field is not so already)."""
+    return type(state)(**{f: np.array(x, dt, copy=True) if copy else np.ascontiguousarray(x, dt)
+                          for f, x in vars(state).items() for dt in (dtypes[f],)})
+
+
+def state_arrays(state, dtypes: dict) -> list[np.ndarray]:
+    """``state``'s fields in order, as a rule written per module updates them in place:
+    each must be a contiguous array of its dtype (a copy would lose the update)."""
+    out = []
+    for f, dt in dtypes.items():
+        x = getattr(state, f)
+        if x.dtype != dt or not x.flags.c_contiguous:
+            raise TypeError(f"state field {f!r} must be a contiguous {dt} array to update in place, "
+                            f"got {x.dtype}{'' if x.flags.c_contiguous else ' (not contiguous)'}")
+        out.append(x)
+    return out
 
 
 def rule_draws(rng, b: int, n: int, tie_noise: float | None = None):
@@ -328,14 +358,17 @@ def pick_of(top, ranks, keyed, row, call, ukeys, b) -> int:
     return c
 
 
-def _paper_rows(s_dir, s_conf, s_tie, s_from, s_seq, p_id, p_seq, p_dir, p_conf, p_tie, s_bear,
+def _paper_rows(rows, s_dir, s_conf, s_tie, s_from, s_seq, p_id, p_seq, p_dir, p_conf, p_tie, s_bear,
                 r_dir, r_conf_in, r_bear, o_present, o_id, o_dir, o_conf, o_tie, o_sensed, o_seq, o_bear,
-                margin, tie_noise, keyed, seed, stream, ids, rounds, call, noise, ukeys, out_i, out_f, drawn):
-    """§IV-B for each row b: the module's state (``s_*``, ``p_*`` its pending offer), its
-    reading (``r_*``), its neighbours' offers (``o_*``, (K, B): face by face), then its new
-    state into ``out_i``/``out_f`` and whether it drew into ``drawn``. Draws: keyed (the
-    row's key from ``seed``, ``stream``, ``ids``, ``rounds``; calls ``call`` and ``call + 1``
-    of :class:`~module_node.core.draws.Draws`) or given (``noise`` (B,), ``ukeys`` (K+2, B)).
+                margin, tie_noise, keyed, seed, stream, ids, rounds, call, noise, ukeys, drawn, moved):
+    """§IV-B for the module at position ``pos`` of the batch: row b = ``rows[pos]`` of its
+    state (``s_*``, ``p_*`` its pending offer; updated in place), and, at ``pos``, its
+    reading (``r_*``), its neighbours' offers (``o_*``, (K, B): face by face) and whether it
+    drew (``drawn``, out) and whether its state changed in any field but ``seq`` (``moved``,
+    out; NaN equals NaN). Draws: keyed (the row's key from ``seed``, ``stream``, ``ids``,
+    ``rounds``, at ``pos``; calls ``call`` and ``call + 1`` of
+    :class:`~module_node.core.draws.Draws`) or given (``noise`` (B,), ``ukeys`` (K+2, B)).
+    Each state field of row b is written after the last read of it.
 
     Candidates: 0 = held value, 1 = own reading, 2.. = the neighbours' offers, each with an
     ok, a direction, a confidence (−∞ when not ok), a tie and a bearing; the best by
@@ -356,30 +389,31 @@ def _paper_rows(s_dir, s_conf, s_tie, s_from, s_seq, p_id, p_seq, p_dir, p_conf,
     ranks = np.zeros(n, np.int64)
     nbs = np.zeros(k)
     offered = np.zeros(k, np.bool_)
-    for b in range(s_dir.shape[0]):
-        rc = r_conf_in[b]
-        r_ok = valid_reading(r_dir[b], rc)
-        outlier = sensed_outlier(o_present, o_sensed, b, r_ok, rc, margin, nbs)
+    for pos in range(rows.shape[0]):
+        b = rows[pos]
+        rc = r_conf_in[pos]
+        r_ok = valid_reading(r_dir[pos], rc)
+        outlier = sensed_outlier(o_present, o_sensed, pos, r_ok, rc, margin, nbs)
         for j in range(k):
-            offered[j] = o_present[j, b] and o_dir[j, b] != NONE
+            offered[j] = o_present[j, pos] and o_dir[j, pos] != NONE
         count, s = suspect_faces(nbs, offered, r_ok, rc, margin)
         gated = count == 1
         blocked, renew = False, False
         if gated:
-            same = (p_id[b] == o_id[s, b] and p_dir[b] == o_dir[s, b] and p_conf[b] == o_conf[s, b]
-                    and p_tie[b] == o_tie[s, b])
-            blocked = not (same and o_seq[s, b] > p_seq[b])
+            same = (p_id[b] == o_id[s, pos] and p_dir[b] == o_dir[s, pos] and p_conf[b] == o_conf[s, pos]
+                    and p_tie[b] == o_tie[s, pos])
+            blocked = not (same and o_seq[s, pos] > p_seq[b])
             renew = not same
         # The candidates.
         held_ok = s_dir[b] != NONE and not (outlier and s_from[b])
         ok[0] = held_ok
         ok[1] = r_ok and not outlier and not (held_ok and s_conf[b] >= rc)
         cdir[0], cconf[0], ctie[0], cbear[0], own[0] = s_dir[b], s_conf[b], s_tie[b], s_bear[b], s_from[b]
-        cdir[1], cconf[1], ctie[1], cbear[1], own[1] = r_dir[b], rc if r_ok else 0.0, 0.0, r_bear[b], True
+        cdir[1], cconf[1], ctie[1], cbear[1], own[1] = r_dir[pos], rc if r_ok else 0.0, 0.0, r_bear[pos], True
         for j in range(k):
-            ok[2 + j] = o_present[j, b] and o_dir[j, b] != NONE and not (blocked and j == s)
-            cdir[2 + j], cconf[2 + j], ctie[2 + j] = o_dir[j, b], o_conf[j, b], o_tie[j, b]
-            cbear[2 + j], own[2 + j] = o_bear[j, b], False
+            ok[2 + j] = o_present[j, pos] and o_dir[j, pos] != NONE and not (blocked and j == s)
+            cdir[2 + j], cconf[2 + j], ctie[2 + j] = o_dir[j, pos], o_conf[j, pos], o_tie[j, pos]
+            cbear[2 + j], own[2 + j] = o_bear[j, pos], False
         any_ok = False
         for i in range(n):
             if not ok[i]:
@@ -394,11 +428,11 @@ def _paper_rows(s_dir, s_conf, s_tie, s_from, s_seq, p_id, p_seq, p_dir, p_conf,
             differ = differ or (top[i] and cdir[i] != cdir[f])
         mine0 = False
         if differ:
-            drawn[b] = True
+            drawn[pos] = True
             if keyed:
-                z = gauss_of(key_of(row_key(seed[b], stream, ids[b], rounds[b]), call, np.uint64(0)), 0.0, tie_noise)
+                z = gauss_of(key_of(row_key(seed[pos], stream, ids[pos], rounds[pos]), call, np.uint64(0)), 0.0, tie_noise)
             else:
-                z = noise[b]
+                z = noise[pos]
             mine0 = top[0]
             for i in range(2):
                 if top[i]:
@@ -427,41 +461,49 @@ def _paper_rows(s_dir, s_conf, s_tie, s_from, s_seq, p_id, p_seq, p_dir, p_conf,
                 ranks[i] = i
                 if i >= 2:
                     ranks[i] = 2
-                    ki = o_id[i - 2, b] if o_present[i - 2, b] else last
+                    ki = o_id[i - 2, pos] if o_present[i - 2, pos] else last
                     for j in range(k):
-                        kj = o_id[j, b] if o_present[j, b] else last
+                        kj = o_id[j, pos] if o_present[j, pos] else last
                         if kj < ki or (kj == ki and j < i - 2):
                             ranks[i] += 1
-            row = row_key(seed[b], stream, ids[b], rounds[b]) if keyed else np.uint64(0)
-            c = pick_of(top, ranks, keyed, row, call + np.uint64(1), ukeys, b)
-            drawn[b] = True
-        new_tie = ctie[0] if mine0 else s_tie[b]
+            row = row_key(seed[pos], stream, ids[pos], rounds[pos]) if keyed else np.uint64(0)
+            c = pick_of(top, ranks, keyed, row, call + np.uint64(1), ukeys, pos)
+            drawn[pos] = True
         if any_ok:
-            out_i[0, b], out_f[0, b], out_f[1, b], out_f[4, b] = cdir[c], cconf[c], ctie[c], cbear[c]
+            v_dir, v_conf, v_tie, v_bear = cdir[c], cconf[c], ctie[c], cbear[c]
         else:
-            out_i[0, b], out_f[0, b], out_f[1, b], out_f[4, b] = NONE, 0.0, new_tie, np.nan
-        out_i[5, b] = 1 if any_ok and (c == 1 or (c == 0 and s_from[b])) else 0
-        out_i[1, b] = s_seq[b] + 1
+            v_dir, v_conf, v_tie, v_bear = NONE, 0.0, ctie[0] if mine0 else s_tie[b], np.nan
+        v_from = any_ok and (c == 1 or (c == 0 and s_from[b]))
         if gated and renew:
-            out_i[2, b], out_i[3, b], out_i[4, b] = o_id[s, b], o_seq[s, b], o_dir[s, b]
-            out_f[2, b], out_f[3, b] = o_conf[s, b], o_tie[s, b]
+            v_pid, v_pseq, v_pdir, v_pconf, v_ptie = o_id[s, pos], o_seq[s, pos], o_dir[s, pos], o_conf[s, pos], o_tie[s, pos]
         elif gated:
-            out_i[2, b], out_i[3, b], out_i[4, b] = p_id[b], p_seq[b], p_dir[b]
-            out_f[2, b], out_f[3, b] = p_conf[b], p_tie[b]
+            v_pid, v_pseq, v_pdir, v_pconf, v_ptie = p_id[b], p_seq[b], p_dir[b], p_conf[b], p_tie[b]
         else:
-            out_i[2, b], out_i[3, b], out_i[4, b] = -1, 0, 0
-            out_f[2, b], out_f[3, b] = 0.0, 0.0
+            v_pid, v_pseq, v_pdir, v_pconf, v_ptie = -1, 0, 0, 0.0, 0.0
+        moved[pos] = (v_dir != s_dir[b] or v_from != s_from[b] or v_pid != p_id[b] or v_pseq != p_seq[b]
+                      or v_pdir != p_dir[b] or differs(v_conf, s_conf[b]) or differs(v_tie, s_tie[b])
+                      or differs(v_bear, s_bear[b]) or differs(v_pconf, p_conf[b]) or differs(v_ptie, p_tie[b]))
+        s_dir[b], s_conf[b], s_tie[b], s_bear[b], s_from[b] = v_dir, v_conf, v_tie, v_bear, v_from
+        s_seq[b] = s_seq[b] + 1
+        p_id[b], p_seq[b], p_dir[b], p_conf[b], p_tie[b] = v_pid, v_pseq, v_pdir, v_pconf, v_ptie
 
 
-def direction_settled(old: DirectionState, new: DirectionState, drawn: np.ndarray) -> np.ndarray:
-    """Rows whose update was a fixed point of §IV-B: it changed nothing but the update count,
-    drew nothing, and waits for no suspect neighbour (the one input whose update count
-    matters). Such a row's next update, from the same reading and the same offers (their
-    counts aside), is the same computation again, so it changes nothing either: the batch
-    engine can count it without running it."""
-    return old.unchanged(new) & ~np.asarray(drawn, bool) & (new.pending_id < 0)
+def differs(x, y) -> bool:
+    """Two floats differ (a NaN equals a NaN)."""
+    return x != y and not (x != x and y != y)
+
+
+def direction_settled(state: DirectionState, rows: np.ndarray, moved: np.ndarray, drawn: np.ndarray) -> np.ndarray:
+    """Rows ``rows`` of ``state`` whose update (which ``moved`` their state, (B,), as
+    :func:`direction_update_rows` returns it) was a fixed point of §IV-B: it changed nothing
+    but the update count, drew nothing, and waits for no suspect neighbour (the one input
+    whose update count matters). Such a row's next update, from the same reading and the same
+    offers (their counts aside), is the same computation again, so it changes nothing either:
+    the batch engine can count it without running it."""
+    return ~np.asarray(moved, bool) & ~np.asarray(drawn, bool) & (state.pending_id[rows] < 0)
 
 
 __all__ = ["DEFAULT_OUTLIER_MARGIN", "DirectionParams", "Reading", "BatchState", "DirectionState",
            "NeighbourOffers", "initial_direction_state", "own_outlier", "valid_reading", "sensed_outlier",
-           "suspect_faces", "best_of", "first_of", "pick_of", "direction_update", "direction_settled"]
+           "suspect_faces", "best_of", "first_of", "pick_of", "direction_update", "direction_update_rows",
+           "in_dtypes", "state_arrays", "direction_settled"]

@@ -492,22 +492,20 @@ class Rounds:
         two = self.gait != "paper"
         phi = np.stack([self.phi[rows], self.phi_y[rows]], 1) if two else self.phi[rows]
         was = np.stack([self.prev[rows], self.prev_y[rows]], 1) if two else self.prev[rows]
-        state, phi, prev, est, frame = round_update(
+        _, phi, prev, est, frame = round_update(
             self.rule, self.params, self.phase_rule, self.alpha[rows], self.coordinated,
-            None if self.still else self.state.take(rows),
+            None if self.still else self.state,
             None if self.still else self._perceive(rows, rounds), offers, held, phi, was,
             None if self.estimate is None else self.estimate.take(rows), self.ids[rows], rounds,
             self.seed[rows], lag, still=self.still, walking=self.walking[rows] if self.still else None,
             settled=settled, turns=None if self.fleet.turns is None else self.fleet.turns[rows],
-            frame=None if self.frame is None else self.frame[rows])
+            frame=None if self.frame is None else self.frame[rows], rows=rows)
         if frame is not None:
             self.frame[rows] = frame
         if self.skip:
             self.fixed[rows], self.dirty[rows] = settled[0], False
         if self.still:
             self.state.seq[rows] += 1
-        else:
-            self.state.put(rows, state)
         if two:
             self.phi[rows], self.phi_y[rows], self.prev[rows], self.prev_y[rows] = phi[:, 0], phi[:, 1], prev[:, 0], prev[:, 1]
         else:
