@@ -106,6 +106,16 @@ def numpy_floor_direction(neighbours: np.ndarray, confidence: np.ndarray, rounds
     return confidence
 
 
+def numpy_floor_message(neighbours: np.ndarray, message: np.ndarray, rounds: int) -> np.ndarray:
+    """:func:`numpy_floor_direction` over every field of a wider message, (F, M): what the
+    same gather-and-reduce costs for a rule whose neighbours send F values, not one."""
+    present = neighbours >= 0
+    j = np.where(present, neighbours, 0)
+    for _ in range(rounds):
+        message = np.stack([np.maximum(x, np.where(present, x[j], -np.inf).max(axis=1)) for x in message])
+    return message
+
+
 def large_robot(shape: str = "square-100", phase_rounds: int = 300, repeats: int = 3) -> dict:
     """Module-updates per second of the batch engine on one large robot, both stages,
     against the numpy floor measured in the same run (median of ``repeats``). The light
@@ -113,7 +123,9 @@ def large_robot(shape: str = "square-100", phase_rounds: int = 300, repeats: int
     is someone's brightest and consensus takes about the robot's diameter. Phase stages:
     Alg. 1 (``phase``) and the accelerated rule (``phase_accelerated``), each for at most
     ``phase_rounds`` rounds (fewer if it reaches t_min first), against the same floor, which
-    is one gather-and-reduce per round whatever the rule."""
+    is one gather-and-reduce per round whatever the rule. The adaptive rule is measured
+    against a second floor too, the same gather-and-reduce over each of the fields its
+    message carries (``message_floor``, :func:`numpy_floor_message`)."""
     from module_node.shapes import resolve_shape
     from orchestrator.config import consensus_config
     from orchestrator.engines.batch import run_phase, run_direction, true_readings
@@ -126,7 +138,8 @@ def large_robot(shape: str = "square-100", phase_rounds: int = 300, repeats: int
     fleet = Fleet.of([sh])
     reading = true_readings(cc)
     times = {"direction": [], "direction_floor": [], "direction_adaptive": [], "direction_adaptive_floor": [],
-             "phase": [], "phase_floor": [], "phase_accelerated": []}
+             "direction_adaptive_message_floor": [], "phase": [], "phase_floor": [], "phase_accelerated": []}
+    width = len(RULES["adaptive"].carried)  # the fields of the adaptive rule's message a neighbour reads
     iterations = {"direction": 0, "direction_adaptive": 0}
     rounds = {"phase": phase_rounds, "phase_accelerated": phase_rounds}
     for _ in range(repeats):
@@ -139,6 +152,10 @@ def large_robot(shape: str = "square-100", phase_rounds: int = 300, repeats: int
             t0 = time.perf_counter()
             numpy_floor_direction(sh.neighbours, reading.confidence.astype(float), iterations[stage])
             times[stage + "_floor"].append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        numpy_floor_message(sh.neighbours, np.tile(reading.confidence.astype(float), (width, 1)),
+                            iterations["direction_adaptive"])
+        times["direction_adaptive_message_floor"].append(time.perf_counter() - t0)
         phase0 = np.random.default_rng(2).uniform(0, 2 * np.pi, sh.n)
         dirs = run_direction(fleet, reading, "sync", cc.params, np.random.default_rng(1),
                              cc.max_direction_iterations, rule=RULES["paper"]).state.direction
@@ -165,6 +182,10 @@ def large_robot(shape: str = "square-100", phase_rounds: int = 300, repeats: int
         out[stage] = {"module_updates_per_second": round(ups), "floor_module_updates_per_second": round(floor),
                       "ratio_to_floor": round(ups / floor, 3), "seconds_median": round(med[stage], 3),
                       "floor_seconds_median": round(med[stage + "_floor"], 3)}
+    wide = rate["direction_adaptive"] / med["direction_adaptive_message_floor"]
+    out["direction_adaptive"].update(message_fields=width, message_floor_module_updates_per_second=round(wide),
+                                     ratio_to_message_floor=round(out["direction_adaptive"]["module_updates_per_second"] / wide, 3),
+                                     message_floor_seconds_median=round(med["direction_adaptive_message_floor"], 3))
     return out
 
 
