@@ -305,7 +305,7 @@ def adaptive_update(state: AdaptiveState, reading: Reading, offers: AdaptiveOffe
     """One update of every module in the batch; returns the new state (``state`` is left as
     it is): :func:`adaptive_update_rows` on a copy."""
     new = in_dtypes(state, _DTYPES, copy=True)
-    adaptive_update_rows(new, np.arange(len(new.seq)), reading, offers, params, rng)
+    _adaptive_update(list(vars(new).values()), np.arange(len(new.seq)), reading, offers, params, rng)
     return new
 
 
@@ -321,10 +321,16 @@ def adaptive_update_rows(state: AdaptiveState, rows: np.ndarray, reading: Readin
     so a run is reproducible from its seed whatever the data. The rule itself is
     :func:`_adaptive_rows`, one module at a time (:mod:`module_node.core.compiled`).
     """
+    return _adaptive_update(state_arrays(state, _DTYPES), rows, reading, offers, params, rng)
+
+
+def _adaptive_update(arrays, rows, reading, offers, params, rng) -> None:
+    """:func:`adaptive_update_rows` on the state's field ``arrays``, in order, each contiguous
+    in its dtype (as :func:`~module_node.core.direction.state_arrays` gives them)."""
     b, k = offers.present.shape
     draws, _, ukeys = rule_draws(rng, b, k + 2)  # the pick among equals
     drawn = np.zeros(b, bool)
-    run(_adaptive_rows, b, np.ascontiguousarray(rows, np.int64), *state_arrays(state, _DTYPES),
+    run(_adaptive_rows, b, np.ascontiguousarray(rows, np.int64), *arrays,
         np.asarray(reading.direction, np.int64), np.asarray(reading.confidence, float),
         np.asarray(reading.bearing, float), *faces_of(offers, AdaptiveOffers),
         int(params.stale_limit), int(params.max_age), float(params.outlier_margin), int(params.fresh_limit),

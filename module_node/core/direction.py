@@ -201,7 +201,7 @@ def direction_update(state: DirectionState, reading: Reading, offers: NeighbourO
     """One update of §IV-B for a batch of modules; returns the new state (``state`` is left
     as it is): :func:`direction_update_rows` on a copy."""
     new = in_dtypes(state, _STATE_DTYPES, copy=True)
-    direction_update_rows(new, np.arange(len(new.seq)), reading, offers, params, rng)
+    _paper_update(list(vars(new).values()), np.arange(len(new.seq)), reading, offers, params, rng)
     return new
 
 
@@ -218,12 +218,18 @@ def direction_update_rows(state: DirectionState, rows: np.ndarray, reading: Read
     The rule itself is :func:`_paper_rows`, one module at a time
     (:mod:`module_node.core.compiled`: plain Python for a few modules, compiled for many).
     """
+    return _paper_update(state_arrays(state, _STATE_DTYPES), rows, reading, offers, params, rng)
+
+
+def _paper_update(arrays, rows, reading, offers, params, rng) -> np.ndarray:
+    """:func:`direction_update_rows` on the state's field ``arrays``, in order, each contiguous
+    in its dtype (as :func:`state_arrays` gives them)."""
     b, k = offers.present.shape
     rows = np.ascontiguousarray(rows, np.int64)
     # the tie's perturbation, then the pick among equals
     draws, noise, ukeys = rule_draws(rng, b, k + 2, params.tie_noise)
     drawn, moved = np.zeros(b, bool), np.zeros(b, bool)
-    run(_paper_rows, b, rows, *state_arrays(state, _STATE_DTYPES), np.asarray(reading.direction, np.int64),
+    run(_paper_rows, b, rows, *arrays, np.asarray(reading.direction, np.int64),
         np.asarray(reading.confidence, float), np.asarray(reading.bearing, float),
         *faces_of(offers, NeighbourOffers), float(params.outlier_margin), float(params.tie_noise),
         *draws, noise, ukeys, drawn, moved)
@@ -270,9 +276,14 @@ def rule_draws(rng, b: int, n: int, tie_noise: float | None = None):
 def faces_of(offers, kind) -> list[np.ndarray]:
     """The fields of ``offers`` (a ``kind``), ``present`` first, each (K, B): face by face,
     as a rule written per module reads them, in the dtypes of ``kind``'s empty offers."""
-    empty = kind.empty(1)
-    return [np.ascontiguousarray(np.asarray(getattr(offers, f), getattr(empty, f).dtype).T)
-            for f in kind.__dataclass_fields__]
+    dtypes = _OFFER_DTYPES.get(kind)
+    if dtypes is None:
+        empty = kind.empty(1)
+        dtypes = _OFFER_DTYPES[kind] = {f: getattr(empty, f).dtype for f in kind.__dataclass_fields__}
+    return [np.ascontiguousarray(np.asarray(getattr(offers, f), dt).T) for f, dt in dtypes.items()]
+
+
+_OFFER_DTYPES: dict = {}  # an offers kind's field dtypes, as its empty offers have them
 
 
 def valid_reading(d, c) -> bool:
