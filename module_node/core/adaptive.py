@@ -124,8 +124,8 @@ from module_node.core.compass import NONE
 from module_node.core.compiled import run
 from module_node.core.draws import Draws, row_key
 from module_node.core.direction import (
-    GRID_EPS, BatchState, DirectionParams, Reading, best_of, faces_of, first_of, in_dtypes, pick_of, rule_draws,
-    sensed_outlier, state_arrays, suspect_faces, valid_reading,
+    GRID_EPS, BatchState, DirectionParams, Reading, best_of, faces_of, first_of, pick_of, rule_draws,
+    sensed_outlier, state_arrays, suspect_faces, updated_copy, valid_reading,
 )
 
 #: K: updates without news before a held copy expires (see the module docstring).
@@ -304,9 +304,7 @@ def adaptive_update(state: AdaptiveState, reading: Reading, offers: AdaptiveOffe
                     params: AdaptiveParams, rng: np.random.Generator) -> AdaptiveState:
     """One update of every module in the batch; returns the new state (``state`` is left as
     it is): :func:`adaptive_update_rows` on a copy."""
-    new = in_dtypes(state, _DTYPES, copy=True)
-    _adaptive_update(list(vars(new).values()), np.arange(len(new.seq)), reading, offers, params, rng)
-    return new
+    return updated_copy(_adaptive_update, _DTYPES, state, reading, offers, params, rng)
 
 
 def adaptive_update_rows(state: AdaptiveState, rows: np.ndarray, reading: Reading, offers: AdaptiveOffers,

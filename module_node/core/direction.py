@@ -200,9 +200,7 @@ def direction_update(state: DirectionState, reading: Reading, offers: NeighbourO
                      params: DirectionParams, rng: np.random.Generator) -> DirectionState:
     """One update of §IV-B for a batch of modules; returns the new state (``state`` is left
     as it is): :func:`direction_update_rows` on a copy."""
-    new = in_dtypes(state, _STATE_DTYPES, copy=True)
-    _paper_update(list(vars(new).values()), np.arange(len(new.seq)), reading, offers, params, rng)
-    return new
+    return updated_copy(_paper_update, _STATE_DTYPES, state, reading, offers, params, rng)
 
 
 def direction_update_rows(state: DirectionState, rows: np.ndarray, reading: Reading, offers: NeighbourOffers,
@@ -238,11 +236,18 @@ def _paper_update(arrays, rows, reading, offers, params, rng) -> np.ndarray:
     return moved
 
 
-def in_dtypes(state, dtypes: dict, copy: bool = False):
-    """``state`` with every field a contiguous array of its dtype in ``dtypes`` (copies if
-    ``copy``, else only where a field is not so already)."""
-    return type(state)(**{f: np.array(x, dt, copy=True) if copy else np.ascontiguousarray(x, dt)
-                          for f, x in vars(state).items() for dt in (dtypes[f],)})
+def in_dtypes(state, dtypes: dict):
+    """A copy of ``state`` with every field a contiguous array of its dtype in ``dtypes``."""
+    return type(state)(**{f: np.array(x, dtypes[f]) for f, x in vars(state).items()})
+
+
+def updated_copy(update, dtypes: dict, state, *args):
+    """A rule's functional update from its in-place one: ``update`` (the state's field
+    arrays, the rows, then ``args``) on every row of a copy of ``state`` in ``dtypes``,
+    which it returns."""
+    new = in_dtypes(state, dtypes)
+    update(list(vars(new).values()), np.arange(len(new.seq)), *args)
+    return new
 
 
 def state_arrays(state, dtypes: dict) -> list[np.ndarray]:
@@ -517,4 +522,4 @@ def direction_settled(state: DirectionState, rows: np.ndarray, moved: np.ndarray
 __all__ = ["DEFAULT_OUTLIER_MARGIN", "DirectionParams", "Reading", "BatchState", "DirectionState",
            "NeighbourOffers", "initial_direction_state", "own_outlier", "valid_reading", "sensed_outlier",
            "suspect_faces", "best_of", "first_of", "pick_of", "direction_update", "direction_update_rows",
-           "in_dtypes", "state_arrays", "direction_settled"]
+           "in_dtypes", "updated_copy", "state_arrays", "direction_settled"]
