@@ -159,7 +159,6 @@ def round_update(rule: DirectionRule, params, phase_rule: str, alpha, coordinate
     Returns (state, phase, phase_prev, estimate, frame), the inputs untouched (but ``state``
     with ``rows``).
     """
-    walks = None
     if still:
         state = None if state is None else dataclasses.replace(state, seq=state.seq + 1)
     else:
@@ -172,7 +171,6 @@ def round_update(rule: DirectionRule, params, phase_rule: str, alpha, coordinate
                 raise ValueError("settled: only with rows (the batch engine's form)")
         else:
             moved = rule.update_rows(state, rows, reading, offers, params, draws)
-            walks = getattr(state, rule.walks)[rows]
             if settled is not None:
                 settled.append(None if rule.settled is None else rule.settled(state, rows, moved, draws.drawn))
     coordinated = np.broadcast_to(np.asarray(coordinated, bool), np.shape(phase)[:1])
@@ -180,8 +178,9 @@ def round_update(rule: DirectionRule, params, phase_rule: str, alpha, coordinate
         return state, phase, phase_prev, estimate, frame
     present = offers.present
     if np.ndim(phase) == 1:  # the paper's gait: offsets of the direction walked
-        offsets = [desired_offsets(walking if walking is not None else
-                                   walks if walks is not None else getattr(state, rule.walks))]
+        if walking is None:
+            walking = getattr(state, rule.walks) if rows is None else getattr(state, rule.walks)[rows]
+        offsets = [desired_offsets(walking)]
         phi, prev = np.asarray(phase, float)[:, None], np.asarray(phase_prev, float)[:, None]
     else:  # the heading gait: each field's own in the robot's frame, whichever way it walks
         phi, prev = np.asarray(phase, float), np.asarray(phase_prev, float)
