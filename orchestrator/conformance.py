@@ -42,16 +42,15 @@ def expected_directions(direction, confidence, neighbours, margin: float) -> set
     return {int(np.asarray(direction)[m]) for m in winning_modules(confidence, neighbours, margin)}
 
 
-def expected_directions_of(robots, margin: float) -> list[set[int]]:
-    """:func:`expected_directions` of each robot of ``robots`` — (direction, confidence,
-    neighbours) triples — with rule 1 judged over all their modules at once."""
-    confs = [np.asarray(c, float) for _, c, _ in robots]
-    starts = np.cumsum([0] + [c.size for c in confs])
-    conf = np.concatenate(confs)
-    nb = np.concatenate([np.where(np.asarray(n) >= 0, np.asarray(n) + a, -1) for (_, _, n), a in zip(robots, starts)])
-    ok = np.isfinite(conf) & ~_outliers(conf, nb, margin)
-    return [{int(np.asarray(d)[m]) for m in _winners(conf[a:b], ok[a:b])}
-            for (d, _, _), a, b in zip(robots, starts[:-1], starts[1:])]
+def expected_directions_of(direction, confidence, neighbours, starts, margin: float) -> list[set[int]]:
+    """:func:`expected_directions` of each robot of a fleet, with rule 1 judged over all
+    their modules at once: ``direction``, ``confidence`` (M,) and ``neighbours`` (M, 4, global
+    ids) of every module, robot t's from ``starts[t]`` (as :class:`~orchestrator.engines.batch.Fleet`
+    holds them)."""
+    conf, direction = np.asarray(confidence, float), np.asarray(direction)
+    ok = np.isfinite(conf) & ~_outliers(conf, np.asarray(neighbours), margin)
+    ends = np.append(np.asarray(starts)[1:], conf.size)
+    return [{int(direction[a + m]) for m in _winners(conf[a:b], ok[a:b])} for a, b in zip(starts, ends)]
 
 
 def unique_winner_light(shape) -> Light:

@@ -8,7 +8,7 @@ from orchestrator.conformance import check_summary, expected_directions
 from module_node.shapes import resolve_shape
 from module_node.sensing import parse_light
 from orchestrator.config import ConsensusConfig
-from orchestrator.engines.batch import run_batch
+from orchestrator.engines.batch import Fleet, run_batch
 
 
 @pytest.fixture(scope="module")
@@ -51,13 +51,17 @@ def test_the_expected_directions_of_many_robots_are_each_robots_own():
     from orchestrator.conformance import expected_directions_of
 
     rng = np.random.default_rng(3)
-    robots = []
+    robots, shapes = [], []
     for k in range(40):
         shape = resolve_shape(f"random-{rng.integers(1, 30)}:{k}")
+        shapes.append(shape)
         conf = rng.integers(0, 6, shape.n) / 5.0
         conf[rng.random(shape.n) < 0.1] = np.nan
         conf[rng.integers(shape.n)] = 1.0  # now and then an outlier
         robots.append((rng.integers(1, 5, shape.n), conf, shape.neighbours))
     want = [expected_directions(d, c, nb, 0.4) for d, c, nb in robots]
-    assert expected_directions_of(robots, 0.4) == want
+    fleet = Fleet.of(shapes)
+    got = expected_directions_of(np.concatenate([d for d, _, _ in robots]), np.concatenate([c for _, c, _ in robots]),
+                                 fleet.neighbours, fleet.starts, 0.4)
+    assert got == want
     assert sum(len(w) > 1 for w in want) and sum(not w for w in want) == 0

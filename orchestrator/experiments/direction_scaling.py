@@ -116,9 +116,10 @@ def turned(made: list[Trial], seed: int) -> list[Trial]:
 
 def _batch_rows(made: list[Trial], modes, params, seed: int, progress, direction: str = "paper") -> list[dict]:
     fleet = Fleet.of([t.shape for t in made])
-    reading = fleet.own_reading(Reading.of(np.concatenate([t.direction for t in made]),
-                                           np.concatenate([t.confidence for t in made])))
-    expected = expected_directions_of([(t.direction, t.confidence, t.shape.neighbours) for t in made],
+    world = Reading.of(np.concatenate([t.direction for t in made]), np.concatenate([t.confidence for t in made]))
+    reading = fleet.own_reading(world)
+    # any face order will do: rule 1 reads a module's neighbours as a set
+    expected = expected_directions_of(world.direction, world.confidence, fleet.neighbours, fleet.starts,
                                       params.outlier_margin)
     max_iter = direction_iteration_cap(int(fleet.sizes.max()))
     rngs = np.random.SeedSequence([seed, 1]).spawn(len(modes))
