@@ -76,8 +76,12 @@ def test_accelerated_phase_rule_over_processes(tmp_path, mode, loss):
     t = {}
     for rule in ("paper", "accelerated"):
         robot = robot_id()
+        # The accelerated rule measures lags in its own update intervals, so a module starved
+        # of CPU beside the suite's other process tests skews them: at 50 updates/s it once
+        # fell behind Alg. 1 there (136 against 128 rounds), at 20/s a stall is a smaller
+        # share of a period. Rounds, not seconds, are judged either way.
         s = consensus(tmp_path / rule, "--engine", "processes", "--robot", robot, "--shape", "fig4",
-                      "--mode", mode, "--loss", loss, "--seed", 2, "--period", 0.02, "--timeout", 120,
+                      "--mode", mode, "--loss", loss, "--seed", 2, "--period", 0.05, "--timeout", 120,
                       "--phase-rule", rule)
         assert s["status"] == "converged" and s["phase_rule"] == rule
         assert s["phase_error_ratio"] < 0.05 and module_processes(robot) == []
