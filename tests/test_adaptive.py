@@ -106,10 +106,10 @@ def module(direction=1, confidence=0.5, params=P, seed=0):
     return r, initial_adaptive_state(r, [ME], params, np.random.default_rng(seed))
 
 
-def offers(*rows, slots=4) -> AdaptiveOffers:
+def offers(*rows) -> AdaptiveOffers:
     """Offers to one module; a row is a dict with id, src, stamp, direction, confidence and
     optionally sensed (default: confidence), stale, age, tie, seq, gone."""
-    o = AdaptiveOffers.empty(1, slots)
+    o = AdaptiveOffers.empty(1)
     for k, row in enumerate(rows):
         o.present[0, k], o.id[0, k], o.src[0, k] = True, row["id"], row.get("src", row["id"])
         o.stamp[0, k], o.direction[0, k], o.confidence[0, k] = row["stamp"], row["direction"], row["confidence"]
@@ -137,6 +137,18 @@ def test_adopts_the_best_of_own_reading_and_offers():
     s = step(s, r, offers(nb(1, 3, 0.7, sensed=0.6), nb(2, 9, 0.6, 4, src=5, sensed=0.55)))
     assert held(s) == (1, 3, 3, 0.7)
     assert s.stale[0] == 0 and s.age[0] == 2  # news of a source I did not know, fresh where it came from
+
+
+def test_offers_of_other_than_four_faces_are_refused():
+    """The rule's loops run over the four faces and R records, constants it is compiled
+    with: offers of another width are an error, not a silent misread."""
+    r, s = module()
+    o = offers({"id": 1, "stamp": 3, "direction": 2, "confidence": 0.9})
+    three = replace(o, **{f: getattr(o, f)[:, :3] for f in o.__dataclass_fields__})
+    with pytest.raises(ValueError, match="4 faces"):
+        step(s, r, three)
+    with pytest.raises(ValueError, match="records"):
+        step(replace(s, rec_src=s.rec_src[:, :2], rec_stamp=s.rec_stamp[:, :2]), r, o)
 
 
 def test_own_reading_is_offered_with_own_count_as_stamp():

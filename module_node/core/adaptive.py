@@ -120,7 +120,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from module_node.core.compass import NONE
+from module_node.core.compass import FACES, NONE
 from module_node.core.compiled import run
 from module_node.core.draws import Draws, row_key
 from module_node.core.direction import (
@@ -134,8 +134,9 @@ DEFAULT_STALE_LIMIT = 12
 DEFAULT_MAX_AGE = 255
 #: H: updates a new direction must last before ``heading`` follows it.
 DEFAULT_HOLD = 2
-#: R: slots of the ring of dropped sources.
-DEFAULT_RECORDS = 4
+#: R: slots of the ring of dropped sources. A constant, as the faces are: the compiled rule's
+#: loops over both have a known length, which the compiler unrolls.
+RECORDS = 4
 #: Reading hysteresis: a change of at least this much is offered at once (2 grid steps of
 #: :data:`module_node.sensing.STEP`; 0 turns hysteresis off) …
 DEFAULT_BAND = 0.1
@@ -177,7 +178,7 @@ class AdaptiveParams(DirectionParams):
 
 @dataclass(frozen=True)
 class AdaptiveState(BatchState):
-    """Per-module state, arrays of shape (B,) except the records (B, R).
+    """Per-module state, arrays of shape (B,) except the records (B, R) and ``heard_*`` (B, K).
 
     Held value: ``direction``, ``confidence``, ``tie``, ``src`` (−1: none), ``stamp``,
     ``stale``, ``age``. ``seq``: own updates so far (the stamp of the own reading).
@@ -254,24 +255,23 @@ class AdaptiveOffers:
     bearing: np.ndarray
 
     @staticmethod
-    def empty(batch: int, slots: int = 4) -> "AdaptiveOffers":
+    def empty(batch: int) -> "AdaptiveOffers":
         def i(fill=0):
-            return np.full((batch, slots), fill, np.int64)
+            return np.full((batch, FACES), fill, np.int64)
 
         def f(fill=0.0):
-            return np.full((batch, slots), fill)
+            return np.full((batch, FACES), fill)
 
-        return AdaptiveOffers(np.zeros((batch, slots), bool), i(-1), i(), f(), f(), i(-1), i(), i(),
+        return AdaptiveOffers(np.zeros((batch, FACES), bool), i(-1), i(), f(), f(), i(-1), i(), i(),
                               i(), i(-1), i(-1), f(np.nan), i(), f(np.nan))
 
 
-def initial_adaptive_state(reading: Reading, ids, params: AdaptiveParams, rng: np.random.Generator,
-                           records: int = DEFAULT_RECORDS, slots: int = 4) -> AdaptiveState:
+def initial_adaptive_state(reading: Reading, ids, params: AdaptiveParams, rng: np.random.Generator) -> AdaptiveState:
     """State before any update: the module's own reading as its value (stamp 0), or none.
 
     ``ids`` (B,): the modules' own ids. The rng draws each module's tie key (B normal values
-    of standard deviation ``params.tie_noise``). ``records``: R, slots of the ring;
-    ``slots``: neighbour slots of the offers (faces).
+    of standard deviation ``params.tie_noise``). The ring has :data:`RECORDS` slots, the
+    table of who was heard one per face (:data:`~module_node.core.compass.FACES`).
     """
     ok = reading.valid()
     b = ok.shape[0]
@@ -286,9 +286,9 @@ def initial_adaptive_state(reading: Reading, ids, params: AdaptiveParams, rng: n
         age=z.copy(), seq=z.copy(), key=key, suspect=np.zeros(b, bool), suspect_conf=np.full(b, np.nan),
         rep_direction=d0.copy(), rep_confidence=np.where(ok, reading.confidence, np.nan),
         last_direction=d0.copy(), last_confidence=np.where(ok, reading.confidence, np.nan), dwelt=z.copy(),
-        rec_src=np.full((b, records), -1, np.int64), rec_stamp=np.full((b, records), -1, np.int64),
+        rec_src=np.full((b, RECORDS), -1, np.int64), rec_stamp=np.full((b, RECORDS), -1, np.int64),
         rec_next=z.copy(), gone_src=none.copy(), gone_stamp=none.copy(),
-        heard_id=np.full((b, slots), -1, np.int64), heard_seq=np.full((b, slots), -1, np.int64), silent=z.copy(),
+        heard_id=np.full((b, FACES), -1, np.int64), heard_seq=np.full((b, FACES), -1, np.int64), silent=z.copy(),
         pending_id=none.copy(),
         pending_seq=z.copy(), pending_src=none.copy(), pending_direction=z.copy(),
         pending_confidence=np.zeros(b), pending_tie=np.zeros(b), heading=d0.copy(), run=np.ones(b, np.int64),
@@ -298,6 +298,9 @@ def initial_adaptive_state(reading: Reading, ids, params: AdaptiveParams, rng: n
 #: Each state field's dtype, as the initial state has it (what the rule is compiled for).
 _DTYPES = {f: x.dtype for f, x in vars(initial_adaptive_state(
     Reading.of([1], [0.5]), [0], AdaptiveParams(), np.random.default_rng(0))).items()}
+
+
+_RECORDS_AT = list(_DTYPES).index("rec_src")
 
 
 def adaptive_update(state: AdaptiveState, reading: Reading, offers: AdaptiveOffers,
@@ -326,6 +329,9 @@ def _adaptive_update(arrays, rows, reading, offers, params, rng) -> None:
     """:func:`adaptive_update_rows` on the state's field ``arrays``, in order, each contiguous
     in its dtype (as :func:`~module_node.core.direction.state_arrays` gives them)."""
     b, k = offers.present.shape
+    if k != FACES or arrays[_RECORDS_AT].shape[1:] != (RECORDS,):
+        raise ValueError(f"the adaptive rule reads {FACES} faces and keeps {RECORDS} records, "
+                         f"got offers of {k} faces and records {arrays[_RECORDS_AT].shape[1:]}")
     draws, _, ukeys = rule_draws(rng, b, k + 2)  # the pick among equals
     drawn = np.zeros(b, bool)
     run(_adaptive_rows, b, np.ascontiguousarray(rows, np.int64), *arrays,
@@ -356,16 +362,16 @@ def _adaptive_rows(
     its neighbours' offers (``o_*``, (K, B): face by face) and whether it drew (``drawn``,
     out). Draws as :func:`module_node.core.direction._paper_rows`' (one call: the pick
     among candidates equal in every respect, by face)."""
-    k = o_present.shape[0]
+    k = FACES
     n = k + 2
-    r = s_rec_src.shape[1]
+    r = RECORDS
     nbs = np.zeros(k)
     offered = np.zeros(k, np.bool_)
     usable = np.zeros(k, np.bool_)
     listened = np.zeros(k, np.bool_)
     tomb_ok = np.zeros(k, np.bool_)
     c_ok = np.zeros(n, np.bool_)
-    beaten = np.zeros(n, np.bool_)
+    newest = np.zeros(n, np.int64)
     top = np.zeros(n, np.bool_)
     c_src = np.zeros(n, np.int64)
     c_stamp = np.zeros(n, np.int64)
@@ -485,18 +491,27 @@ def _adaptive_rows(
         c_src[1], c_stamp[1], c_q[1], c_age[1] = me, seq, 0, 0
         c_dir[1], c_conf[1], c_tie[1], c_bear[1] = rep_dir, rep_conf if rep_conf == rep_conf else 0.0, s_key[b], r_bear[pos]
         # Newest news of each source only: order its copies by (stamp ↓, q ↑, age ↑, slot ↑).
+        # (a strict order, so each source's newest copy is one candidate, found in one pass)
+        sources = 0
         for i in range(n):
-            beaten[i] = False
-            for j in range(n):
-                if c_ok[j] and c_src[i] == c_src[j] and (
-                        c_stamp[j] > c_stamp[i] or (c_stamp[j] == c_stamp[i] and (
-                            c_q[j] < c_q[i] or (c_q[j] == c_q[i] and (
-                                c_age[j] < c_age[i] or (c_age[j] == c_age[i] and j < i)))))):
-                    beaten[i] = True
-        any_ok = False
+            if c_ok[i]:
+                at = -1
+                for u in range(sources):
+                    if at < 0 and c_src[newest[u]] == c_src[i]:
+                        at = u
+                if at < 0:
+                    newest[sources] = i
+                    sources += 1
+                else:
+                    j = newest[at]  # j < i: i is newer only if strictly so before the slot
+                    if c_stamp[i] > c_stamp[j] or (c_stamp[i] == c_stamp[j] and (
+                            c_q[i] < c_q[j] or (c_q[i] == c_q[j] and c_age[i] < c_age[j]))):
+                        newest[at] = i
+            c_ok[i] = False
+        for u in range(sources):
+            c_ok[newest[u]] = True
+        any_ok = sources > 0
         for i in range(n):
-            c_ok[i] = c_ok[i] and not beaten[i]
-            any_ok = any_ok or c_ok[i]
             c_cmp[i] = c_conf[i] if c_ok[i] else -np.inf
         best_of(c_ok, c_cmp, c_tie, top)
         c = first_of(top)
@@ -548,6 +563,6 @@ def _adaptive_rows(
             p_id[b], p_seq[b], p_src[b], p_dir[b], p_conf[b], p_tie[b] = -1, 0, -1, 0, 0.0, 0.0
 
 
-__all__ = ["DEFAULT_STALE_LIMIT", "DEFAULT_MAX_AGE", "DEFAULT_HOLD", "DEFAULT_RECORDS",
+__all__ = ["DEFAULT_STALE_LIMIT", "DEFAULT_MAX_AGE", "DEFAULT_HOLD", "RECORDS",
            "AdaptiveParams", "AdaptiveState", "AdaptiveOffers", "initial_adaptive_state",
            "adaptive_update", "adaptive_update_rows"]

@@ -10,6 +10,8 @@ import numpy as np
 
 NONE, EAST, WEST, NORTH, SOUTH = 0, 1, 2, 3, 4
 DIRECTIONS = (EAST, WEST, NORTH, SOUTH)
+#: A module's faces (a square's sides): the slots of every table a module keeps of its neighbours.
+FACES = len(DIRECTIONS)
 
 _NAMES = {EAST: "east", WEST: "west", NORTH: "north", SOUTH: "south"}
 _BY_NAME = {v: k for k, v in _NAMES.items()} | {"e": EAST, "w": WEST, "n": NORTH, "s": SOUTH}
