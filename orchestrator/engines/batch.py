@@ -210,6 +210,29 @@ def _by_level(lvl, order, counts):
             start[lvl[m]] += 1
 
 
+def _gather(rows, nb_t, alive, ids, pub_i, pub_f, use, who, sender, held_i, held_f):
+    """What modules ``rows`` hold of each face without loss: the last message of each live
+    neighbour (``pub_*``, (fields, M + 1)), the empty one (column M) from a free face or a
+    dead neighbour; ``use`` (4, B) which faces were heard, ``who`` their ids (−1: none),
+    ``sender`` the column read, ``held_*`` (fields, 4, B)."""
+    m = pub_i.shape[1] - 1
+    for s in range(nb_t.shape[0]):  # field by field, face by face: each a pass along memory
+        for pos in range(rows.shape[0]):
+            q = nb_t[s, rows[pos]]
+            ok = q >= 0 and alive[q]
+            use[s, pos] = ok
+            who[s, pos] = ids[q] if ok else -1
+            sender[s, pos] = q if ok else m
+    for f in range(pub_i.shape[0]):
+        for s in range(nb_t.shape[0]):
+            for pos in range(rows.shape[0]):
+                held_i[f, s, pos] = pub_i[f, sender[s, pos]]
+    for f in range(pub_f.shape[0]):
+        for s in range(nb_t.shape[0]):
+            for pos in range(rows.shape[0]):
+                held_f[f, s, pos] = pub_f[f, sender[s, pos]]
+
+
 class Rounds:
     """The module's rounds (:mod:`module_node.rounds`) over a fleet's arrays: the batch
     engine. What each module holds of a neighbour is the last state message that reached
@@ -346,6 +369,7 @@ class Rounds:
         self._said_i = [k for k in range(len(self.int_fields)) if k != self._seq_at]  # all but the count
         self.heard = np.zeros((m, 4), bool)  # with loss: something is held of that face
         self.at = np.zeros((m, 4))  # with loss: when each held message arrived
+        self._held_mem = None  # see _scratch
         self._publish(np.arange(m), np.zeros(m))
 
     # ---- what a module reads and sends ------------------------------------------------
@@ -437,6 +461,19 @@ class Rounds:
             out[k] = self.published(f, rows)
         return out
 
+    def _scratch(self, b: int):
+        """Arrays for what ``b`` modules hold of their faces this round (see :func:`_gather`),
+        each contiguous, in memory kept from round to round: allocating megabytes afresh each
+        round costs more than the gather itself (each round's pages are faulted in anew)."""
+        fi, ff = len(self.int_fields), len(self.float_fields)
+        if self._held_mem is None:
+            m = self.fleet.modules
+            self._held_mem = (np.empty(4 * m, bool), np.empty((2 + fi) * 4 * m, np.int64), np.empty(ff * 4 * m))
+        flags, ints, floats = self._held_mem
+        n = 4 * b
+        return (flags[:n].reshape(4, b), ints[:n].reshape(4, b), ints[n:2 * n].reshape(4, b),
+                ints[2 * n:(2 + fi) * n].reshape(fi, 4, b), floats[:ff * n].reshape(ff, 4, b))
+
     # ---- one round of some modules ----------------------------------------------------
     def _round(self, rows: np.ndarray, now: np.ndarray) -> None:
         everyone = self.alive.all() and not self.frozen.any()  # nobody dead or faulty
@@ -455,33 +492,35 @@ class Rounds:
                 self.updated_at[quiet] = now[idle]
                 self._publish(quiet, now[idle], quiet=True)
                 rows, now = rows[~idle], now[~idle]
-        jr = self.j_t.take(rows, axis=1).T
-        present = (self.nb_t.take(rows, axis=1) >= 0).T
-        if not everyone:
-            present &= self.alive[jr.T].T
-        if self.loss and self.mode == "async":
-            ready = async_ready(present, self.heard[rows])
-            rows, now, present, jr = rows[ready], now[ready], present[ready], jr[ready]
-        if rows.size == 0:
-            return
         if self.loss:
+            jr = self.j_t.take(rows, axis=1).T
+            present = (self.nb_t.take(rows, axis=1) >= 0).T
+            if not everyone:
+                present &= self.alive[jr.T].T
+            if self.mode == "async":
+                ready = async_ready(present, self.heard[rows])
+                rows, now, present, jr = rows[ready], now[ready], present[ready], jr[ready]
+            if rows.size == 0:
+                return
             use = present & self.heard[rows]
             hi = np.moveaxis(np.where(use[..., None], self.held_i[rows], self._empty_i), -1, 0)
             hf = np.moveaxis(np.where(use[..., None], self.held_f[rows], self._empty_f), -1, 0)
+            who = np.where(use, self.ids[jr.T].T, -1)
             at = self.at[rows]
         else:  # every live neighbour's last message is in (the empty one from a free face)
-            use = present
-            sender = np.where(use, jr, self.fleet.modules).T
-            hi = [x[sender].T for x in self.pub_i]
-            hf = [x[sender].T for x in self.pub_f]
-            at = self.sent_at[jr.T].T
+            if rows.size == 0:
+                return
+            use_t, who_t, sender, hi_t, hf_t = self._scratch(rows.size)
+            run(_gather, self.fleet.modules, rows, self.nb_t, self.alive, self.ids, self.pub_i, self.pub_f,
+                use_t, who_t, sender, hi_t, hf_t)
+            use, who, hi, hf = use_t.T, who_t.T, [x.T for x in hi_t], [x.T for x in hf_t]
+            at = self.sent_at[self.j_t.take(rows, axis=1)].T if self.estimate is not None else None
         held = {f: hi[k] for k, f in enumerate(self.int_fields)}
         held.update({f: hf[k] for k, f in enumerate(self.float_fields)})
         if self.still:
             offers = _Present(use)
         else:
-            offers = self.rule.offers(present=use, id=np.where(use, self.ids[jr.T].T, -1),
-                                      **{f: held[f] for f in self.rule.carried})
+            offers = self.rule.offers(present=use, id=who, **{f: held[f] for f in self.rule.carried})
         lag = None
         if self.estimate is not None and self.mode == "async":
             lag = np.where(use, arrival_lags(self.updated_at[rows], at, self.interval[rows]), 0.0)
