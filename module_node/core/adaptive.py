@@ -124,7 +124,7 @@ from module_node.core.compass import FACES, NONE
 from module_node.core.compiled import run
 from module_node.core.draws import Draws, row_key
 from module_node.core.direction import (
-    GRID_EPS, BatchState, DirectionParams, Reading, best_of, faces_of, first_of, pick_of, rule_draws,
+    GRID_EPS, BatchState, DirectionParams, Reading, best_of, faces_of, field_dtypes, first_of, pick_of, rule_draws,
     sensed_outlier, state_arrays, suspect_faces, updated_copy, valid_reading,
 )
 
@@ -296,8 +296,7 @@ def initial_adaptive_state(reading: Reading, ids, params: AdaptiveParams, rng: n
 
 
 #: Each state field's dtype, as the initial state has it (what the rule is compiled for).
-_DTYPES = {f: x.dtype for f, x in vars(initial_adaptive_state(
-    Reading.of([1], [0.5]), [0], AdaptiveParams(), np.random.default_rng(0))).items()}
+_DTYPES = field_dtypes(initial_adaptive_state(Reading.of([1], [0.5]), [0], AdaptiveParams(), np.random.default_rng(0)))
 
 
 _RECORDS_AT = list(_DTYPES).index("rec_src")

@@ -192,8 +192,13 @@ def _outliers(sensed, nb, present, margin, out):
         out[b] = sensed_outlier(present, nb, b, x == x and abs(x) != np.inf, x, margin, nbs)
 
 
+def field_dtypes(batch) -> dict:
+    """Each field's dtype of ``batch`` (a state or offers dataclass of arrays), in order."""
+    return {f: x.dtype for f, x in vars(batch).items()}
+
+
 #: Each state field's dtype, as the initial state has it (what the rule is compiled for).
-_STATE_DTYPES = {f: x.dtype for f, x in vars(initial_direction_state(Reading.of([1], [0.5]))).items()}
+_STATE_DTYPES = field_dtypes(initial_direction_state(Reading.of([1], [0.5])))
 
 
 def direction_update(state: DirectionState, reading: Reading, offers: NeighbourOffers,
@@ -283,8 +288,7 @@ def faces_of(offers, kind) -> list[np.ndarray]:
     as a rule written per module reads them, in the dtypes of ``kind``'s empty offers."""
     dtypes = _OFFER_DTYPES.get(kind)
     if dtypes is None:
-        empty = kind.empty(1)
-        dtypes = _OFFER_DTYPES[kind] = {f: getattr(empty, f).dtype for f in kind.__dataclass_fields__}
+        dtypes = _OFFER_DTYPES[kind] = field_dtypes(kind.empty(1))
     return [np.ascontiguousarray(np.asarray(getattr(offers, f), dt).T) for f, dt in dtypes.items()]
 
 
@@ -522,4 +526,4 @@ def direction_settled(state: DirectionState, rows: np.ndarray, moved: np.ndarray
 __all__ = ["DEFAULT_OUTLIER_MARGIN", "DirectionParams", "Reading", "BatchState", "DirectionState",
            "NeighbourOffers", "initial_direction_state", "own_outlier", "valid_reading", "sensed_outlier",
            "suspect_faces", "best_of", "first_of", "pick_of", "direction_update", "direction_update_rows",
-           "in_dtypes", "updated_copy", "state_arrays", "direction_settled"]
+           "field_dtypes", "in_dtypes", "updated_copy", "state_arrays", "direction_settled"]
