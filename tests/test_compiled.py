@@ -10,7 +10,8 @@ from hypothesis import strategies as st
 
 from module_node.core import compiled
 from module_node.core.direction import (
-    DirectionParams, DirectionState, NeighbourOffers, Reading, direction_update, direction_update_rows, in_dtypes,
+    DirectionParams, DirectionState, NeighbourOffers, Reading, direction_update, direction_update_rows, field_dtypes,
+    in_dtypes,
 )
 from module_node.core.draws import Draws, gauss_of, row_key
 
@@ -99,7 +100,7 @@ def test_the_paper_rule_in_place_on_some_rows_is_their_own_update(seed):
     state, reading, offers = batch(seed)
     some = np.random.default_rng(seed).permutation(B)[:compiled.COMPILE_FROM + 6]
     sub = lambda x: type(x)(*(getattr(x, f)[some] for f in x.__dataclass_fields__))  # noqa: E731
-    full = in_dtypes(state, {f: getattr(state, f).dtype for f in state.__dataclass_fields__})
+    full = in_dtypes(state, field_dtypes(state))
     draws = Draws(seed, 1, some, np.full(some.size, 5))
     moved = direction_update_rows(full, some, sub(reading), sub(offers), DirectionParams(), draws)
     want = direction_update(sub(state), sub(reading), sub(offers), DirectionParams(),
